@@ -1,0 +1,82 @@
+"""Typed batches of the shared DrivingDataModule, one per task; every shape is documented here once.
+
+Legend (see ``roxdrive``): B windows/scenes, T frames, C cameras, H x W pixels, n future points at
+the data rate (12 Hz), A agents (padded per batch), 9 = action token (3D translation + 6D rotation).
+All trajectories are in the ego frame of the window's current frame (x forward, y left, yaw).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import torch
+
+from roxdrive.scenes import Scene
+
+
+class _Movable:
+    def to(self, device: torch.device | str):
+        """Move every tensor field to ``device`` (Lightning calls this through ``transfer_batch_to_device``)."""
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, torch.Tensor):
+                setattr(self, f.name, value.to(device))
+        return self
+
+    def __len__(self) -> int:
+        return len(self.scene_id)
+
+
+@dataclass
+class ImitationBatch(_Movable):
+    """``task: imitation`` — what a planner sees at run time, plus its expert target.
+
+    frames         [B, T_h, C, 3, H, W] float in [0, 1]: observation history, oldest first, last = now
+    speed          [B] m/s, acceleration [B] m/s^2 (longitudinal, finite differences of the log)
+    command        [B] long: 0 left, 1 straight, 2 right
+    future         [B, n, 3] expert future (x, y, yaw) at frames t+1..t+n, ego frame of frame t
+    agents         [B, A, n, 5] logged agent boxes (x, y, yaw, length, width) at those frames, ego frame
+    agents_valid   [B, A, n] bool; padded agents are False
+    scene_id       list[str] (B); frame [B] long: index of the current frame in its scene
+    """
+
+    frames: torch.Tensor
+    speed: torch.Tensor
+    acceleration: torch.Tensor
+    command: torch.Tensor
+    future: torch.Tensor
+    agents: torch.Tensor
+    agents_valid: torch.Tensor
+    scene_id: list[str]
+    frame: torch.Tensor
+
+
+@dataclass
+class InverseDynamicsBatch(_Movable):
+    """``task: inverse_dynamics`` — a front-view frame window and the ego motion between its frames.
+
+    frames   [B, T, 3, H, W] float in [0, 1]: front camera, T = window frames
+    tokens   [B, T-1, 9] relative-motion action tokens between adjacent frames (previous ego frame)
+    poses    [B, T, 3] ego (x, y, yaw) of every frame in the ego frame of the first frame
+    scene_id list[str] (B); frame [B] long: index of the window's first frame in its scene
+    """
+
+    frames: torch.Tensor
+    tokens: torch.Tensor
+    poses: torch.Tensor
+    scene_id: list[str]
+    frame: torch.Tensor
+
+
+@dataclass
+class ClosedLoopBatch(_Movable):
+    """``task: closed_loop`` — initial states of B scenes and their whole logged context.
+
+    scenes      list[Scene] (B): the full logged scene (agents, map, expert future) for the rollout
+    start_frame [B] long: the rollout's initial frame (history frames before it are observed)
+    scene_id    list[str] (B)
+    """
+
+    scenes: list[Scene]
+    start_frame: torch.Tensor
+    scene_id: list[str]

@@ -1,0 +1,396 @@
+"""DrivingDataModule: one LightningDataModule for every stage, every source and every task window."""
+
+from __future__ import annotations
+
+import logging
+from collections import OrderedDict
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import lightning as L
+import numpy as np
+import torch
+from PIL import Image
+from torch.utils.data import DataLoader, Dataset
+
+from datamodules.batches import ClosedLoopBatch, ImitationBatch, InverseDynamicsBatch
+from roxdrive.geometry import global_to_ego_xyyaw, poses_to_tokens
+from roxdrive.render import CameraConfig, SceneRenderer
+from roxdrive.scenes import IndexEntry, Scene, SceneError, SceneIndex
+
+log = logging.getLogger(__name__)
+
+Task = Literal["imitation", "inverse_dynamics", "closed_loop"]
+
+
+# --------------------------------------------------------------------------------------------- sources
+def _prepare_synthetic(root: Path, num_scenes: int, seed: int, duration_s: float) -> None:
+    """Generate the embedded synthetic dataset into ``root`` unless it is already there."""
+    if (root / "index.json").is_file():
+        return
+    from roxdrive.scenes.synthetic import generate_dataset, summarize
+
+    log.info("generating %d synthetic scenes (seed %d) into %s", num_scenes, seed, root)
+    generate_dataset(root, num_scenes=num_scenes, seed=seed, duration_s=duration_s)
+    log.info("%s", summarize(root))
+
+
+def _prepare_converted(root: Path, hint: str) -> None:
+    if not (root / "index.json").is_file():
+        raise SceneError(f"{root}: file: no converted scenes here (no index.json); {hint}")
+
+
+#: the plug-in point for data sources: each prepares ``root`` (generate, check, convert) in
+#: ``prepare_data``; afterwards every source is read through the canonical scene format.
+SOURCES: dict[str, Callable[..., None]] = {
+    "synthetic": lambda root, dm: _prepare_synthetic(root, dm.synthetic_scenes, dm.synthetic_seed,
+                                                     dm.synthetic_duration_s),
+    "scenes": lambda root, dm: _prepare_converted(root, "write scenes with roxdrive.scenes.write_scene and run "
+                                                  "`python -m roxdrive.scenes index DIR`"),
+    "nuscenes": lambda root, dm: _prepare_converted(root, "run `python -m roxdrive.scenes convert-nuscenes "
+                                                    f"--dataroot <nuScenes> --out {root}` first"),
+}
+
+
+# ------------------------------------------------------------------------------------------ scene store
+class SceneStore:
+    """Lazy, per-process access to the scenes of one dataset folder with a small LRU cache.
+
+    Each DataLoader worker holds its own store (it is created lazily after the fork), so no scene is
+    loaded in the main process and no scene is read twice while it stays in the cache.
+    """
+
+    def __init__(self, root: str | Path, camera: CameraConfig, cache_size: int = 16):
+        self.root = Path(root)
+        self.index = SceneIndex(self.root)
+        self.camera = camera
+        self.cache_size = cache_size
+        self._cache: OrderedDict[str, dict] = OrderedDict()
+
+    def _slot(self, entry: IndexEntry) -> dict:
+        slot = self._cache.pop(entry.file, None) or {"scene": self.index.read(entry)}
+        self._cache[entry.file] = slot
+        while len(self._cache) > self.cache_size:
+            self._cache.popitem(last=False)
+        return slot
+
+    def scene(self, entry: IndexEntry) -> Scene:
+        return self._slot(entry)["scene"]
+
+    def front_frames(self, entry: IndexEntry, frames: np.ndarray, camera: str) -> torch.Tensor:
+        """``[len(frames), 3, H, W]`` frames of ``camera``: the scene's images, or rendered when it has none."""
+        slot = self._slot(entry)
+        scene = slot["scene"]
+        if scene.has_cameras and camera in scene.camera_name.tolist():
+            c = scene.camera_name.tolist().index(camera)
+            return torch.stack([self._load_image(scene.camera_image[c, t]) for t in frames])
+        if camera != "front":
+            raise SceneError(f"scene {scene.scene_id} has no camera images; only the rendered 'front' camera is "
+                             f"available, but {camera!r} was asked for (set data.cameras: [front])")
+        if "renderer" not in slot:
+            slot["renderer"] = SceneRenderer(scene, self.camera)
+        xyyaw = torch.as_tensor(scene.ego_xyyaw()[frames], dtype=torch.float32)
+        return slot["renderer"].front(xyyaw, torch.as_tensor(frames, dtype=torch.long))
+
+    def _load_image(self, rel: str) -> torch.Tensor:
+        path = self.root / str(rel)
+        try:
+            with Image.open(path) as img:
+                img = img.convert("RGB").resize((self.camera.width, self.camera.height), Image.BILINEAR)
+                arr = np.asarray(img, dtype=np.float32) / 255.0
+        except OSError as err:
+            raise SceneError(f"{path}: camera_image: cannot read image ({err})") from err
+        return torch.from_numpy(arr).permute(2, 0, 1).contiguous()
+
+
+# ---------------------------------------------------------------------------------------------- windows
+@dataclass(frozen=True)
+class WindowSpec:
+    """Frames a task window needs before and after its anchor frame t (the frame "now")."""
+
+    before: int
+    after: int
+    stride: int
+
+
+def window_starts(num_frames: int, spec: WindowSpec, one_per_scene: bool) -> list[int]:
+    """Anchor frames t with ``t - before >= 0`` and ``t + after <= num_frames - 1``."""
+    first, last = spec.before, num_frames - 1 - spec.after
+    if last < first:
+        return []
+    return [first] if one_per_scene else list(range(first, last + 1, spec.stride))
+
+
+class WindowDataset(Dataset):
+    """Map-style dataset over (scene, anchor frame) windows of one split; scenes are read lazily."""
+
+    def __init__(self, dm: DrivingDataModule, split: str):
+        self.dm = dm
+        self.split = split
+        self.root = Path(dm.root)
+        index = SceneIndex(self.root)
+        entries = index.split(split)
+        if dm.max_scenes is not None:
+            entries = entries[: dm.max_scenes]
+        for e in entries:
+            if abs(e.frame_rate - dm.frame_rate) > 1e-6:
+                raise SceneError(f"{self.root / e.file}: frame_rate: {e.frame_rate} Hz, but the data module runs at "
+                                 f"{dm.frame_rate} Hz")
+        spec = dm.window_spec()
+        one = split != "train" and dm.task == "closed_loop"
+        self.windows = [(e, t) for e in entries for t in window_starts(e.num_frames, spec, one)]
+        if not self.windows:
+            raise SceneError(f"{self.root}: split {split!r} has no window of {spec.before + spec.after + 1} frames "
+                             f"for task {dm.task!r} ({len(entries)} scenes)")
+        self._store: SceneStore | None = None
+
+    @property
+    def store(self) -> SceneStore:
+        if self._store is None:
+            self._store = SceneStore(self.root, self.dm.camera_config(), self.dm.scene_cache)
+        return self._store
+
+    def __len__(self) -> int:
+        return len(self.windows)
+
+    def __getitem__(self, i: int) -> dict:
+        entry, t = self.windows[i]
+        if self.dm.task == "closed_loop":
+            scene = self.store.scene(entry)
+            return dict(scene=scene, start_frame=t, scene_id=scene.scene_id)
+        if self.dm.task == "inverse_dynamics":
+            return inverse_dynamics_item(self.store, entry, t, self.dm)
+        return imitation_item(self.store, entry, t, self.dm)
+
+
+def ego_speed_accel(xyyaw: np.ndarray, t: int, rate: float) -> tuple[float, float]:
+    """Longitudinal speed (m/s) and acceleration (m/s^2) at frame t by backward differences of the log."""
+
+    def speed(k: int) -> float:
+        k = max(k, 1)
+        d = xyyaw[k, :2] - xyyaw[k - 1, :2]
+        return float(d[0] * np.cos(xyyaw[k, 2]) + d[1] * np.sin(xyyaw[k, 2])) * rate
+
+    return speed(t), (speed(t) - speed(t - 1)) * rate
+
+
+def imitation_item(store: SceneStore, entry: IndexEntry, t: int, dm: DrivingDataModule) -> dict:
+    """One ``ImitationBatch`` row: history frames up to t, ego status at t, expert future and agents."""
+    scene = store.scene(entry)
+    xyyaw = scene.ego_xyyaw()
+    hist = t - dm.history_stride * np.arange(dm.history_frames - 1, -1, -1)
+    frames = torch.stack([store.front_frames(entry, hist, cam) for cam in dm.cameras], dim=1)
+    fut = np.arange(t + 1, t + dm.future_frames + 1)
+    ego = torch.as_tensor(xyyaw[t], dtype=torch.float64)
+    future = global_to_ego_xyyaw(torch.as_tensor(xyyaw[fut]), ego).float()
+    valid = scene.agent_valid[:, fut]
+    keep = valid.any(axis=1)
+    agents = torch.zeros((int(keep.sum()), len(fut), 5))
+    if keep.any():
+        pose = torch.as_tensor(scene.agent_pose[keep][:, fut][..., [0, 1, 3]])
+        agents[..., :3] = global_to_ego_xyyaw(pose, ego).float()
+        agents[..., 3:] = torch.as_tensor(scene.agent_size[keep][:, None, :2]).float()
+    speed, accel = ego_speed_accel(xyyaw, t, scene.frame_rate)
+    return dict(frames=frames, speed=speed, acceleration=accel, command=int(scene.command[t]), future=future,
+                agents=agents, agents_valid=torch.as_tensor(valid[keep]), scene_id=scene.scene_id, frame=t)
+
+
+def inverse_dynamics_item(store: SceneStore, entry: IndexEntry, t: int, dm: DrivingDataModule) -> dict:
+    """One ``InverseDynamicsBatch`` row: ``window_frames`` front frames from t and the tokens between them."""
+    scene = store.scene(entry)
+    idx = np.arange(t, t + dm.window_frames)
+    frames = store.front_frames(entry, idx, dm.cameras[0])
+    poses = torch.as_tensor(scene.ego_pose[idx])
+    tokens = poses_to_tokens(poses).float()
+    xyyaw = torch.as_tensor(scene.ego_xyyaw()[idx])
+    rel = global_to_ego_xyyaw(xyyaw, xyyaw[0]).float()
+    return dict(frames=frames, tokens=tokens, poses=rel, scene_id=scene.scene_id, frame=t)
+
+
+def collate(items: list[dict]):
+    """Stack window dicts into the task's typed batch (agents padded to the batch maximum)."""
+    first = items[0]
+    if "scene" in first:
+        return ClosedLoopBatch(scenes=[it["scene"] for it in items],
+                               start_frame=torch.tensor([it["start_frame"] for it in items]),
+                               scene_id=[it["scene_id"] for it in items])
+    if "tokens" in first:
+        return InverseDynamicsBatch(frames=torch.stack([it["frames"] for it in items]),
+                                    tokens=torch.stack([it["tokens"] for it in items]),
+                                    poses=torch.stack([it["poses"] for it in items]),
+                                    scene_id=[it["scene_id"] for it in items],
+                                    frame=torch.tensor([it["frame"] for it in items]))
+    n = first["future"].shape[0]
+    a_max = max(1, max(len(it["agents"]) for it in items))
+    agents = torch.zeros(len(items), a_max, n, 5)
+    agents_valid = torch.zeros(len(items), a_max, n, dtype=torch.bool)
+    for b, it in enumerate(items):
+        agents[b, : len(it["agents"])] = it["agents"]
+        agents_valid[b, : len(it["agents"])] = it["agents_valid"]
+    return ImitationBatch(frames=torch.stack([it["frames"] for it in items]),
+                          speed=torch.tensor([it["speed"] for it in items], dtype=torch.float32),
+                          acceleration=torch.tensor([it["acceleration"] for it in items], dtype=torch.float32),
+                          command=torch.tensor([it["command"] for it in items]),
+                          future=torch.stack([it["future"] for it in items]),
+                          agents=agents, agents_valid=agents_valid,
+                          scene_id=[it["scene_id"] for it in items],
+                          frame=torch.tensor([it["frame"] for it in items]))
+
+
+# ----------------------------------------------------------------------------------------- data module
+class DrivingDataModule(L.LightningDataModule):
+    """One DataModule for every stage: a ``source`` of canonical scenes cut into ``task`` windows.
+
+    Args:
+        source: ``synthetic`` (the embedded default, generated into ``root`` when empty), ``scenes``
+            (a folder in the documented canonical format) or ``nuscenes`` (a converted nuScenes folder).
+        root: dataset folder holding ``index.json`` and the ``.npz`` scenes.
+        task: ``imitation`` (planner pre-training), ``inverse_dynamics`` (AVFE) or ``closed_loop``
+            (GRPO and closed-loop evaluation); the batch types are in ``datamodules.batches``.
+        batch_size: windows (or scenes, for ``closed_loop``) per batch and per device.
+        num_workers: DataLoader worker processes (each keeps its own scene cache).
+        cameras: camera names; scenes without images provide only the rendered ``front`` camera.
+        image_height, image_width, hfov_deg: observation size and horizontal field of view of the
+            rendered front camera; real images are resized to this size.
+        frame_rate: the data rate in Hz; scenes at another rate are an error (12 Hz in the paper).
+        window_frames: ``inverse_dynamics`` frames per window (49 = 48 action tokens = 4 s at 12 Hz).
+        history_frames, history_stride: ``imitation`` observation history: frames and spacing in frames.
+        future_frames: ``imitation`` expert future points n (36 = 3 s at 12 Hz).
+        rollout_frames: ``closed_loop`` frames after the start frame the rollout may cover.
+        window_stride: frames between consecutive training windows of a scene.
+        max_scenes: use only the first N scenes of each split (quick experiments and tests).
+        scene_cache: scenes (with their renderers) kept per worker process.
+        synthetic_scenes, synthetic_seed, synthetic_duration_s: the embedded dataset's size, seed and
+            seconds per scene, used only when ``root`` is empty and ``source`` is ``synthetic``.
+    """
+
+    def __init__(
+        self,
+        source: Literal["synthetic", "scenes", "nuscenes"] = "synthetic",
+        root: str = "data/synthetic",
+        task: Task = "imitation",
+        batch_size: int = 16,
+        num_workers: int = 2,
+        cameras: list[str] | None = None,
+        image_height: int = 64,
+        image_width: int = 128,
+        hfov_deg: float = 100.0,
+        frame_rate: float = 12.0,
+        window_frames: int = 49,
+        history_frames: int = 3,
+        history_stride: int = 4,
+        future_frames: int = 36,
+        rollout_frames: int = 48,
+        window_stride: int = 6,
+        max_scenes: int | None = None,
+        scene_cache: int = 16,
+        synthetic_scenes: int = 64,
+        synthetic_seed: int = 0,
+        synthetic_duration_s: float = 20.0,
+    ):
+        super().__init__()
+        problems = []
+        if source not in SOURCES:
+            problems.append(f"source={source!r}: choose one of {sorted(SOURCES)}")
+        if task not in ("imitation", "inverse_dynamics", "closed_loop"):
+            problems.append(f"task={task!r}: choose imitation, inverse_dynamics or closed_loop")
+        for name, value, low in (("batch_size", batch_size, 1), ("window_frames", window_frames, 2),
+                                 ("history_frames", history_frames, 1), ("history_stride", history_stride, 1),
+                                 ("future_frames", future_frames, 1), ("rollout_frames", rollout_frames, 1),
+                                 ("window_stride", window_stride, 1), ("num_workers", num_workers, 0)):
+            if value < low:
+                problems.append(f"{name}={value}: must be >= {low}")
+        if problems:
+            raise ValueError("DrivingDataModule: " + "; ".join(problems))
+        self.source, self.root, self.task = source, root, task
+        self.batch_size, self.num_workers = batch_size, num_workers
+        self.cameras = list(cameras) if cameras else ["front"]
+        self.image_height, self.image_width, self.hfov_deg = image_height, image_width, hfov_deg
+        self.frame_rate = frame_rate
+        self.window_frames, self.history_frames, self.history_stride = window_frames, history_frames, history_stride
+        self.future_frames, self.rollout_frames, self.window_stride = future_frames, rollout_frames, window_stride
+        self.max_scenes, self.scene_cache = max_scenes, scene_cache
+        self.synthetic_scenes, self.synthetic_seed = synthetic_scenes, synthetic_seed
+        self.synthetic_duration_s = synthetic_duration_s
+        self.datasets: dict[str, WindowDataset] = {}
+
+    def camera_config(self) -> CameraConfig:
+        return CameraConfig(height=self.image_height, width=self.image_width, hfov_deg=self.hfov_deg)
+
+    def window_spec(self) -> WindowSpec:
+        if self.task == "inverse_dynamics":
+            return WindowSpec(0, self.window_frames - 1, self.window_stride)
+        before = (self.history_frames - 1) * self.history_stride
+        after = self.future_frames if self.task == "imitation" else self.rollout_frames
+        return WindowSpec(before, after, self.window_stride)
+
+    def prepare_data(self) -> None:
+        SOURCES[self.source](Path(self.root), self)
+
+    def setup(self, stage: str | None = None) -> None:
+        if not (Path(self.root) / "index.json").is_file():
+            self.prepare_data()
+        wanted = {"fit": ("train", "val"), "validate": ("val",), "test": ("test",), "predict": ("test",)}
+        for split in wanted.get(stage, ("train", "val", "test")):
+            if split not in self.datasets:
+                self.datasets[split] = WindowDataset(self, split)
+
+    @property
+    def train_dataset(self) -> WindowDataset:
+        self.setup("fit")
+        return self.datasets["train"]
+
+    @property
+    def val_dataset(self) -> WindowDataset:
+        self.setup("validate")
+        return self.datasets["val"]
+
+    def _loader(self, split: str, shuffle: bool) -> DataLoader:
+        if split not in self.datasets:
+            self.datasets[split] = WindowDataset(self, split)
+        return DataLoader(self.datasets[split], batch_size=self.batch_size, shuffle=shuffle,
+                          num_workers=self.num_workers, collate_fn=collate,
+                          persistent_workers=self.num_workers > 0, drop_last=False)
+
+    def train_dataloader(self) -> DataLoader:
+        return self._loader("train", shuffle=True)
+
+    def val_dataloader(self) -> DataLoader:
+        return self._loader("val", shuffle=False)
+
+    def test_dataloader(self) -> DataLoader:
+        return self._loader("test", shuffle=False)
+
+    def predict_dataloader(self) -> DataLoader:
+        return self._loader("test", shuffle=False)
+
+    def transfer_batch_to_device(self, batch, device, dataloader_idx: int):
+        return batch.to(device)
+
+    # --------------------------------------------------------------- statistics from poses (no pixels)
+    def _split_scenes(self, split: str):
+        index = SceneIndex(self.root)
+        entries = index.split(split)
+        if self.max_scenes is not None:
+            entries = entries[: self.max_scenes]
+        for e in entries:
+            yield index.read(e)
+
+    def token_statistics(self, split: str = "train") -> tuple[torch.Tensor, torch.Tensor]:
+        """Mean and std ``[9]`` of the action tokens of every adjacent frame pair in ``split``."""
+        tokens = torch.cat([poses_to_tokens(torch.as_tensor(s.ego_pose)) for s in self._split_scenes(split)])
+        return tokens.mean(0).float(), tokens.std(0).float()
+
+    def expert_futures(self, split: str = "train") -> np.ndarray:
+        """Expert futures ``[N, n, 3]`` (ego frame) of every imitation window of ``split`` (vocabulary building)."""
+        spec = WindowSpec((self.history_frames - 1) * self.history_stride, self.future_frames, self.window_stride)
+        out = []
+        for scene in self._split_scenes(split):
+            xyyaw = torch.as_tensor(scene.ego_xyyaw())
+            for t in window_starts(scene.num_frames, spec, one_per_scene=False):
+                out.append(global_to_ego_xyyaw(xyyaw[t + 1 : t + 1 + self.future_frames], xyyaw[t]))
+        if not out:
+            raise SceneError(f"{self.root}: split {split!r} has no imitation window of {self.future_frames} frames")
+        return torch.stack(out).numpy().astype(np.float32)

@@ -1,0 +1,78 @@
+"""RoXDrive entry point: ``python train.py {fit,validate,test,predict} --config <stage>.yaml``.
+
+A ``--config`` value that is not a file in the working directory is looked up in this repository's
+``configs/`` folder, with or without ``.yaml``: ``--config avfe.yaml``, ``--config avfe`` and
+``--config configs/avfe.yaml`` name the same file. Seeding is on by default (``--seed_everything``),
+and the resolved config is saved beside every run (``config.yaml`` in the logger's folder, and in
+the wandb run's config).
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from lightning.pytorch import LightningDataModule, LightningModule, Trainer
+from lightning.pytorch.cli import LightningCLI, SaveConfigCallback
+from lightning.pytorch.loggers import WandbLogger
+
+CONFIG_DIR = Path(__file__).resolve().parent / "configs"
+
+
+def resolve_config_args(argv: list[str], config_dir: Path = CONFIG_DIR) -> list[str]:
+    """Rewrite each ``--config NAME`` that is not an existing file to ``configs/NAME[.yaml]`` when that exists."""
+
+    def resolve(value: str) -> str:
+        if Path(value).is_file():
+            return value
+        for candidate in (config_dir / value, config_dir / f"{value}.yaml",
+                          config_dir.parent / value):
+            if candidate.is_file():
+                return str(candidate)
+        return value
+
+    out, i = [], 0
+    while i < len(argv):
+        arg = argv[i]
+        if arg == "--config" and i + 1 < len(argv):
+            out += [arg, resolve(argv[i + 1])]
+            i += 2
+            continue
+        if arg.startswith("--config="):
+            arg = "--config=" + resolve(arg.split("=", 1)[1])
+        out.append(arg)
+        i += 1
+    return out
+
+
+class RunConfigSaver(SaveConfigCallback):
+    """Save the resolved config beside the run and into the wandb run's config."""
+
+    def save_config(self, trainer: Trainer, pl_module: LightningModule, stage: str) -> None:
+        for logger in trainer.loggers:
+            if isinstance(logger, WandbLogger):
+                logger.experiment.config.update({"cli": self.config.as_dict()}, allow_val_change=True)
+
+
+class RoXDriveCLI(LightningCLI):
+    """LightningCLI with model and data in subclass mode and the config lookup of ``resolve_config_args``."""
+
+
+def main(argv: list[str] | None = None) -> RoXDriveCLI:
+    argv = resolve_config_args(list(sys.argv[1:] if argv is None else argv))
+    return RoXDriveCLI(
+        LightningModule,
+        LightningDataModule,
+        subclass_mode_model=True,
+        subclass_mode_data=True,
+        seed_everything_default=0,
+        save_config_callback=RunConfigSaver,
+        save_config_kwargs={"overwrite": True},
+        parser_kwargs={"description": __doc__},
+        args=argv,
+        auto_configure_optimizers=False,
+    )
+
+
+if __name__ == "__main__":
+    main()
