@@ -28,6 +28,21 @@ class _Movable:
 
 
 @dataclass
+class Observation(_Movable):
+    """What a planner sees at run time (an ``ImitationBatch`` carries the same fields, and more).
+
+    frames [B, T_h, C, 3, H, W] float in [0, 1], oldest first; speed [B] m/s; acceleration [B] m/s^2;
+    command [B] long (0 left, 1 straight, 2 right); scene_id list[str] (B).
+    """
+
+    frames: torch.Tensor
+    speed: torch.Tensor
+    acceleration: torch.Tensor
+    command: torch.Tensor
+    scene_id: list[str]
+
+
+@dataclass
 class ImitationBatch(_Movable):
     """``task: imitation`` — what a planner sees at run time, plus its expert target.
 

@@ -322,7 +322,8 @@ class SceneScorer:
         polys = box_polygons(scene.agent_pose[agent, frame][:, [0, 1, 3]], scene.agent_size[agent, 0],
                              scene.agent_size[agent, 1])
         bounds = np.searchsorted(frame, np.arange(self.num_frames + 1))
-        self.agent_trees = [shapely.STRtree(polys[a:b]) if b > a else None for a, b in zip(bounds[:-1], bounds[1:])]
+        self.agent_trees = [shapely.STRtree(polys[a:b]) if b > a else None
+                            for a, b in zip(bounds[:-1], bounds[1:], strict=True)]  # one tree per frame
 
         boundary = _polylines(scene, "boundary")
         self.boundary_tree = shapely.STRtree(boundary) if len(boundary) else None
@@ -411,7 +412,8 @@ class SceneScorer:
         q_comf = comfort_score(traj[..., :2], start_xyyaw[:, :2], start_speed, self.frame_rate, cfg.dv_max)
         q_ctr = np.full(M, np.nan)
         if cfg.quality_term == "centering" and self.centerline_tree is not None and M:
-            centre = box_corners(traj, self.ego_length, self.ego_width, cfg.ego_shift).mean(axis=-2)  # (M, n, 2)
+            heading = np.stack([np.cos(traj[..., 2]), np.sin(traj[..., 2])], axis=-1)  # (M, n, 2)
+            centre = traj[..., :2] + cfg.ego_shift * heading  # (M, n, 2) ego box centre
             d_left, d_right = self._lane_sides(centre.reshape(-1, 2))
             is_valid = (d_left <= cfg.centering_radius) & (d_right <= cfg.centering_radius)
             q_ctr = centering_score(d_left.reshape(M, n), d_right.reshape(M, n), is_valid.reshape(M, n), cfg.eps)
