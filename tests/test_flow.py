@@ -51,13 +51,30 @@ def test_geo_loss_gradient_through_clean_estimate_gradcheck() -> None:
     eps = torch.randn(a.shape, generator=gen, dtype=F64)
     sigma = torch.tensor([0.3, 0.6], dtype=F64)
     a_sigma = flow.rf_interpolate(a, eps, sigma)
-    v_pred = (flow.rf_target(a, eps) + 0.2 * torch.randn(a.shape, generator=gen, dtype=F64)).requires_grad_(True)
+    v_pred = (flow.rf_target(a, eps) + 0.2 * torch.randn(a.shape, generator=gen, dtype=F64)).requires_grad_(
+        True
+    )
     for se2 in (False, True):
 
         def loss(v: torch.Tensor, s: bool = se2) -> torch.Tensor:
             return flow.geo_loss(flow.clean_estimate(a_sigma, sigma, v), a, [1, 3, 6], se2=s)
 
         assert torch.autograd.gradcheck(loss, (v_pred,))
+
+
+def test_geo_gradient_wrt_velocity_is_minus_sigma_times_action_gradient() -> None:
+    # Eq. supp_geo_gradient: d loss / d v = -sigma d loss / d a_hat, per sequence
+    gen = torch.Generator().manual_seed(5)
+    a = xyyaw_to_tokens(torch.cumsum(torch.randn(3, 9, 3, generator=gen, dtype=F64), dim=-2))
+    a_sigma = a + torch.randn(a.shape, generator=gen, dtype=F64)
+    sigma = torch.tensor([0.2, 0.5, 0.7], dtype=F64)
+    v_pred = torch.randn(a.shape, generator=gen, dtype=F64, requires_grad=True)
+    (grad_v,) = torch.autograd.grad(
+        flow.geo_loss(flow.clean_estimate(a_sigma, sigma, v_pred), a, [2, 8]).sum(), v_pred
+    )
+    a_hat = flow.clean_estimate(a_sigma, sigma, v_pred).detach().requires_grad_(True)
+    (grad_a,) = torch.autograd.grad(flow.geo_loss(a_hat, a, [2, 8]).sum(), a_hat)
+    torch.testing.assert_close(grad_v, -sigma[:, None, None] * grad_a)
 
 
 def test_geo_gate_inclusive_bounds() -> None:

@@ -51,7 +51,9 @@ def se2_loop(planar: list[tuple[float, float, float]]) -> list[tuple[float, floa
 
 def test_wrap_angle_range_and_boundaries() -> None:
     for dtype in (torch.float32, F64):
-        a = torch.tensor([math.pi, -math.pi, 3 * math.pi, -3 * math.pi, 0.5, 2 * math.pi + 0.5, -7.0], dtype=dtype)
+        a = torch.tensor(
+            [math.pi, -math.pi, 3 * math.pi, -3 * math.pi, 0.5, 2 * math.pi + 0.5, -7.0], dtype=dtype
+        )
         w = g.wrap_angle(a)
         assert (w >= -math.pi).all() and (w < math.pi).all()
         torch.testing.assert_close(w[:4], torch.full((4,), -math.pi, dtype=dtype))
@@ -227,7 +229,9 @@ def test_float32_and_broadcasting_over_batch_dims() -> None:
     assert pos.shape == (2, 3, 4, 6, 2) and psi.shape == (2, 3, 4, 6)
     flat_pos, flat_psi = g.compose_tokens(tokens.reshape(-1, 6, 9), se2=True)
     torch.testing.assert_close(flat_pos.reshape(pos.shape), pos, rtol=1e-4, atol=1e-4)
-    torch.testing.assert_close(g.wrap_angle(flat_psi.reshape(psi.shape) - psi), torch.zeros_like(psi), atol=1e-5, rtol=0)
+    torch.testing.assert_close(
+        g.wrap_angle(flat_psi.reshape(psi.shape) - psi), torch.zeros_like(psi), atol=1e-5, rtol=0
+    )
 
 
 def test_bad_shapes_raise_value_error() -> None:

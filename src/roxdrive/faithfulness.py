@@ -83,7 +83,9 @@ def faithfulness_terms(
     _check_traj(estimated, "estimated")
     _check_traj(commanded, "commanded")
     if estimated.shape != commanded.shape:
-        raise ValueError(f"estimated {tuple(estimated.shape)} and commanded {tuple(commanded.shape)} must match")
+        raise ValueError(
+            f"estimated {tuple(estimated.shape)} and commanded {tuple(commanded.shape)} must match"
+        )
     displacement = torch.linalg.vector_norm(estimated[..., :2] - commanded[..., :2], dim=-1)  # (..., T)
     ade, fde = displacement.mean(-1), displacement[..., -1]
     yaw_error = wrap_angle(estimated[..., 2] - commanded[..., 2]).abs().mean(-1)

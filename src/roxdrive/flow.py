@@ -26,12 +26,16 @@ def _per_sequence(sigma: Tensor, like: Tensor) -> Tensor:
         raise ValueError(f"sigma must be a torch.Tensor, got {type(sigma).__name__}")
     if sigma.dim() == 1 and like.dim() > 1:
         if sigma.shape[0] != like.shape[0]:
-            raise ValueError(f"sigma of shape {tuple(sigma.shape)} does not match batch of {tuple(like.shape)}")
+            raise ValueError(
+                f"sigma of shape {tuple(sigma.shape)} does not match batch of {tuple(like.shape)}"
+            )
         return sigma.reshape(-1, *([1] * (like.dim() - 1)))
     try:
         torch.broadcast_shapes(sigma.shape, like.shape)
     except RuntimeError as err:
-        raise ValueError(f"sigma of shape {tuple(sigma.shape)} does not broadcast to {tuple(like.shape)}") from err
+        raise ValueError(
+            f"sigma of shape {tuple(sigma.shape)} does not broadcast to {tuple(like.shape)}"
+        ) from err
     return sigma
 
 
@@ -153,7 +157,9 @@ def geo_loss(
         ``[...]`` loss per sequence (not gated: multiply by :func:`geo_gate` of the sequence's sigma).
     """
     if pred_tokens.shape != true_tokens.shape:
-        raise ValueError(f"pred_tokens {tuple(pred_tokens.shape)} and true_tokens {tuple(true_tokens.shape)} must match")
+        raise ValueError(
+            f"pred_tokens {tuple(pred_tokens.shape)} and true_tokens {tuple(true_tokens.shape)} must match"
+        )
     if pred_tokens.dim() < 2 or pred_tokens.shape[-1] != 9:
         raise ValueError(f"pred_tokens must have shape [..., L, 9], got {tuple(pred_tokens.shape)}")
     num_tokens = pred_tokens.shape[-2]
@@ -172,8 +178,12 @@ def geo_loss(
     pos, psi = compose_tokens(true_tokens, se2=se2)
     pos_err = (pos_hat - pos).index_select(-2, index)  # (..., |H|, 2)
     psi_err = wrap_angle(psi_hat - psi).index_select(-1, index)  # (..., |H|)
-    position_term = F.smooth_l1_loss(pos_err, torch.zeros_like(pos_err), beta=beta_p, reduction="none").sum((-1, -2))
-    heading_term = F.smooth_l1_loss(psi_err, torch.zeros_like(psi_err), beta=beta_psi, reduction="none").sum(-1)
+    position_term = F.smooth_l1_loss(pos_err, torch.zeros_like(pos_err), beta=beta_p, reduction="none").sum(
+        (-1, -2)
+    )
+    heading_term = F.smooth_l1_loss(psi_err, torch.zeros_like(psi_err), beta=beta_psi, reduction="none").sum(
+        -1
+    )
     return position_term + lambda_psi * heading_term
 
 
@@ -199,7 +209,9 @@ def horizon_frames(
     if too_short:
         raise ValueError(f"horizons_s {too_short} are shorter than half a frame at {frame_rate} Hz")
     if len(set(counts)) != len(counts):
-        raise ValueError(f"horizons_s {list(horizons_s)} map to repeated token counts {counts} at {frame_rate} Hz")
+        raise ValueError(
+            f"horizons_s {list(horizons_s)} map to repeated token counts {counts} at {frame_rate} Hz"
+        )
     kept = [c for c in counts if c <= num_tokens]
     dropped = [h for h, c in zip(horizons_s, counts, strict=True) if c > num_tokens]
     return kept, dropped

@@ -43,7 +43,9 @@ def _check_sequence(x: Tensor, name: str, last: int, min_len: int) -> None:
     """Raise ValueError unless ``x`` is a floating ``[..., N, last]`` tensor with ``N >= min_len``."""
     _check(x, name, (last,), min_dims=2)
     if x.shape[-2] < min_len:
-        raise ValueError(f"{name} must have at least {min_len} entries along dim -2, got shape {tuple(x.shape)}")
+        raise ValueError(
+            f"{name} must have at least {min_len} entries along dim -2, got shape {tuple(x.shape)}"
+        )
 
 
 def wrap_angle(angle: Tensor) -> Tensor:
@@ -140,7 +142,8 @@ def ego_to_global_xyyaw(traj: Tensor, ego: Tensor) -> Tensor:
     c, s = torch.cos(ego[..., 2]), torch.sin(ego[..., 2])
     x, y = traj[..., 0], traj[..., 1]
     return torch.stack(
-        [ego[..., 0] + c * x - s * y, ego[..., 1] + s * x + c * y, wrap_angle(traj[..., 2] + ego[..., 2])], dim=-1
+        [ego[..., 0] + c * x - s * y, ego[..., 1] + s * x + c * y, wrap_angle(traj[..., 2] + ego[..., 2])],
+        dim=-1,
     )
 
 
@@ -254,7 +257,9 @@ def se2_tokens_from_xyyaw(traj: Tensor) -> Tensor:
     prev = traj[..., :-1, :]
     c, s = torch.cos(prev[..., 2]), torch.sin(prev[..., 2])
     dx, dy = traj[..., 1:, 0] - prev[..., 0], traj[..., 1:, 1] - prev[..., 1]
-    return torch.stack([c * dx + s * dy, -s * dx + c * dy, wrap_angle(traj[..., 1:, 2] - prev[..., 2])], dim=-1)
+    return torch.stack(
+        [c * dx + s * dy, -s * dx + c * dy, wrap_angle(traj[..., 1:, 2] - prev[..., 2])], dim=-1
+    )
 
 
 def xyyaw_to_tokens(traj: Tensor) -> Tensor:

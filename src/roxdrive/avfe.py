@@ -1,0 +1,360 @@
+"""The Action-Vision Faithfulness Evaluator (AVFE): an inverse-dynamics Rectified-Flow velocity field over
+front-view frame windows (paper Sec. "Action-Vision Faithfulness Evaluation", Eq. rf_act; Algorithm 2).
+
+Shapes (legend in :mod:`roxdrive`): ``frames [B, T, 3, H, W]`` in [0, 1]; ``L = T - 1`` action tokens of 9
+numbers (3D translation + 6D rotation between frames ``k-1`` and ``k``, previous ego frame, see
+:mod:`roxdrive.geometry`). The velocity field works in *normalised* token space (:class:`TokenNormalizer`);
+:class:`AVFE` converts back to metres before anything is composed.
+
+The paper's backbone is Cosmos3-Nano; here the per-frame encoder is pluggable (a small built-in CNN by
+default, or a torchvision / timm image model by name) and a built-in motion CNN always looks at pixel
+differences of adjacent frames, which carry the ego motion.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from roxdrive.checkpoints import CheckpointError, load_stage_checkpoint
+from roxdrive.faithfulness import suppress_low_speed
+from roxdrive.flow import euler_sample
+from roxdrive.geometry import compose_tokens
+
+TOKEN_DIM = 9
+#: ImageNet statistics applied in front of named (torchvision / timm) backbones.
+_IMAGENET_MEAN = (0.485, 0.456, 0.406)
+_IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+def sinusoidal_embedding(x: Tensor, dim: int, scale: float = 1000.0, max_period: float = 10000.0) -> Tensor:
+    """Transformer-style sinusoidal features of a scalar: ``[...] -> [..., dim]`` (``dim`` even).
+
+    ``x`` is multiplied by ``scale`` first so that sigma in [0, 1] spans the usual diffusion-timestep range.
+    """
+    if dim < 2 or dim % 2:
+        raise ValueError(f"dim must be an even integer >= 2, got {dim}")
+    half = dim // 2
+    freqs = torch.exp(-math.log(max_period) * torch.arange(half, device=x.device, dtype=torch.float32) / half)
+    angles = (x.float() * scale).unsqueeze(-1) * freqs  # (..., half)
+    return torch.cat([torch.cos(angles), torch.sin(angles)], dim=-1).to(x.dtype if x.is_floating_point() else torch.float32)
+
+
+class TokenNormalizer(nn.Module):
+    """Per-dimension affine normalisation of action tokens by dataset statistics, with a guarded std.
+
+    ``normalize(a) = (a - mean) / scale`` and ``denormalize(z) = z * scale + mean`` with
+    ``scale = max(std, std_floor)``: near-constant dimensions (z, roll and pitch on planar data, the
+    ``cos`` entries of the 6D rotation) get ``scale = std_floor`` instead of a division by ~0, which also
+    shrinks the velocity field's errors in those dimensions by ``std_floor`` when mapped back to metres.
+    Statistics live in buffers, so they are saved in (and restored from) checkpoints.
+    """
+
+    def __init__(self, dim: int = TOKEN_DIM, std_floor: float = 1e-3):
+        super().__init__()
+        if dim < 1:
+            raise ValueError(f"dim must be >= 1, got {dim}")
+        if not std_floor > 0:
+            raise ValueError(f"std_floor must be > 0, got {std_floor}")
+        self.dim = dim
+        self.std_floor = float(std_floor)
+        self.register_buffer("mean", torch.zeros(dim))
+        self.register_buffer("scale", torch.ones(dim))
+        self.register_buffer("fitted", torch.tensor(False))
+
+    def set_statistics(self, mean: Tensor, std: Tensor) -> None:
+        """Install dataset ``mean [dim]`` and ``std [dim]`` (token units); ``std`` is floored at ``std_floor``."""
+        mean = torch.as_tensor(mean, dtype=torch.float32)
+        std = torch.as_tensor(std, dtype=torch.float32)
+        problems = []
+        for name, value in (("mean", mean), ("std", std)):
+            if value.shape != (self.dim,):
+                problems.append(f"{name} must have shape ({self.dim},), got {tuple(value.shape)}")
+            elif not torch.isfinite(value).all():
+                problems.append(f"{name} contains NaN or infinite values")
+        if not problems and (std < 0).any():
+            problems.append(f"std must be >= 0, got {std.tolist()}")
+        if problems:
+            raise ValueError("token statistics are invalid: " + "; ".join(problems))
+        self.mean.copy_(mean)
+        self.scale.copy_(std.clamp(min=self.std_floor))
+        self.fitted.fill_(True)
+
+    @property
+    def floored(self) -> Tensor:
+        """Bool ``[dim]``: dimensions whose std was below the floor (scaled by ``std_floor``)."""
+        return self.scale <= self.std_floor
+
+    def normalize(self, tokens: Tensor) -> Tensor:
+        """``[..., dim]`` token units -> normalised units."""
+        return (tokens - self.mean.to(tokens.dtype)) / self.scale.to(tokens.dtype)
+
+    def denormalize(self, z: Tensor) -> Tensor:
+        """``[..., dim]`` normalised units -> token units (metres, 6D rotation entries); differentiable."""
+        return z * self.scale.to(z.dtype) + self.mean.to(z.dtype)
+
+
+class ConvEncoder(nn.Module):
+    """Small CNN ``[N, C, H, W] -> [N, out_dim]``: stride-2 3x3 conv blocks (GroupNorm, SiLU), an adaptive
+    average pool to a fixed ``grid`` that keeps coarse spatial layout (where things moved), and a linear map.
+    Works for any ``H, W >= 2 ** len(channels)``."""
+
+    def __init__(self, in_channels: int, channels: Sequence[int], out_dim: int, grid: tuple[int, int] = (2, 4)):
+        super().__init__()
+        if not channels:
+            raise ValueError("channels must list at least one conv width")
+        layers: list[nn.Module] = []
+        width = in_channels
+        for c in channels:
+            layers += [nn.Conv2d(width, c, 3, stride=2, padding=1), nn.GroupNorm(math.gcd(8, c), c), nn.SiLU()]
+            width = c
+        self.convs = nn.Sequential(*layers)
+        self.pool = nn.AdaptiveAvgPool2d(grid)
+        self.proj = nn.Linear(width * grid[0] * grid[1], out_dim)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.proj(self.pool(self.convs(x)).flatten(1))
+
+
+class _NamedBackbone(nn.Module):
+    """A torchvision (``torchvision:<name>``) or timm (``timm:<name>``) image model as a feature extractor."""
+
+    def __init__(self, spec: str, pretrained: bool):
+        super().__init__()
+        library, _, name = spec.partition(":")
+        if library not in ("torchvision", "timm") or not name:
+            raise ValueError(f"backbone must be None or 'torchvision:<model>' / 'timm:<model>', got {spec!r}")
+        try:
+            if library == "timm":
+                import timm
+
+                self.net = timm.create_model(name, pretrained=pretrained, num_classes=0)
+            else:
+                import torchvision
+
+                self.net = torchvision.models.get_model(name, weights="DEFAULT" if pretrained else None)
+                for head in ("fc", "classifier", "heads", "head"):
+                    if hasattr(self.net, head):
+                        setattr(self.net, head, nn.Identity())
+                        break
+        except ImportError as err:
+            raise ImportError(
+                f"backbone {spec!r} needs the {library} package, which is not installed; "
+                f"install it with `pip install roxdrive[vision]` (or `pip install {library}`), or use backbone: null"
+            ) from err
+        self.register_buffer("mean", torch.tensor(_IMAGENET_MEAN).view(1, 3, 1, 1))
+        self.register_buffer("std", torch.tensor(_IMAGENET_STD).view(1, 3, 1, 1))
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.net((x - self.mean) / self.std).flatten(1)
+
+
+def _feature_dim(module: nn.Module, size: tuple[int, int] = (224, 224)) -> int:
+    """Output width of an image backbone, from one dummy ``[1, 3, *size]`` forward pass."""
+    was_training = module.training
+    module.eval()
+    with torch.no_grad():
+        out = module(torch.zeros(1, 3, *size))
+    module.train(was_training)
+    if out.dim() != 2:
+        raise ValueError(f"backbone must map [N, 3, H, W] to [N, F] features, got output shape {tuple(out.shape)}")
+    return int(out.shape[1])
+
+
+class InverseDynamicsVelocityField(nn.Module):
+    """RF velocity field ``v_phi(a_sigma, sigma | I)`` of the AVFE (paper Eq. rf_act), in normalised token space.
+
+    Per token ``l`` (frames ``l-1 -> l``) the context is ``fuse([f_{l-1}, f_l, f_l - f_{l-1}, m_l])`` with
+    ``f`` the per-frame encoder features and ``m_l`` a motion CNN over ``[I_{l-1}, I_l - I_{l-1}]``. A
+    bidirectional Transformer encoder mixes the context of all frames with the embedded noisy tokens, a
+    sinusoidal sigma embedding and sinusoidal positions; a linear head returns the velocity of every token.
+
+    Args:
+        d_model: width of token features and the temporal Transformer (default 128).
+        num_layers: temporal Transformer layers (default 2).
+        num_heads: attention heads (default 4; must divide ``d_model``).
+        ff_mult: Transformer feed-forward width as a multiple of ``d_model`` (default 2).
+        channels: conv widths of the built-in CNNs (one stride-2 block each, default ``(16, 32, 64, 64)``).
+        backbone: per-frame encoder: ``None`` = built-in CNN; ``"torchvision:<model>"`` or
+            ``"timm:<model>"`` = a named image model (resolved lazily; needs ``pip install roxdrive[vision]``);
+            or any ``nn.Module`` mapping ``[N, 3, H, W] -> [N, F]``.
+        pretrained: load ImageNet weights for a named backbone (ignored otherwise).
+        dropout: Transformer dropout (default 0).
+    """
+
+    def __init__(
+        self,
+        d_model: int = 128,
+        num_layers: int = 2,
+        num_heads: int = 4,
+        ff_mult: int = 2,
+        channels: Sequence[int] = (16, 32, 64, 64),
+        backbone: nn.Module | str | None = None,
+        pretrained: bool = False,
+        dropout: float = 0.0,
+    ):
+        super().__init__()
+        if d_model % num_heads or d_model % 2:
+            raise ValueError(f"d_model ({d_model}) must be even and divisible by num_heads ({num_heads})")
+        self.config: dict[str, Any] = {
+            "d_model": d_model,
+            "num_layers": num_layers,
+            "num_heads": num_heads,
+            "ff_mult": ff_mult,
+            "channels": list(channels),
+            "backbone": backbone if isinstance(backbone, str) or backbone is None else None,
+            "custom_backbone": isinstance(backbone, nn.Module),
+            "pretrained": pretrained,
+            "dropout": dropout,
+        }
+        if backbone is None:
+            self.frame_encoder: nn.Module = ConvEncoder(3, channels, d_model)
+            frame_dim = d_model
+        else:
+            self.frame_encoder = _NamedBackbone(backbone, pretrained) if isinstance(backbone, str) else backbone
+            frame_dim = _feature_dim(self.frame_encoder)
+        self.motion_encoder = ConvEncoder(6, channels, d_model)
+        self.fuse = nn.Sequential(nn.Linear(3 * frame_dim + d_model, d_model), nn.SiLU(), nn.Linear(d_model, d_model))
+        self.token_embed = nn.Linear(TOKEN_DIM, d_model)
+        self.sigma_embed = nn.Sequential(nn.Linear(d_model, d_model), nn.SiLU(), nn.Linear(d_model, d_model))
+        layer = nn.TransformerEncoderLayer(
+            d_model, num_heads, ff_mult * d_model, dropout, activation="gelu", batch_first=True, norm_first=True
+        )
+        self.temporal = nn.TransformerEncoder(layer, num_layers, enable_nested_tensor=False)
+        self.head = nn.Sequential(nn.LayerNorm(d_model), nn.Linear(d_model, TOKEN_DIM))
+
+    def encode(self, frames: Tensor) -> Tensor:
+        """Frame context ``[B, T, 3, H, W] -> [B, T-1, d_model]`` (independent of sigma: computed once per sample)."""
+        _check_frames(frames)
+        b, t = frames.shape[:2]
+        feats = self.frame_encoder(frames.flatten(0, 1)).view(b, t, -1)  # (B, T, F)
+        prev, nxt = frames[:, :-1], frames[:, 1:]
+        motion = self.motion_encoder(torch.cat([prev, nxt - prev], dim=2).flatten(0, 1)).view(b, t - 1, -1)
+        pair = torch.cat([feats[:, :-1], feats[:, 1:], feats[:, 1:] - feats[:, :-1], motion], dim=-1)  # (B, L, .)
+        return self.fuse(pair)
+
+    def velocity(self, context: Tensor, a_sigma: Tensor, sigma: Tensor) -> Tensor:
+        """Velocity ``[B, L, 9]`` from ``context [B, L, d_model]``, noisy tokens ``a_sigma [B, L, 9]`` and ``sigma [B]``."""
+        if a_sigma.shape[:2] != context.shape[:2] or a_sigma.shape[-1] != TOKEN_DIM:
+            raise ValueError(f"a_sigma must have shape {(*context.shape[:2], TOKEN_DIM)}, got {tuple(a_sigma.shape)}")
+        if sigma.shape != (context.shape[0],):
+            raise ValueError(f"sigma must have shape ({context.shape[0]},), got {tuple(sigma.shape)}")
+        d = context.shape[-1]
+        position = sinusoidal_embedding(torch.arange(context.shape[1], device=context.device), d, scale=1.0)
+        h = context + self.token_embed(a_sigma) + position.to(context.dtype)  # (B, L, d)
+        h = h + self.sigma_embed(sinusoidal_embedding(sigma, d).to(context.dtype)).unsqueeze(1)
+        return self.head(self.temporal(h))
+
+    def forward(self, frames: Tensor, a_sigma: Tensor, sigma: Tensor) -> Tensor:
+        """``v_phi(a_sigma, sigma | frames)``: ``[B, T, 3, H, W], [B, T-1, 9], [B] -> [B, T-1, 9]``."""
+        return self.velocity(self.encode(frames), a_sigma, sigma)
+
+
+def _check_frames(frames: Tensor) -> None:
+    if not isinstance(frames, Tensor) or not frames.is_floating_point():
+        raise ValueError("frames must be a floating-point torch.Tensor of shape [B, T, 3, H, W]")
+    if frames.dim() != 5 or frames.shape[2] != 3 or frames.shape[1] < 2:
+        raise ValueError(f"frames must have shape [B, T, 3, H, W] with T >= 2, got {tuple(frames.shape)}")
+
+
+class AVFE(nn.Module):
+    """The evaluator ``E_phi``: velocity field + token normaliser + the Euler sampler (paper Algorithm 2, line 3).
+
+    Args:
+        model: the velocity field (normalised token space).
+        normalizer: token statistics; a fresh (identity) one when ``None``.
+        frame_rate: frame rate of the windows (Hz), for low-speed suppression (default 12).
+        min_speed: ego speeds at or below this (m/s) are zeroed by :meth:`estimate_trajectory` (paper 0.6).
+    """
+
+    def __init__(
+        self,
+        model: InverseDynamicsVelocityField,
+        normalizer: TokenNormalizer | None = None,
+        frame_rate: float = 12.0,
+        min_speed: float = 0.6,
+    ):
+        super().__init__()
+        if not frame_rate > 0:
+            raise ValueError(f"frame_rate must be > 0, got {frame_rate}")
+        if min_speed < 0:
+            raise ValueError(f"min_speed must be >= 0, got {min_speed}")
+        self.model = model
+        self.normalizer = normalizer if normalizer is not None else TokenNormalizer()
+        self.frame_rate = float(frame_rate)
+        self.min_speed = float(min_speed)
+
+    def forward(self, frames: Tensor, a_sigma: Tensor, sigma: Tensor) -> Tensor:
+        """Velocity in normalised token space, see :meth:`InverseDynamicsVelocityField.forward`."""
+        return self.model(frames, a_sigma, sigma)
+
+    @torch.no_grad()
+    def estimate(self, frames: Tensor, steps: int = 10, generator: torch.Generator | None = None) -> Tensor:
+        """Action tokens ``[B, T-1, 9]`` (token units) of ``frames [B, T, 3, H, W]``: Euler integration of the
+        velocity field from sigma = 1 to 0 with ``steps`` uniform steps; the frames are encoded once.
+
+        ``generator`` seeds the starting noise (drawn on the generator's device, then moved to the frames').
+        """
+        context = self.model.encode(frames)  # (B, L, d)
+        shape = (*context.shape[:2], TOKEN_DIM)
+        noise_device = generator.device if generator is not None else frames.device
+        noise = torch.randn(shape, generator=generator, device=noise_device, dtype=context.dtype).to(frames.device)
+        z = euler_sample(lambda a, s: self.model.velocity(context, a, s), shape, steps=steps, noise=noise)
+        return self.normalizer.denormalize(z)
+
+    @torch.no_grad()
+    def estimate_trajectory(
+        self, frames: Tensor, steps: int = 10, generator: torch.Generator | None = None, suppress: bool = True
+    ) -> Tensor:
+        """Ego poses ``[B, T-1, 3]`` (x, y, yaw; m, rad) of frames ``1..T-1`` in the first frame's ego frame.
+
+        Tokens from :meth:`estimate` are composed in SE(3) (Phi_h) and read as planar poses; with ``suppress``
+        the steps at or below ``min_speed`` are zeroed (appendix "More Implementation Details").
+        """
+        positions, headings = compose_tokens(self.estimate(frames, steps, generator))
+        traj = torch.cat([positions, headings.unsqueeze(-1)], dim=-1)  # (B, L, 3)
+        if suppress:
+            traj = suppress_low_speed(traj, frame_rate=self.frame_rate, min_speed=self.min_speed)
+        return traj
+
+    def freeze(self) -> AVFE:
+        """Eval mode and ``requires_grad = False`` on every parameter; returns ``self``."""
+        self.eval()
+        for p in self.parameters():
+            p.requires_grad_(False)
+        return self
+
+    @classmethod
+    def from_checkpoint(
+        cls, path: str | os.PathLike, backbone: nn.Module | None = None, map_location: str | torch.device = "cpu"
+    ) -> AVFE:
+        """Rebuild a frozen AVFE from an ``avfe`` stage checkpoint (``python train.py fit --config configs/avfe.yaml``).
+
+        The architecture comes from the hyperparameters the stage saved (``roxdrive_meta["avfe"]``); a custom
+        ``nn.Module`` backbone cannot be saved by name and must be passed as ``backbone``.
+
+        Raises:
+            CheckpointError: the file is missing, unreadable, from another stage, or lacks the AVFE config.
+        """
+        ckpt = load_stage_checkpoint(path, "avfe")
+        meta = ckpt.get("roxdrive_meta", {}).get("avfe")
+        if not isinstance(meta, dict) or "model" not in meta:
+            raise CheckpointError(f"checkpoint {path} has no roxdrive_meta['avfe'] model config to rebuild from")
+        config = dict(meta["model"])
+        if config.pop("custom_backbone", False):
+            if backbone is None:
+                raise CheckpointError(
+                    f"checkpoint {path} was trained with a custom backbone module; pass it as backbone="
+                )
+            config["backbone"] = backbone
+        model = InverseDynamicsVelocityField(**config)
+        avfe = cls(model, TokenNormalizer(), frame_rate=meta["frame_rate"], min_speed=meta["min_speed"])
+        prefix = "avfe."
+        state = {k[len(prefix) :]: v for k, v in ckpt["state_dict"].items() if k.startswith(prefix)}
+        avfe.load_state_dict(state)
+        return avfe.to(map_location).freeze()

@@ -1,0 +1,133 @@
+"""DrivingDataModule: every task window against hand computations on a hand-built scene."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from datamodules import ClosedLoopBatch, DrivingDataModule, ImitationBatch, InverseDynamicsBatch
+from roxdrive.scenes import Polylines, Scene, SceneError, write_index, write_scene
+
+RATE = 12.0
+
+
+def arc_scene(scene_id: str, split: str, T: int = 80, speed: float = 6.0, yaw_rate: float = 0.1) -> Scene:
+    """Ego on a constant-curvature arc (speed m/s, yaw_rate rad/s) from the origin; one parked car."""
+    t = np.arange(T) / RATE
+    yaw = yaw_rate * t
+    x = speed / yaw_rate * np.sin(yaw)
+    y = speed / yaw_rate * (1 - np.cos(yaw))
+    pose = np.tile(np.eye(4), (T, 1, 1))
+    pose[:, 0, 0], pose[:, 0, 1], pose[:, 1, 0], pose[:, 1, 1] = np.cos(yaw), -np.sin(yaw), np.sin(yaw), np.cos(yaw)
+    pose[:, 0, 3], pose[:, 1, 3] = x, y
+    agent_pose = np.zeros((1, T, 4))
+    agent_pose[0, :, 0], agent_pose[0, :, 1], agent_pose[0, :, 2] = 20.0, 8.0, 0.8
+    road = [np.array([[-10.0, -5.0], [60.0, -5.0]]), np.array([[-10.0, 20.0], [60.0, 20.0]])]
+    return Scene(
+        scene_id=scene_id, split=split, source="synthetic", frame_rate=RATE, timestamps=t, ego_pose=pose,
+        ego_size=np.array([4.5, 1.9, 1.6], dtype=np.float32), command=np.ones(T, dtype=np.int8),
+        agent_id=np.array(["car0"]), agent_category=np.array(["car"]),
+        agent_size=np.array([[4.5, 1.9, 1.6]], dtype=np.float32), agent_pose=agent_pose,
+        agent_valid=np.ones((1, T), dtype=bool), agent_keyframe=(np.arange(T) % 6 == 0)[None],
+        map={"boundary": Polylines.from_list(road), "divider": Polylines.from_list([np.array([[-10.0, 7.0],
+                                                                                             [60.0, 7.0]])]),
+             "lane_centerline": Polylines(), "lane_left": Polylines(), "lane_right": Polylines(),
+             "drivable": Polylines.from_list([np.array([[-10, -5], [60, -5], [60, 20], [-10, 20], [-10, -5.0]])])},
+    )
+
+
+@pytest.fixture()
+def dataset(tmp_path):
+    for i, split in enumerate(["train", "train", "val", "test"]):
+        write_scene(arc_scene(f"s{i}", split), tmp_path / f"s{i}.npz")
+    write_index(tmp_path)
+    return tmp_path
+
+
+def make_dm(root, **kw) -> DrivingDataModule:
+    kw.setdefault("num_workers", 0)
+    kw.setdefault("batch_size", 4)
+    return DrivingDataModule(source="scenes", root=str(root), image_height=16, image_width=32, **kw)
+
+
+def test_inverse_dynamics_tokens_match_hand_computation(dataset):
+    dm = make_dm(dataset, task="inverse_dynamics", window_frames=13)
+    dm.setup("fit")
+    batch = next(iter(dm.train_dataloader()))
+    assert isinstance(batch, InverseDynamicsBatch)
+    assert batch.frames.shape == (4, 13, 3, 16, 32) and batch.tokens.shape == (4, 12, 9)
+    # on a constant arc every step turns by w/12 and moves along the chord 2 r sin(dpsi / 2)
+    dpsi = 0.1 / RATE
+    chord = 2 * (6.0 / 0.1) * math.sin(dpsi / 2)
+    expected = torch.tensor([chord * math.cos(dpsi / 2), chord * math.sin(dpsi / 2), 0.0,
+                             math.cos(dpsi), math.sin(dpsi), 0.0, -math.sin(dpsi), math.cos(dpsi), 0.0])
+    torch.testing.assert_close(batch.tokens[0], expected.expand(12, 9), atol=1e-5, rtol=0)
+    # poses: the window in its first frame's ego frame, starting at the origin
+    torch.testing.assert_close(batch.poses[:, 0], torch.zeros(4, 3), atol=1e-6, rtol=0)
+    torch.testing.assert_close(batch.poses[0, -1, 2], torch.tensor(12 * dpsi), atol=1e-6, rtol=0)
+    assert batch.frames.min() >= 0 and batch.frames.max() <= 1
+    assert not torch.equal(batch.frames[0, 0], batch.frames[0, -1]), "a moving ego must change the picture"
+
+
+def test_imitation_window(dataset):
+    dm = make_dm(dataset, task="imitation", history_frames=3, history_stride=4, future_frames=24)
+    dm.setup("fit")
+    batch = next(iter(dm.train_dataloader()))
+    assert isinstance(batch, ImitationBatch)
+    assert batch.frames.shape == (4, 3, 1, 3, 16, 32)
+    assert batch.future.shape == (4, 24, 3)
+    # the first window's anchor is frame 8 (history 2 x 4 frames before it)
+    assert int(batch.frame[0]) == 8
+    torch.testing.assert_close(batch.speed, torch.full((4,), 6.0), atol=0.01, rtol=0)
+    torch.testing.assert_close(batch.acceleration, torch.zeros(4), atol=1e-3, rtol=0)
+    # future point k of an arc in the ego frame: (r sin(k w dt), r (1 - cos(k w dt))), yaw k w dt
+    k = torch.arange(1, 25, dtype=torch.float64)
+    ang = k * 0.1 / RATE
+    r = 6.0 / 0.1
+    expected = torch.stack([r * torch.sin(ang), r * (1 - torch.cos(ang)), ang], -1).float()
+    torch.testing.assert_close(batch.future[0], expected, atol=1e-4, rtol=0)
+    # the parked car in the ego frame of frame 8
+    ego_x, ego_y, ego_yaw = r * math.sin(8 * 0.1 / RATE), r * (1 - math.cos(8 * 0.1 / RATE)), 8 * 0.1 / RATE
+    dx, dy = 20.0 - ego_x, 8.0 - ego_y
+    ex = math.cos(ego_yaw) * dx + math.sin(ego_yaw) * dy
+    ey = -math.sin(ego_yaw) * dx + math.cos(ego_yaw) * dy
+    torch.testing.assert_close(batch.agents[0, 0, 0, :2], torch.tensor([ex, ey]), atol=1e-4, rtol=0)
+    torch.testing.assert_close(batch.agents[0, 0, 0, 3:], torch.tensor([4.5, 1.9]))
+    assert batch.agents_valid[0, 0].all()
+
+
+def test_closed_loop_batch_keeps_whole_scenes(dataset):
+    dm = make_dm(dataset, task="closed_loop", rollout_frames=48)
+    dm.setup("validate")
+    batch = next(iter(dm.val_dataloader()))
+    assert isinstance(batch, ClosedLoopBatch)
+    assert len(batch.scenes) == 1 and batch.scenes[0].num_frames == 80
+    assert int(batch.start_frame[0]) == 8
+
+
+def test_statistics_and_expert_futures(dataset):
+    dm = make_dm(dataset, task="imitation", future_frames=24)
+    mean, std = dm.token_statistics()
+    assert mean.shape == (9,) and std.shape == (9,)
+    assert float(std[2]) == 0.0, "z translation is constant on planar data"
+    futures = dm.expert_futures("train")
+    windows_per_scene = len(range(8, 80 - 24, 6))
+    assert futures.shape == (2 * windows_per_scene, 24, 3)
+
+
+def test_bad_inputs_are_clear_errors(dataset, tmp_path_factory):
+    with pytest.raises(ValueError, match="batch_size=0"):
+        DrivingDataModule(batch_size=0)
+    with pytest.raises(ValueError, match="source='waymo'"):
+        DrivingDataModule(source="waymo")
+    empty = tmp_path_factory.mktemp("empty")
+    with pytest.raises(SceneError, match="convert-nuscenes"):
+        DrivingDataModule(source="nuscenes", root=str(empty)).prepare_data()
+    dm = make_dm(dataset, task="imitation", cameras=["CAM_BACK"])
+    dm.setup("fit")
+    with pytest.raises(SceneError, match="CAM_BACK"):
+        dm.train_dataset[0]
+    short = make_dm(dataset, task="inverse_dynamics", window_frames=200)
+    with pytest.raises(SceneError, match="no window of 200 frames"):
+        short.setup("fit")
