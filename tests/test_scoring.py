@@ -15,6 +15,7 @@ from roxdrive.scoring import (
     RewardTerms,
     SceneScorer,
     ScorerConfig,
+    box_corners,
     box_polygons,
     centering_score,
     clearance,
@@ -127,7 +128,7 @@ def random_scene(rng, T=30, A=20):
     cats = rng.choice(["car", "truck", "pedestrian", "cyclist", "barrier", "cone"], size=A)
     agents = []
     for a in range(A):
-        start, vel = rng.uniform(-15, 15, 2), rng.normal(0, 0.15, 2)
+        start, vel = rng.uniform(-25, 25, 2), rng.normal(0, 0.15, 2)
         xy = start + vel * np.arange(T)[:, None]
         yaw = rng.uniform(-np.pi, np.pi) + 0.02 * np.arange(T)
         pose = np.concatenate([xy, np.zeros((T, 1)), yaw[:, None]], axis=1)
@@ -135,7 +136,7 @@ def random_scene(rng, T=30, A=20):
         keyframe = (np.arange(T) % 6) == rng.integers(6)
         size = (4.5, 1.9) if cats[a] in ("car", "truck") else (rng.uniform(0.4, 1.5), rng.uniform(0.4, 1.0))
         agents.append(dict(category=cats[a], size=size, pose=pose, valid=valid, keyframe=keyframe))
-    boundary = [np.cumsum(rng.normal(0, 4, (6, 2)), axis=0) + rng.uniform(-15, 15, 2) for _ in range(3)]
+    boundary = [np.cumsum(rng.normal(0, 4, (8, 2)), axis=0) + rng.uniform(-25, 25, 2) for _ in range(5)]
     lanes = []
     for _ in range(4):
         theta, off = rng.uniform(-np.pi, np.pi), rng.uniform(-12, 12, 2)
@@ -147,7 +148,7 @@ def random_scene(rng, T=30, A=20):
 
 
 def random_trajectories(rng, M, n, T):
-    start = np.concatenate([rng.uniform(-15, 15, (M, 2)), rng.uniform(-np.pi, np.pi, (M, 1))], axis=1)
+    start = np.concatenate([rng.uniform(-25, 25, (M, 2)), rng.uniform(-np.pi, np.pi, (M, 1))], axis=1)
     speed, curv = rng.uniform(0, 1.2, M), rng.normal(0, 0.05, M)
     yaw = start[:, 2:3] + curv[:, None] * np.arange(1, n + 1)
     step = speed[:, None, None] * np.stack([np.cos(yaw), np.sin(yaw)], axis=-1)
@@ -196,9 +197,13 @@ def test_nuscenes_box_matches_brute_force_with_shift():
 # ---------------------------------------------------------------- geometry by hand
 
 def test_box_polygons_corners_and_shift():
-    poly = box_polygons(np.array([[1.0, 2.0, np.pi / 2]]), 4.0, 2.0, shift=0.5)[0]
-    # heading +y: the centre moves to (1, 2.5); length spans y, width spans x
-    assert poly.equals(box(0.0, 0.5, 2.0, 4.5))
+    pose = np.array([[1.0, 2.0, np.pi / 2]])
+    # heading +y: the centre moves to (1, 2.5), "left" is -x; front-left, rear-left, rear-right, front-right
+    np.testing.assert_allclose(box_corners(pose, 4.0, 2.0, shift=0.5)[0], [[0, 4.5], [0, 0.5], [2, 0.5], [2, 4.5]],
+                               atol=1e-12)
+    poly = box_polygons(pose, 4.0, 2.0, shift=0.5)[0]
+    assert poly.is_valid and abs(poly.area - 8.0) < 1e-12
+    np.testing.assert_allclose(poly.bounds, [0.0, 0.5, 2.0, 4.5], atol=1e-12)
     assert box_polygons(np.zeros((2, 3, 3)), 4.0, 2.0).shape == (2, 3)
     with pytest.raises(ValueError, match="xyyaw"):
         box_polygons(np.zeros((2, 2)), 4.0, 2.0)
@@ -207,11 +212,11 @@ def test_box_polygons_corners_and_shift():
 
 
 def test_clearance_caps_and_flags_contact():
-    queries = np.array([Point(0, 0).buffer(1.0), Point(10, 0).buffer(1.0), Point(0, 4.5).buffer(1.0)])
+    queries = np.array([box(-1, -1, 1, 1), box(9, -1, 11, 1), box(-1, 3.5, 1, 5.5)])
     lines = np.array([LineString([(-5, 1), (5, 1)]), LineString([(-5, 6), (5, 6)])])
     is_contact, dist = clearance(queries, shapely.STRtree(lines), 3.0)
-    np.testing.assert_array_equal(is_contact, [True, False, False])
-    np.testing.assert_allclose(dist, [0.0, 3.0, 0.5], atol=1e-2)  # buffered circles: polygonal to ~1e-2
+    np.testing.assert_array_equal(is_contact, [True, False, False])  # the first touches y = 1
+    np.testing.assert_array_equal(dist, [0.0, 3.0, 0.5])  # the far one saturates at max_distance
     is_contact, dist = clearance(queries, None, 3.0)
     assert not is_contact.any() and (dist == 3.0).all()
 
@@ -222,7 +227,7 @@ def test_touching_boxes_collide_and_first_index():
     got = score(SceneScorer(scene, ScorerConfig(**CFG)), straight(3, 1.0))  # fronts at 3, 4, 5
     assert got.is_collision[0] and got.is_terminal[0] and got.terminal_index[0] == 1
     assert got.reward[0] == -5.0 and got.d_obj[0] == 0.0 and got.q_obj[0] == 0.0
-    got = score(SceneScorer(scene, ScorerConfig(**CFG)), straight(1, 1.999))  # front edge touches rear edge
+    got = score(SceneScorer(scene, ScorerConfig(**CFG)), straight(1, 2.0))  # front edge touches the rear edge
     assert got.is_collision[0] and got.terminal_index[0] == 0
     got = score(SceneScorer(scene, ScorerConfig(**CFG)), straight(1, 1.0))
     assert not got.is_collision[0] and got.terminal_index[0] == -1

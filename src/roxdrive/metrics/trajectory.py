@@ -20,7 +20,7 @@ from torchmetrics import Metric
 from torchmetrics.utilities import rank_zero_warn
 
 from roxdrive.flow import horizon_frames
-from roxdrive.geometry import compose_tokens, rot6d_to_matrix, tokens_to_poses
+from roxdrive.geometry import compose_tokens, tokens_to_poses
 
 
 def _check_pair(pred_tokens: Tensor, true_tokens: Tensor) -> None:
@@ -161,5 +161,3 @@ class RotationError(Metric):
             f"{self.prefix}rot_final_deg": (self.final_sum / count).float(),
         }
 
-
-__all__ = ["DisplacementError", "RotationError", "displacement_errors", "rotation_errors", "rot6d_to_matrix"]

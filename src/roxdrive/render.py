@@ -1,0 +1,589 @@
+"""Scene renderer: a front-view pinhole image and a BEV raster of a canonical ``Scene`` from any ego pose.
+
+Stands in for the camera observations X of the world model (Sec. 3) wherever a scene has no images,
+and yields the front-view sequences I from which the AVFE estimates ego motion (Sec. 4.2).
+
+Design. At construction the scene map is rasterized once, in the global frame, into two uint8 rasters
+at ``raster_resolution`` m/px covering the ego path's bounding box plus a margin of the camera's
+``far`` distance: a colour raster (asphalt and off-road ground with a world-anchored value-noise
+texture seeded from the scene id, curbs, DASHED lane dividers) and a semantic raster (drivable,
+boundary, solid divider). The texture and the dashes anchor the image to the world, so forward motion
+on a straight road changes the frames (without them inverse dynamics would be unobservable).
+
+* ``front``: every pixel's ray is intersected with the ground plane z = 0 (ego frame) and the colour
+  raster is sampled bilinearly at the hit; agents are 3D boxes intersected exactly (slab method) over
+  (frames, agents, pixels), the nearest hit wins against other boxes and against the ground, shaded by
+  category colour and face normal. Rays above the horizon or beyond ``far`` see a sky gradient, and
+  surfaces fade into it over the far half of the range (fog), so nothing pops at ``far``.
+* ``bev``: the semantic raster is resampled into the ego frame (3x3 supersampled, so values are area
+  coverages) and agents are rasterized as oriented boxes by point-in-box tests at pixel centres.
+
+Every per-pixel computation depends only on its own frame's inputs, so a batch renders exactly
+(bit-identically) the images its frames render one at a time, and the same inputs always give the
+same pixels. Rendering is not differentiable (it runs under ``torch.no_grad``).
+
+Memory: the rasters hold 6 bytes per raster pixel; a 300 m straight path at 0.2 m/px takes ~5 MB,
+a 300 m x 300 m bounding box ~14 MB. The raster is sampled by gathering from the uint8 arrays (no
+float copy of the raster is ever made, which ``grid_sample`` would need). Poses that see beyond the
+raster see its edge pixels stretched outward (border padding).
+"""
+
+from __future__ import annotations
+
+import math
+import zlib
+from dataclasses import dataclass
+
+import numpy as np
+import shapely
+import torch
+from PIL import Image, ImageDraw
+from torch import Tensor
+
+from roxdrive.scenes import CATEGORIES, Polylines, Scene
+
+#: BEV channels, in order. ``vehicle``: car, truck, bus; ``vulnerable``: pedestrian, cyclist,
+#: motorcycle; ``static``: barrier, cone, other. Map channels are area coverages in [0, 1], agent
+#: channels binary masks.
+BEV_CHANNELS = ("drivable", "boundary", "divider", "vehicle", "vulnerable", "static")
+AGENT_GROUPS = {
+    "vehicle": ("car", "truck", "bus"),
+    "vulnerable": ("pedestrian", "cyclist", "motorcycle"),
+    "static": ("barrier", "cone", "other"),
+}
+#: base RGB in [0, 1] of each agent category in ``front`` (before face shading and fog).
+CATEGORY_COLORS = {
+    "car": (0.85, 0.12, 0.12),
+    "truck": (0.95, 0.55, 0.08),
+    "bus": (0.95, 0.85, 0.10),
+    "pedestrian": (0.10, 0.85, 0.90),
+    "cyclist": (0.15, 0.30, 0.95),
+    "motorcycle": (0.60, 0.20, 0.90),
+    "barrier": (0.55, 0.33, 0.18),
+    "cone": (1.00, 0.40, 0.70),
+    "other": (0.75, 0.75, 0.45),
+}
+#: unit direction towards the light, global frame; shade = AMBIENT + (1 - AMBIENT) (1 + n.L) / 2
+#: (half-Lambert: all six box faces get distinct shades, so box edges read).
+LIGHT_DIR = (0.35, 0.6, 0.72)
+AMBIENT = 0.35
+GROUND_Z_EPS = 1e-3  # m; |box centre height above ego ground| below this means "z not given": box on ground
+LANE_HALF_WIDTH = 1.75  # m; drivable area buffered around lane centerlines when ``drivable`` is empty
+DASH_LENGTH, DASH_GAP = 3.0, 6.0  # m along arc length, from each divider's first point
+BOUNDARY_WIDTH, DIVIDER_WIDTH = 0.5, 0.4  # m, painted widths
+NOISE_SPACING = (0.6, 5.0)  # m; value-noise lattice spacing of the fine and coarse octaves
+NOISE_WEIGHTS = (0.65, 0.35)
+FOG_START = 0.5  # fraction of ``far`` where the fade into the sky begins
+SKY_HORIZON, SKY_ZENITH = (0.78, 0.84, 0.90), (0.35, 0.55, 0.85)
+ASPHALT, OFFROAD = (0.34, 0.34, 0.36), (0.36, 0.43, 0.26)
+CURB, PAINT = (0.78, 0.76, 0.70), (0.96, 0.96, 0.92)
+_CHUNK_ELEMENTS = 1 << 22  # frames x agents x pixels processed at once in the agent passes
+_EMPTY = Polylines()
+
+
+def _check_config(obj, checks: dict[str, bool], hint: str) -> None:
+    bad = [f"{name}={getattr(obj, name)!r}" for name, ok in checks.items() if not ok]
+    if bad:
+        raise ValueError(f"{type(obj).__name__}: invalid {', '.join(bad)}; {hint}")
+
+
+@dataclass
+class CameraConfig:
+    """Front-view pinhole camera rigidly mounted on the ego, looking along ego +x.
+
+    height, width: image size (pixels). hfov_deg: horizontal field of view (degrees, in (0, 180));
+    square pixels, so the focal length is f = (width / 2) / tan(hfov / 2) pixels in both axes.
+    mount_x: optical centre, metres forward of the ego pose origin (on the ego's x axis, y = 0).
+    mount_z: optical centre, metres above the ground (> 0). pitch_deg: degrees, positive tilts the
+    optical axis down. far: metres of range (along the ray) beyond which everything is sky; surfaces
+    fade into the sky from ``FOG_START * far``.
+    """
+
+    height: int = 64
+    width: int = 128
+    hfov_deg: float = 100.0
+    mount_x: float = 1.5
+    mount_z: float = 1.6
+    pitch_deg: float = 0.0
+    far: float = 80.0
+
+    def __post_init__(self) -> None:
+        _check_config(self, {
+            "height": self.height >= 1, "width": self.width >= 1, "hfov_deg": 0.0 < self.hfov_deg < 180.0,
+            "mount_x": math.isfinite(self.mount_x), "mount_z": 0.0 < self.mount_z < math.inf,
+            "pitch_deg": -90.0 < self.pitch_deg < 90.0, "far": 0.0 < self.far < math.inf,
+        }, "need height, width >= 1, 0 < hfov_deg < 180, finite mount_x, mount_z > 0 (above the ground), "
+           "|pitch_deg| < 90 and far > 0")
+
+    @property
+    def focal(self) -> float:
+        """Focal length f = (W / 2) / tan(hfov / 2) in pixels."""
+        return (self.width / 2) / math.tan(math.radians(self.hfov_deg) / 2)
+
+    def intrinsics(self) -> Tensor:
+        """Pinhole ``K [3, 3]`` float64 (pixels), principal point at the image centre (W / 2, H / 2)."""
+        f = self.focal
+        return torch.tensor([[f, 0.0, self.width / 2], [0.0, f, self.height / 2], [0.0, 0.0, 1.0]],
+                            dtype=torch.float64)
+
+
+@dataclass
+class BEVConfig:
+    """Ego-centred bird's-eye-view raster: ``size`` x ``size`` pixels of ``resolution`` metres.
+
+    The ego origin sits at the image centre, ego +x (forward) points up (decreasing row) and ego +y
+    (left) points left (decreasing column): pixel (r, c) has its centre at ego
+    x = (size / 2 - r - 0.5) * resolution, y = (size / 2 - c - 0.5) * resolution.
+    """
+
+    size: int = 64
+    resolution: float = 0.5
+
+    def __post_init__(self) -> None:
+        _check_config(self, {"size": self.size >= 1, "resolution": 0.0 < self.resolution < math.inf},
+                      "need size >= 1 and resolution > 0 (metres per pixel)")
+
+
+def camera_from_ego(camera: CameraConfig) -> Tensor:
+    """Rotation ``[3, 3]`` float64 taking ego-frame vectors to OpenCV camera axes.
+
+    Rows are the camera axes in the ego frame (x forward, y left, z up), with p = pitch (down > 0):
+    x_cam (right) = (0, -1, 0), y_cam (down) = (-sin p, 0, -cos p), z_cam (forward) = (cos p, 0, -sin p).
+    A point maps as p_cam = R (p_ego - (mount_x, 0, mount_z)).
+    """
+    p = math.radians(camera.pitch_deg)
+    s, c = math.sin(p), math.cos(p)
+    return torch.tensor([[0.0, -1.0, 0.0], [-s, 0.0, -c], [c, 0.0, -s]], dtype=torch.float64)
+
+
+def project_points(points_ego: Tensor, camera: CameraConfig) -> tuple[Tensor, Tensor]:
+    """Pinhole projection of ego-frame points into the front camera (Sec. 4.2 front view).
+
+    ``points_ego [..., P, 3]`` metres, ego frame. Returns ``uv [..., P, 2]`` pixels (u right along the
+    width, v down along the height; pixel (r, c) has its centre at (c + 0.5, r + 0.5)) and
+    ``depth [..., P]`` metres along the optical axis (camera z). Camera axes are OpenCV's, rotated by
+    ``camera_from_ego``. uv is NaN where depth <= 0 (behind the camera): such points have no image.
+    """
+    if points_ego.ndim < 2 or points_ego.shape[-1] != 3:
+        raise ValueError(f"points_ego must have shape [..., P, 3], got {list(points_ego.shape)}")
+    dtype = points_ego.dtype if points_ego.is_floating_point() else torch.float32
+    pts = points_ego.to(dtype)
+    rot = camera_from_ego(camera).to(dtype)
+    mount = torch.tensor([camera.mount_x, 0.0, camera.mount_z], dtype=dtype)
+    cam = (pts - mount) @ rot.T  # [..., P, 3]
+    depth = cam[..., 2]
+    in_front = depth > 0
+    xy = cam[..., :2] / torch.where(in_front, depth, torch.ones_like(depth)).unsqueeze(-1)
+    centre = torch.tensor([camera.width / 2, camera.height / 2], dtype=dtype)
+    uv = camera.focal * xy + centre
+    return torch.where(in_front.unsqueeze(-1), uv, torch.full_like(uv, math.nan)), depth
+
+
+def pixel_rays(camera: CameraConfig) -> Tensor:
+    """Unit ray directions ``[H, W, 3]`` float64 through each pixel centre, ego frame.
+
+    The ray of pixel (r, c) is R^T K^-1 (c + 0.5, r + 0.5, 1), normalized (R = ``camera_from_ego``), so a
+    distance t along it is the metric range from the optical centre.
+    """
+    f = camera.focal
+    v, u = torch.meshgrid(torch.arange(camera.height, dtype=torch.float64) + 0.5,
+                          torch.arange(camera.width, dtype=torch.float64) + 0.5, indexing="ij")
+    cam = torch.stack([(u - camera.width / 2) / f, (v - camera.height / 2) / f, torch.ones_like(u)], -1)
+    rays = cam @ camera_from_ego(camera)  # R^T applied to row vectors
+    return rays / rays.norm(dim=-1, keepdim=True)
+
+
+def ray_box_intersection(origins: Tensor, dirs: Tensor, centres: Tensor, yaw: Tensor,
+                         half_extents: Tensor) -> tuple[Tensor, Tensor]:
+    """Entry distance and face of rays hitting yaw-rotated boxes (slab method), any common frame.
+
+    ``origins [..., 3]``, ``dirs [..., 3]`` (any length, t is in units of it), ``centres [..., 3]``,
+    ``yaw [...]`` (rad, about +z), ``half_extents [..., 3]`` (half length, width, height) broadcast
+    together. Returns ``t [...]`` (inf where the ray misses, or starts inside the box or beyond it) and
+    ``face [...]`` long, the entered face: 0 -x, 1 +x, 2 -y, 3 +y, 4 -z, 5 +z in box axes.
+    """
+    cos, sin = torch.cos(yaw), torch.sin(yaw)
+    rel = origins - centres
+    o = torch.stack([cos * rel[..., 0] + sin * rel[..., 1], -sin * rel[..., 0] + cos * rel[..., 1],
+                     rel[..., 2]], -1)
+    d = torch.stack(torch.broadcast_tensors(cos * dirs[..., 0] + sin * dirs[..., 1],
+                                            -sin * dirs[..., 0] + cos * dirs[..., 1], dirs[..., 2]), -1)
+    tiny = torch.finfo(d.dtype).tiny ** 0.5
+    d = torch.where(d.abs() < tiny, torch.full_like(d, tiny), d)  # parallel rays: planes at +-huge t
+    signed = torch.copysign(half_extents.expand_as(d), d)  # the slab plane entered first has sign -d
+    t_near = -(signed + o) / d  # [..., 3]
+    t_far = (signed - o) / d
+    t_enter, axis = t_near.max(dim=-1)
+    t_exit = t_far.min(dim=-1).values
+    hit = (t_enter <= t_exit) & (t_enter > 0)
+    entered_positive = torch.gather(d, -1, axis.unsqueeze(-1)).squeeze(-1) < 0
+    face = 2 * axis + entered_positive.long()
+    return torch.where(hit, t_enter, torch.full_like(t_enter, math.inf)), face
+
+
+def sample_raster(raster: Tensor, pix: Tensor) -> Tensor:
+    """Bilinear sample of a channels-last ``raster [Hr, Wr, C]`` (any dtype) at ``pix [..., 2]``.
+
+    ``pix`` = (column, row) continuous pixel coordinates with pixel centres at +0.5; samples outside
+    repeat the edge pixels. Same values as ``grid_sample(align_corners=False, padding_mode="border")``
+    but gathers from the raster's own dtype (uint8 here), so no float copy of the raster is made.
+    Returns ``[..., C]`` float32 in raster units.
+    """
+    h, w, c = raster.shape
+    x = (pix[..., 0] - 0.5).clamp(0, w - 1)
+    y = (pix[..., 1] - 0.5).clamp(0, h - 1)
+    x0 = x.floor().clamp(max=max(w - 2, 0))
+    y0 = y.floor().clamp(max=max(h - 2, 0))
+    fx, fy = (x - x0).unsqueeze(-1), (y - y0).unsqueeze(-1)
+    x0, y0 = x0.long(), y0.long()
+    x1, y1 = (x0 + 1).clamp(max=w - 1), (y0 + 1).clamp(max=h - 1)
+    flat = raster.reshape(h * w, c)
+
+    def at(yy: Tensor, xx: Tensor) -> Tensor:
+        return flat[(yy * w + xx).reshape(-1)].reshape(*x.shape, c).float()
+
+    top = at(y0, x0) * (1 - fx) + at(y0, x1) * fx
+    bottom = at(y1, x0) * (1 - fx) + at(y1, x1) * fx
+    return top * (1 - fy) + bottom * fy
+
+
+def _hash_unit(ix: np.ndarray, iy: np.ndarray, seed: int) -> np.ndarray:
+    """Deterministic hash of integer lattice coordinates to [0, 1) (splitmix64 finalizer), float32."""
+    with np.errstate(over="ignore"):
+        h = (ix.astype(np.int64).view(np.uint64) * np.uint64(0x9E3779B97F4A7C15)
+             ^ iy.astype(np.int64).view(np.uint64) * np.uint64(0xC2B2AE3D27D4EB4F)
+             ^ np.uint64(seed) * np.uint64(0x165667B19E3779F9))
+        h ^= h >> np.uint64(30)
+        h *= np.uint64(0xBF58476D1CE4E5B9)
+        h ^= h >> np.uint64(27)
+        h *= np.uint64(0x94D049BB133111EB)
+        h ^= h >> np.uint64(31)
+    return ((h >> np.uint64(40)).astype(np.float64) / float(1 << 24)).astype(np.float32)
+
+
+def value_noise(xs: np.ndarray, ys: np.ndarray, spacing: float, seed: int) -> np.ndarray:
+    """Smooth value noise in [0, 1] on the grid ``xs [W] x ys [H]`` (global metres), ``[H, W]`` float32.
+
+    Lattice values hash the integer global lattice coordinates (spacing metres) with ``seed``, and are
+    interpolated with a smoothstep; separable, so a world point gets the same value in any raster.
+    """
+    def axis(coords: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        u = coords / spacing
+        i0 = np.floor(u).astype(np.int64)
+        f = (u - i0).astype(np.float32)
+        return i0, i0 - i0.min(), f * f * (3 - 2 * f)
+
+    ix, jx, fx = axis(xs)
+    iy, jy, fy = axis(ys)
+    gx = np.arange(ix.min(), ix.max() + 2)
+    gy = np.arange(iy.min(), iy.max() + 2)
+    lattice = _hash_unit(gx[None, :], gy[:, None], seed)  # [Ly, Lx]
+    along_x = lattice[:, jx] * (1 - fx) + lattice[:, jx + 1] * fx  # [Ly, W]
+    return along_x[jy] * (1 - fy)[:, None] + along_x[jy + 1] * fy[:, None]
+
+
+def dash_pieces(line: np.ndarray, dash: float = DASH_LENGTH, gap: float = DASH_GAP,
+                step: float = 0.5) -> list[np.ndarray]:
+    """Split a polyline ``[P, 2]`` into dashes ``[k, 2]`` of ``dash`` metres every ``dash + gap`` metres.
+
+    Dashes start at arc length 0, dash + gap, ...; each is resampled every <= ``step`` metres along the
+    polyline (so curves keep their shape); a last dash shorter than the line's end is cut there.
+    """
+    seg = np.linalg.norm(np.diff(line, axis=0), axis=1)
+    arc = np.concatenate([[0.0], np.cumsum(seg)])
+    starts = np.arange(0.0, arc[-1], dash + gap)
+    if len(starts) == 0:
+        return []
+    s = starts[:, None] + np.linspace(0.0, dash, int(math.ceil(dash / step)) + 1)[None, :]
+    s = np.minimum(s, arc[-1])
+    xy = np.stack([np.interp(s, arc, line[:, 0]), np.interp(s, arc, line[:, 1])], -1)  # [D, k, 2]
+    return [piece for piece, length in zip(xy, s[:, -1] - s[:, 0], strict=True) if length > 0]
+
+
+def _scene_seed(scene_id: str) -> int:
+    return zlib.crc32(scene_id.encode("utf-8"))
+
+
+class SceneRenderer:
+    """Renders front-view images and BEV rasters of one scene from arbitrary ego poses.
+
+    Args:
+        scene: the canonical scene; its map is rasterized once and its agents are drawn at the frame
+            each render asks for.
+        camera: the front camera (``CameraConfig``); ``far`` also sets the raster margin.
+        bev: the BEV raster (``BEVConfig``).
+        raster_resolution: metres per pixel of the global map raster (default 0.2). Smaller is
+            sharper and costs memory quadratically (6 bytes per raster pixel).
+
+    Agents: ``agent_pose`` (x, y, z, yaw) is the box centre. The centre height above the ego's ground
+    is z minus the ego pose's z at that frame; where that is within ``GROUND_Z_EPS`` of 0 the source
+    gave no height, and the box stands on the ground (centre height = height / 2).
+    """
+
+    def __init__(self, scene: Scene, camera: CameraConfig = CameraConfig(), bev: BEVConfig = BEVConfig(),
+                 raster_resolution: float = 0.2):
+        if not 0.0 < raster_resolution < math.inf:
+            raise ValueError(f"raster_resolution must be a positive number of metres per pixel, "
+                             f"got {raster_resolution!r}")
+        self.scene, self.camera, self.bev_config = scene, camera, bev
+        self.resolution = float(raster_resolution)
+        self._build_raster(scene)
+        self._build_agents(scene)
+        self._rays = pixel_rays(camera).reshape(-1, 3).float()  # [HW, 3] ego frame
+        self._bev_super = max(1, math.ceil(bev.resolution / self.resolution - 1e-9))
+        self._bev_samples = self._bev_grid(self._bev_super)  # [(size s)^2, 2] ego x, y
+        self._bev_centres = self._bev_grid(1)  # [size^2, 2]
+
+    # ------------------------------------------------------------------ construction
+    def _build_raster(self, scene: Scene) -> None:
+        res = self.resolution
+        path = scene.ego_xyyaw()[:, :2]
+        margin = max(self.camera.far, self.bev_config.size * self.bev_config.resolution / math.sqrt(2)) + 5.0
+        lo = np.floor((path.min(axis=0) - margin) / res) * res  # snapped: pixels sit on a global grid
+        hi = path.max(axis=0) + margin
+        self.origin = lo.astype(np.float64)  # global x, y of the raster's corner (pixel (0, 0)'s edge)
+        width, height = (int(v) for v in np.ceil((hi - lo) / res))
+        self.raster_hw = (height, width)
+
+        def canvas() -> tuple[Image.Image, ImageDraw.ImageDraw]:
+            img = Image.new("L", (width, height), 0)
+            return img, ImageDraw.Draw(img)
+
+        def to_px(line: np.ndarray) -> list[tuple[float, float]]:
+            # PIL puts integer coordinates at pixel centres; ours are at +0.5
+            return [tuple(p) for p in ((np.asarray(line) - lo) / res - 0.5).tolist()]
+
+        drivable, draw_drivable = canvas()
+        filled, holes = self._drivable_polygons(scene)
+        for ring, value in [(r, 255) for r in filled] + [(r, 0) for r in holes]:
+            if len(ring) >= 3:
+                draw_drivable.polygon(to_px(ring), fill=value)
+        boundary, draw_boundary = canvas()
+        for line in scene.map.get("boundary", _EMPTY).lines():
+            draw_boundary.line(to_px(line), fill=255, width=max(1, round(BOUNDARY_WIDTH / res)), joint="curve")
+        divider, draw_divider = canvas()
+        dashes, draw_dashes = canvas()
+        paint = max(1, round(DIVIDER_WIDTH / res))
+        for line in scene.map.get("divider", _EMPTY).lines():
+            draw_divider.line(to_px(line), fill=255, width=paint, joint="curve")
+            for piece in dash_pieces(line):
+                draw_dashes.line(to_px(piece), fill=255, width=paint, joint="curve")
+
+        layers = [np.asarray(img, dtype=np.float32)[..., None] / 255 for img in (drivable, boundary, dashes)]
+        drv, curb, dash = layers
+        xs = lo[0] + (np.arange(width) + 0.5) * res
+        ys = lo[1] + (np.arange(height) + 0.5) * res
+        seed = _scene_seed(scene.scene_id)
+        tex = sum(w * value_noise(xs, ys, s, seed + k) for k, (s, w) in enumerate(zip(NOISE_SPACING, NOISE_WEIGHTS,
+                                                                                      strict=True)))
+        tex = tex[..., None]
+        rgb = (np.asarray(OFFROAD, np.float32) * (0.7 + 0.6 * tex) * (1 - drv)
+               + np.asarray(ASPHALT, np.float32) * (0.8 + 0.4 * tex) * drv)
+        rgb = rgb * (1 - curb) + np.asarray(CURB, np.float32) * curb
+        rgb = rgb * (1 - dash) + np.asarray(PAINT, np.float32) * dash
+        self._rgb = torch.from_numpy(np.clip(np.rint(rgb * 255), 0, 255).astype(np.uint8))  # [Hr, Wr, 3]
+        self._semantic = torch.from_numpy(np.stack([np.asarray(img) for img in (drivable, boundary, divider)], -1))
+
+    @staticmethod
+    def _drivable_polygons(scene: Scene) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """Drivable area as (filled rings, hole rings): ``map["drivable"]`` rings (all filled, holes are
+        not represented in that layer), else the lane centerlines buffered by ``LANE_HALF_WIDTH``."""
+        rings = scene.map.get("drivable", _EMPTY).lines()
+        if rings:
+            return rings, []
+        lanes = [line for line in scene.map.get("lane_centerline", _EMPTY).lines() if len(line) >= 2]
+        if not lanes:
+            return [], []
+        area = shapely.union_all(shapely.buffer(shapely.linestrings(lanes), LANE_HALF_WIDTH, cap_style="flat"))
+        polygons = [p for p in shapely.get_parts(area) if isinstance(p, shapely.Polygon)]
+        return ([np.asarray(p.exterior.coords) for p in polygons],
+                [np.asarray(hole.coords) for p in polygons for hole in p.interiors])
+
+    def _build_agents(self, scene: Scene) -> None:
+        unknown = sorted(set(np.asarray(scene.agent_category).tolist()) - set(CATEGORIES))
+        if unknown:
+            raise ValueError(f"scene.agent_category: unknown categories {unknown}; expected {CATEGORIES}")
+        pose = np.asarray(scene.agent_pose, dtype=np.float64).reshape(scene.num_agents, scene.num_frames, 4)
+        size = np.asarray(scene.agent_size, dtype=np.float64).reshape(scene.num_agents, 3)
+        height = pose[..., 2] - np.asarray(scene.ego_pose)[None, :, 2, 3]  # [A, T] centre above ego ground
+        height = np.where(np.abs(height) < GROUND_Z_EPS, size[:, 2:3] / 2, height)
+        valid = np.asarray(scene.agent_valid, dtype=bool) & np.isfinite(pose).all(-1)
+        self._agent_xy = torch.from_numpy(np.nan_to_num(pose[..., :2] - self.origin)).float()  # [A, T, 2]
+        self._agent_z = torch.from_numpy(np.nan_to_num(height)).float()  # [A, T]
+        self._agent_yaw = torch.from_numpy(np.nan_to_num(pose[..., 3])).float()  # [A, T]
+        self._agent_valid = torch.from_numpy(valid)  # [A, T]
+        self._agent_half = torch.from_numpy(size / 2).float()  # [A, 3]
+        category = np.asarray(scene.agent_category).tolist()
+        self._agent_color = torch.tensor([CATEGORY_COLORS[c] for c in category], dtype=torch.float32).reshape(-1, 3)
+        group = {c: k for k, name in enumerate(BEV_CHANNELS[3:]) for c in AGENT_GROUPS[name]}
+        self._agent_group = torch.tensor([group[c] for c in category], dtype=torch.long)  # [A]
+
+    def _bev_grid(self, sub: int) -> Tensor:
+        """Ego x, y ``[(size sub)^2, 2]`` of the BEV (sub-)pixel centres, row-major."""
+        size, res = self.bev_config.size, self.bev_config.resolution
+        k = torch.arange(size * sub, dtype=torch.float64)
+        offset = (size / 2 - (k + 0.5) / sub) * res
+        x, y = torch.meshgrid(offset, offset, indexing="ij")
+        return torch.stack([x, y], -1).reshape(-1, 2).float()
+
+    # ------------------------------------------------------------------ per-call helpers
+    def _check_inputs(self, ego_xyyaw: Tensor, frame: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        ego = torch.as_tensor(ego_xyyaw).detach()
+        frame = torch.as_tensor(frame).detach()
+        if ego.ndim != 2 or ego.shape[-1] != 3:
+            raise ValueError(f"ego_xyyaw must have shape [N, 3] (global x, y, yaw), got {list(ego.shape)}")
+        if not torch.isfinite(ego.double()).all():
+            raise ValueError("ego_xyyaw contains NaN or inf")
+        if frame.shape != (ego.shape[0],) or frame.is_floating_point() or frame.dtype == torch.bool:
+            raise ValueError(f"frame must be an integer tensor of shape [{ego.shape[0]}] (one scene frame per "
+                             f"pose), got {frame.dtype} {list(frame.shape)}")
+        T = self.scene.num_frames
+        if frame.numel() and (frame.min() < 0 or frame.max() >= T):
+            raise ValueError(f"frame values must lie in [0, {T}) (the scene's frames), got "
+                             f"[{int(frame.min())}, {int(frame.max())}]")
+        ego = ego.double()
+        xy = (ego[:, :2] - torch.from_numpy(self.origin)).float()  # [N, 2] relative to the raster corner
+        return xy, ego[:, 2].float(), frame.long()
+
+    def _agents_in_ego(self, xy: Tensor, yaw: Tensor, frame: Tensor) -> tuple[Tensor, ...]:
+        """Agents at each pose's frame in that ego frame: centre [N, A, 3], yaw rel [N, A], valid [N, A]."""
+        delta = self._agent_xy[:, frame].transpose(0, 1) - xy[:, None]  # [N, A, 2]
+        cos, sin = torch.cos(yaw)[:, None], torch.sin(yaw)[:, None]
+        x = cos * delta[..., 0] + sin * delta[..., 1]
+        y = -sin * delta[..., 0] + cos * delta[..., 1]
+        z = self._agent_z[:, frame].transpose(0, 1)
+        rel_yaw = self._agent_yaw[:, frame].transpose(0, 1) - yaw[:, None]
+        return torch.stack([x, y, z], -1), rel_yaw, self._agent_valid[:, frame].transpose(0, 1)
+
+    @staticmethod
+    def _select(keep: Tensor) -> tuple[Tensor, Tensor]:
+        """Per row of ``keep [N, A]``, the kept agent indices first in their order: idx [N, A'], ok [N, A']."""
+        count = int(keep.sum(-1).max()) if keep.numel() else 0
+        order = torch.argsort((~keep).to(torch.int8), dim=-1, stable=True)[:, :count]
+        return order, torch.gather(keep, 1, order)
+
+    def _ground_colour(self, xy: Tensor, yaw: Tensor, local: Tensor) -> Tensor:
+        """Colour raster at ego-frame ground points ``local [P, 2]`` for each pose: ``[N, P, 3]`` in [0, 1]."""
+        cos, sin = torch.cos(yaw)[:, None], torch.sin(yaw)[:, None]
+        gx = xy[:, :1] + cos * local[:, 0] - sin * local[:, 1]  # [N, P] global, raster-relative
+        gy = xy[:, 1:] + sin * local[:, 0] + cos * local[:, 1]
+        return sample_raster(self._rgb, torch.stack([gx, gy], -1) / self.resolution) / 255
+
+    # ------------------------------------------------------------------ rendering
+    @torch.no_grad()
+    def front(self, ego_xyyaw: Tensor, frame: Tensor) -> Tensor:
+        """Front-view images ``[N, 3, H, W]`` float32 RGB in [0, 1] (Sec. 4.2 front-view sequences I).
+
+        ``ego_xyyaw [N, 3]`` global x, y (m), yaw (rad) of the ego pose of each image; ``frame [N]`` long,
+        the scene frame whose agents are drawn. The ego stands on the ground plane z = 0.
+        """
+        xy, yaw, frame = self._check_inputs(ego_xyyaw, frame)
+        cam = self.camera
+        rays = self._rays  # [HW, 3]
+        origin = torch.tensor([cam.mount_x, 0.0, cam.mount_z])
+        down = rays[:, 2] < 0
+        t_ground = torch.where(down, cam.mount_z / -rays[:, 2].clamp(max=-1e-12), torch.full_like(rays[:, 0], math.inf))
+        ground = (t_ground <= cam.far).nonzero().squeeze(-1)  # pixels that see the ground, [P]
+        n, hw = len(frame), rays.shape[0]
+        sky = torch.lerp(torch.tensor(SKY_HORIZON), torch.tensor(SKY_ZENITH), (rays[:, 2:] / 0.5).clamp(0, 1))
+        colour = sky.expand(n, hw, 3).clone()  # [N, HW, 3]
+        depth = torch.full((n, hw), math.inf)  # range of the visible surface, m
+        local = origin[:2] + t_ground[ground, None] * rays[ground, :2]  # [P, 2] ego-frame ground points
+        colour[:, ground] = self._ground_colour(xy, yaw, local)
+        depth[:, ground] = t_ground[ground]
+        if self.scene.num_agents:
+            self._draw_boxes(colour, depth, xy, yaw, frame, origin)
+        fog = ((depth - FOG_START * cam.far) / ((1 - FOG_START) * cam.far)).clamp(0, 1).nan_to_num(1.0)
+        colour = torch.lerp(colour, sky.expand_as(colour), fog.unsqueeze(-1))  # inf depth -> pure sky
+        return colour.clamp(0, 1).transpose(1, 2).reshape(n, 3, cam.height, cam.width).contiguous()
+
+    def _draw_boxes(self, colour: Tensor, depth: Tensor, xy: Tensor, yaw: Tensor, frame: Tensor,
+                    origin: Tensor) -> None:
+        """Overwrite ``colour [N, HW, 3]`` and ``depth [N, HW]`` where an agent box is nearer, in place."""
+        cam = self.camera
+        centre, rel_yaw, valid = self._agents_in_ego(xy, yaw, frame)
+        radius = self._agent_half.norm(dim=-1)  # [A] bounding sphere
+        ahead = centre[..., 0] - origin[0]
+        side = centre[..., 1].abs()
+        tan_half = math.tan(math.radians(cam.hfov_deg) / 2)
+        reach = ((centre - origin).norm(dim=-1) < cam.far + radius) & (ahead > -radius)
+        in_view = side <= ahead.clamp(min=0) * tan_half + radius / math.cos(math.radians(cam.hfov_deg) / 2)
+        idx, ok = self._select(valid & reach & in_view)  # [N, A']
+        if idx.shape[1] == 0:
+            return
+        light = torch.tensor(LIGHT_DIR)
+        light = light / light.norm()
+        chunk = max(1, _CHUNK_ELEMENTS // (idx.shape[1] * self._rays.shape[0]))
+        for lo in range(0, len(frame), chunk):
+            sl = slice(lo, lo + chunk)
+            i, k = idx[sl], ok[sl]
+            c = torch.gather(centre[sl], 1, i[..., None].expand(-1, -1, 3))  # [n, A', 3]
+            ry = torch.gather(rel_yaw[sl], 1, i)  # [n, A']
+            half = self._agent_half[i]  # [n, A', 3]
+            t, face = ray_box_intersection(origin, self._rays, c[:, :, None], ry[:, :, None], half[:, :, None])
+            t = torch.where(k[..., None], t, torch.full_like(t, math.inf))  # [n, A', HW]
+            t_min, nearest = t.min(dim=1)  # [n, HW]
+            face = torch.gather(face, 1, nearest[:, None]).squeeze(1)
+            g_yaw = ry + yaw[sl, None]  # [n, A'] global yaw
+            cos, sin = torch.cos(g_yaw), torch.sin(g_yaw)
+            lx = cos * light[0] + sin * light[1]  # light in box axes
+            ly = -sin * light[0] + cos * light[1]
+            lz = torch.full_like(lx, float(light[2]))
+            n_dot_l = torch.stack([-lx, lx, -ly, ly, -lz, lz], -1)  # [n, A', 6] per face
+            shade = AMBIENT + (1 - AMBIENT) * (1 + n_dot_l) / 2
+            shade = torch.gather(shade.flatten(1), 1, nearest * 6 + face)  # [n, HW]
+            base = self._agent_color[torch.gather(i, 1, nearest)]  # [n, HW, 3]
+            win = t_min < depth[sl]
+            colour[sl] = torch.where(win[..., None], base * shade[..., None], colour[sl])
+            depth[sl] = torch.where(win, t_min, depth[sl])
+
+    @torch.no_grad()
+    def bev(self, ego_xyyaw: Tensor, frame: Tensor) -> Tensor:
+        """Ego-centred BEV rasters ``[N, 6, size, size]`` float32 in [0, 1], channels ``BEV_CHANNELS``.
+
+        ``ego_xyyaw [N, 3]`` global x, y (m), yaw (rad); ``frame [N]`` long, the scene frame whose agents
+        are drawn. Layout: ``BEVConfig``. Map channels are area coverages; agents are drawn where a
+        pixel centre lies in the box, boxes thinner than sqrt(2) pixels widened to sqrt(2) pixels so
+        every agent covers at least one pixel.
+        """
+        xy, yaw, frame = self._check_inputs(ego_xyyaw, frame)
+        size, res, sub = self.bev_config.size, self.bev_config.resolution, self._bev_super
+        n = len(frame)
+        cos, sin = torch.cos(yaw)[:, None], torch.sin(yaw)[:, None]
+        p = self._bev_samples
+        gx = xy[:, :1] + cos * p[:, 0] - sin * p[:, 1]  # [N, (size s)^2]
+        gy = xy[:, 1:] + sin * p[:, 0] + cos * p[:, 1]
+        sem = sample_raster(self._semantic, torch.stack([gx, gy], -1) / self.resolution) / 255
+        sem = sem.transpose(1, 2).reshape(n, 3, size * sub, size * sub)
+        maps = torch.nn.functional.avg_pool2d(sem, sub) if sub > 1 else sem
+        agents = torch.zeros(n, 3, size * size)
+        if self.scene.num_agents:
+            self._draw_bev_agents(agents, xy, yaw, frame)
+        return torch.cat([maps, agents.reshape(n, 3, size, size)], 1).clamp(0, 1)
+
+    def _draw_bev_agents(self, out: Tensor, xy: Tensor, yaw: Tensor, frame: Tensor) -> None:
+        """Set ``out [N, 3, size^2]`` to 1 at pixel centres inside an agent box of that group, in place."""
+        res = self.bev_config.resolution
+        centre, rel_yaw, valid = self._agents_in_ego(xy, yaw, frame)
+        radius = self._agent_half[:, :2].norm(dim=-1)
+        reach = centre[..., :2].norm(dim=-1) < self.bev_config.size * res / math.sqrt(2) + radius + res
+        idx, ok = self._select(valid & reach)  # [N, A']
+        if idx.shape[1] == 0:
+            return
+        half = self._agent_half[:, :2].clamp(min=res / math.sqrt(2))  # [A, 2]
+        p = self._bev_centres  # [size^2, 2]
+        chunk = max(1, _CHUNK_ELEMENTS // (idx.shape[1] * p.shape[0]))
+        for lo in range(0, len(frame), chunk):
+            sl = slice(lo, lo + chunk)
+            i, k = idx[sl], ok[sl]
+            c = torch.gather(centre[sl, :, :2], 1, i[..., None].expand(-1, -1, 2))[:, :, None]  # [n, A', 1, 2]
+            ry = torch.gather(rel_yaw[sl], 1, i)[:, :, None]
+            cos, sin = torch.cos(ry), torch.sin(ry)
+            dx, dy = p[:, 0] - c[..., 0], p[:, 1] - c[..., 1]  # [n, A', size^2]
+            h = half[i][:, :, None]  # [n, A', 1, 2]
+            inside = ((cos * dx + sin * dy).abs() <= h[..., 0]) & ((-sin * dx + cos * dy).abs() <= h[..., 1])
+            inside &= k[..., None]
+            group = torch.nn.functional.one_hot(self._agent_group[i], 3).bool()  # [n, A', 3]
+            hit = (inside[:, :, None] & group[..., None]).any(dim=1)  # [n, 3, size^2]
+            out[sl] = torch.where(hit, torch.ones_like(out[sl]), out[sl])
+
