@@ -30,7 +30,7 @@ RATE = 12.0
 
 
 def make_scene(T: int, ego_xyyaw=None, agents=(), boundary=(), lanes=(), ego_size=(4.0, 2.0, 1.5)) -> Scene:
-    """A tiny Scene. ``agents``: dicts with category, size (l, w), pose [T, 4] and optional valid / keyframe [T]."""
+    """A tiny Scene; ``agents``: dicts of category, size (l, w), pose [T, 4], optional valid, keyframe [T]."""
     ego_xyyaw = np.zeros((T, 3)) if ego_xyyaw is None else np.asarray(ego_xyyaw, dtype=np.float64)
     pose = np.tile(np.eye(4), (T, 1, 1))
     c, s = np.cos(ego_xyyaw[:, 2]), np.sin(ego_xyyaw[:, 2])
@@ -45,7 +45,8 @@ def make_scene(T: int, ego_xyyaw=None, agents=(), boundary=(), lanes=(), ego_siz
         agent_size=np.array([[*a["size"], 1.5] for a in agents], dtype=np.float32).reshape(A, 3),
         agent_pose=np.array([a["pose"] for a in agents], dtype=np.float64).reshape(A, T, 4),
         agent_valid=np.array([a.get("valid", np.ones(T, bool)) for a in agents], dtype=bool).reshape(A, T),
-        agent_keyframe=np.array([a.get("keyframe", np.zeros(T, bool)) for a in agents], dtype=bool).reshape(A, T),
+        agent_keyframe=np.array([a.get("keyframe", np.zeros(T, bool)) for a in agents],
+                                dtype=bool).reshape(A, T),
         map={"boundary": Polylines.from_list(boundary),
              "lane_centerline": Polylines.from_list([lane[0] for lane in lanes]),
              "lane_left": Polylines.from_list([lane[1] for lane in lanes]),
@@ -72,7 +73,7 @@ def score(scorer, traj, start_frame=0, start_xyyaw=None, start_speed=None) -> Re
 CFG = dict(ego_length=4.0, ego_width=2.0, ego_shift=0.0)
 
 
-# ---------------------------------------------------------------- brute force (independent of the vectorised code)
+# ---------------------------------------------------------- brute force (independent of the vectorised code)
 
 def ref_box(x, y, yaw, length, width, shift=0.0):
     """Oriented box built with shapely.affinity, independently of box_corners."""
@@ -106,7 +107,7 @@ def brute_force(scene, traj, start_frame, length, width, shift):
 
 
 def brute_centering(scene, centre, radius):
-    """Per point loop over lanes: nearest centerline, then left / right distances; NaN-mean over valid points."""
+    """Per point, loop over lanes: nearest centerline, then left / right distances; mean over valid points."""
     cl = [LineString(line) for line in scene.map["lane_centerline"].lines()]
     left = [LineString(line) for line in scene.map["lane_left"].lines()]
     right = [LineString(line) for line in scene.map["lane_right"].lines()]
@@ -178,7 +179,9 @@ def test_matches_brute_force_on_random_scenes(seed):
         assert near.any() and (~near).any()
         np.testing.assert_allclose(fast[near], slow[near], atol=1e-6)
         np.testing.assert_array_equal(fast[~near], cfg.delta_plus)
-    np.testing.assert_allclose(got.q_ctr, brute_centering(scene, traj[..., :2], cfg.centering_radius), atol=1e-9)
+    expected_ctr = brute_centering(scene, traj[..., :2], cfg.centering_radius)
+    assert np.isfinite(expected_ctr).any()
+    np.testing.assert_allclose(got.q_ctr, expected_ctr, atol=1e-9)
 
 
 def test_nuscenes_box_matches_brute_force_with_shift():
@@ -199,8 +202,8 @@ def test_nuscenes_box_matches_brute_force_with_shift():
 def test_box_polygons_corners_and_shift():
     pose = np.array([[1.0, 2.0, np.pi / 2]])
     # heading +y: the centre moves to (1, 2.5), "left" is -x; front-left, rear-left, rear-right, front-right
-    np.testing.assert_allclose(box_corners(pose, 4.0, 2.0, shift=0.5)[0], [[0, 4.5], [0, 0.5], [2, 0.5], [2, 4.5]],
-                               atol=1e-12)
+    expected = [[0, 4.5], [0, 0.5], [2, 0.5], [2, 4.5]]
+    np.testing.assert_allclose(box_corners(pose, 4.0, 2.0, shift=0.5)[0], expected, atol=1e-12)
     poly = box_polygons(pose, 4.0, 2.0, shift=0.5)[0]
     assert poly.is_valid and abs(poly.area - 8.0) < 1e-12
     np.testing.assert_allclose(poly.bounds, [0.0, 0.5, 2.0, 4.5], atol=1e-12)
@@ -272,7 +275,8 @@ def test_rotated_box_clears_although_bounding_boxes_overlap():
     assert minx < 2.0 and miny < 1.0  # the axis-aligned bounding boxes overlap
     got = score(SceneScorer(scene, ScorerConfig(ego_length=4.0, ego_width=1.0, ego_shift=0.0)), traj)
     assert not got.is_collision[0]
-    np.testing.assert_allclose(got.d_obj, [1.5 * math.sqrt(2) - 2.0], atol=1e-9)  # corner (2, 1) to the end edge
+    # nearest pair: the agent's corner (2, 1) and the middle of the ego's rear edge
+    np.testing.assert_allclose(got.d_obj, [1.5 * math.sqrt(2) - 2.0], atol=1e-9)
 
 
 def test_frames_past_the_scene_end_clamp_to_the_last_frame():
@@ -338,7 +342,8 @@ def test_nuscenes_reward_equals_driving_score_when_safe():
     scorer = SceneScorer(reward_scene(), ScorerConfig.nuscenes())
     # 6 points at 1 m/frame (12 m/s, as the start speed): q_comf = 1; expert endpoint (9, 0): e_prog = 6
     got = score(scorer, straight(6, 1.0), start_speed=np.array([RATE]))
-    np.testing.assert_allclose([got.q_prog[0], got.q_comf[0], got.q_obj[0], got.q_lane[0]], [0.6, 1.0, 1.0, 0.5])
+    got_q = [got.q_prog[0], got.q_comf[0], got.q_obj[0], got.q_lane[0]]
+    np.testing.assert_allclose(got_q, [0.6, 1.0, 1.0, 0.5])
     np.testing.assert_allclose(got.reward, [(5 * 0.6 + 3 * 1.0 + 2 * 0.75) / 10])
     np.testing.assert_allclose(got.reward, driving_score(got.q_prog, got.q_comf, got.q_obj, got.q_lane, True))
 
@@ -353,10 +358,12 @@ def test_inhouse_gates_progress_and_drops_missing_centering():
 
 def test_inhouse_centering_on_the_nearest_lane():
     x = np.array([-50.0, 50.0])
-    near = (np.stack([x, [0.25, 0.25]], 1), np.stack([x, [2.0, 2.0]], 1), np.stack([x, [-1.5, -1.5]], 1))
-    far = (np.stack([x, [50.0, 50.0]], 1), np.stack([x, [52.0, 52.0]], 1), np.stack([x, [48.0, 48.0]], 1))
-    wide = (np.stack([x, [-30.0, -30.0]], 1), np.stack([x, [-17.0, -17.0]], 1), np.stack([x, [-43.0, -43.0]], 1))
-    scorer = SceneScorer(reward_scene(gap=10.0, ego_half_width=1.0, lanes=[far, near, wide]), ScorerConfig.inhouse())
+
+    def lane(centre, left, right):
+        return tuple(np.stack([x, [y, y]], 1) for y in (centre, left, right))
+
+    lanes = [lane(50.0, 52.0, 48.0), lane(0.25, 2.0, -1.5), lane(-30.0, -17.0, -43.0)]
+    scorer = SceneScorer(reward_scene(gap=10.0, ego_half_width=1.0, lanes=lanes), ScorerConfig.inhouse())
     got = score(scorer, np.concatenate([straight(6, 1.0), straight(6, 1.0, y=-30.0)]),
                 start_xyyaw=np.array([[0, 0, 0], [0, -30, 0]], float), start_speed=np.full(2, RATE))
     q_ctr = 1 - 0.5 / 3.5  # d_l = 2, d_r = 1.5
@@ -374,7 +381,7 @@ def test_ablation_switches():
     assert full.is_terminal[0] and full.reward[0] == -5.0
     no_col = score(SceneScorer(scene, ScorerConfig(**CFG, use_collision=False)), traj, start_speed=speed)
     assert no_col.is_collision[0] and not no_col.is_terminal[0] and no_col.terminal_index[0] == -1
-    np.testing.assert_allclose(no_col.reward, [(5 * 0.6 + 3 * 1.0 + 2 * 0.5) / 10])  # clearance = q_lane alone
+    np.testing.assert_allclose(no_col.reward, [(5 * 0.6 + 3 * 1.0 + 2 * 0.5) / 10])  # clearance: q_lane only
     no_quality = score(SceneScorer(scene, ScorerConfig(**CFG, use_collision=False, use_quality=False)), traj,
                        start_speed=speed)
     np.testing.assert_allclose(no_quality.reward, [0.5])  # only clearance is left
@@ -400,7 +407,8 @@ def test_presets():
     assert (inh.c_fail, inh.delta_minus, inh.delta_plus, inh.e_max, inh.dv_max, inh.centering_radius) == (
         -5.0, 1.5, 3.0, 10.0, 2.5, 12.0)
     assert ScorerConfig.inhouse(e_max=5.0).e_max == 5.0
-    T = 3  # scene ego 5 m long: in-house front at 2.5 m clears a rear edge at 2.52; nuScenes' front at 2.542 hits
+    # scene ego 5 m long: the in-house front (2.5 m) clears a rear edge at 2.52 m; nuScenes' (2.542 m) hits it
+    T = 3
     scene = make_scene(T, agents=[static_agent(T, 4.52, 0.0)], ego_size=(5.0, 2.0, 1.5))
     assert not score(SceneScorer(scene, inh), np.zeros((1, 1, 3))).is_collision[0]
     assert score(SceneScorer(scene, nus), np.zeros((1, 1, 3))).is_collision[0]
@@ -421,7 +429,8 @@ def test_score_input_errors():
     ok = dict(traj=np.zeros((2, 3, 3)), start_frame=0, start_xyyaw=np.zeros((2, 3)), start_speed=np.zeros(2))
     bad = [(dict(traj=np.zeros((2, 3))), "traj"), (dict(start_frame=T), "start_frame"),
            (dict(start_frame=0.0), "start_frame"), (dict(start_frame=np.zeros(3, int)), "start_frame"),
-           (dict(start_xyyaw=np.zeros((2, 2))), "start_xyyaw"), (dict(start_speed=-np.ones(2)), "start_speed"),
+           (dict(start_xyyaw=np.zeros((2, 2))), "start_xyyaw"),
+           (dict(start_speed=-np.ones(2)), "start_speed"),
            (dict(traj=np.full((2, 3, 3), np.nan)), "traj")]
     for change, name in bad:
         with pytest.raises(ValueError, match=name):

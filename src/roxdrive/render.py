@@ -11,21 +11,28 @@ boundary, solid divider). The texture and the dashes anchor the image to the wor
 on a straight road changes the frames (without them inverse dynamics would be unobservable).
 
 * ``front``: every pixel's ray is intersected with the ground plane z = 0 (ego frame) and the colour
-  raster is sampled bilinearly at the hit; agents are 3D boxes intersected exactly (slab method) over
-  (frames, agents, pixels), the nearest hit wins against other boxes and against the ground, shaded by
-  category colour and face normal. Rays above the horizon or beyond ``far`` see a sky gradient, and
-  surfaces fade into it over the far half of the range (fog), so nothing pops at ``far``.
-* ``bev``: the semantic raster is resampled into the ego frame (3x3 supersampled, so values are area
-  coverages) and agents are rasterized as oriented boxes by point-in-box tests at pixel centres.
+  raster is sampled at the hit, trilinearly from a mip-map at the pixel's ground footprint (fixed per
+  pixel, as the ground is flat in the ego frame), so distant markings do not alias into flicker.
+  Agents are 3D boxes intersected exactly (slab method) with the rays of the pixels inside each box's
+  projected bounding rectangle, vectorized over all (frame, agent, pixel) triples; the nearest hit wins
+  against other boxes and against the ground; faces are shaded by category colour and face normal.
+  Rays above the horizon or beyond ``far`` see a sky gradient, and surfaces fade into it over the far
+  half of the range (fog), so nothing pops at ``far``.
+* ``bev``: the semantic raster is resampled into the ego frame from the mip level of the BEV pixel
+  size (map channels are area coverages) and agents are rasterized as oriented boxes by point-in-box
+  tests at pixel centres.
 
 Every per-pixel computation depends only on its own frame's inputs, so a batch renders exactly
 (bit-identically) the images its frames render one at a time, and the same inputs always give the
 same pixels. Rendering is not differentiable (it runs under ``torch.no_grad``).
 
-Memory: the rasters hold 6 bytes per raster pixel; a 300 m straight path at 0.2 m/px takes ~5 MB,
-a 300 m x 300 m bounding box ~14 MB. The raster is sampled by gathering from the uint8 arrays (no
-float copy of the raster is ever made, which ``grid_sample`` would need). Poses that see beyond the
-raster see its edge pixels stretched outward (border padding).
+Every trigonometric function is evaluated in float64 (or once, at construction), and blends are
+written as separate multiply/add ops, so SIMD and scalar code paths round identically.
+
+Memory: the rasters with their mip-maps hold 8 bytes per raster pixel: a 250 m curved path at
+0.2 m/px takes ~20 MB. They are sampled by gathering from the uint8 arrays (``sample_raster``; no
+float copy of a raster is made, which ``grid_sample`` would need). Poses that see beyond the raster
+see its edge pixels stretched outward (border padding).
 """
 
 from __future__ import annotations
@@ -77,7 +84,9 @@ FOG_START = 0.5  # fraction of ``far`` where the fade into the sky begins
 SKY_HORIZON, SKY_ZENITH = (0.78, 0.84, 0.90), (0.35, 0.55, 0.85)
 ASPHALT, OFFROAD = (0.34, 0.34, 0.36), (0.36, 0.43, 0.26)
 CURB, PAINT = (0.78, 0.76, 0.70), (0.96, 0.96, 0.92)
-_CHUNK_ELEMENTS = 1 << 22  # frames x agents x pixels processed at once in the agent passes
+_CHUNK_TRIPLES = 1 << 20  # (frame, agent, pixel) triples evaluated at once in the agent passes
+_NO_HIT = torch.iinfo(torch.int64).max
+MIP_LEVELS = 8  # mip-map levels of the rasters (0.2 m .. 25.6 m texels at the default resolution)
 _EMPTY = Polylines()
 
 
@@ -193,16 +202,17 @@ def pixel_rays(camera: CameraConfig) -> Tensor:
     return rays / rays.norm(dim=-1, keepdim=True)
 
 
-def ray_box_intersection(origins: Tensor, dirs: Tensor, centres: Tensor, yaw: Tensor,
+def ray_box_intersection(origins: Tensor, dirs: Tensor, centres: Tensor, heading: Tensor,
                          half_extents: Tensor) -> tuple[Tensor, Tensor]:
     """Entry distance and face of rays hitting yaw-rotated boxes (slab method), any common frame.
 
-    ``origins [..., 3]``, ``dirs [..., 3]`` (any length, t is in units of it), ``centres [..., 3]``,
-    ``yaw [...]`` (rad, about +z), ``half_extents [..., 3]`` (half length, width, height) broadcast
-    together. Returns ``t [...]`` (inf where the ray misses, or starts inside the box or beyond it) and
-    ``face [...]`` long, the entered face: 0 -x, 1 +x, 2 -y, 3 +y, 4 -z, 5 +z in box axes.
+    ``origins [..., 3]``, ``dirs [..., 3]`` (any length; t is in units of it), box ``centres [..., 3]``,
+    ``heading [..., 2]`` (cos, sin of the box yaw about +z) and ``half_extents [..., 3]`` (half length,
+    width, height) broadcast together. Returns ``t [...]`` (inf where the ray misses, starts inside the
+    box or passes behind its origin) and ``face [...]`` long, the face entered: 0 -x, 1 +x, 2 -y, 3 +y,
+    4 -z, 5 +z in box axes.
     """
-    cos, sin = torch.cos(yaw), torch.sin(yaw)
+    cos, sin = heading[..., 0], heading[..., 1]
     rel = origins - centres
     o = torch.stack([cos * rel[..., 0] + sin * rel[..., 1], -sin * rel[..., 0] + cos * rel[..., 1],
                      rel[..., 2]], -1)
@@ -210,7 +220,7 @@ def ray_box_intersection(origins: Tensor, dirs: Tensor, centres: Tensor, yaw: Te
                                             -sin * dirs[..., 0] + cos * dirs[..., 1], dirs[..., 2]), -1)
     tiny = torch.finfo(d.dtype).tiny ** 0.5
     d = torch.where(d.abs() < tiny, torch.full_like(d, tiny), d)  # parallel rays: planes at +-huge t
-    signed = torch.copysign(half_extents.expand_as(d), d)  # the slab plane entered first has sign -d
+    signed = torch.copysign(half_extents.expand_as(d), d)  # the plane entered on each axis is at -signed
     t_near = -(signed + o) / d  # [..., 3]
     t_far = (signed - o) / d
     t_enter, axis = t_near.max(dim=-1)
@@ -245,6 +255,43 @@ def sample_raster(raster: Tensor, pix: Tensor) -> Tensor:
     top = at(y0, x0) * (1 - fx) + at(y0, x1) * fx
     bottom = at(y1, x0) * (1 - fx) + at(y1, x1) * fx
     return top * (1 - fy) + bottom * fy
+
+
+def build_mipmaps(raster: Tensor, levels: int) -> list[Tensor]:
+    """Mip chain of a uint8 ``raster [Hr, Wr, C]``: level l is the 2^l x 2^l box average (rounded).
+
+    Level l pixel (i, j) covers level-0 pixels [2^l i, 2^l (i + 1)) x [2^l j, 2^l (j + 1)) (windows
+    cut by the raster edge average their in-raster pixels); at most ``levels`` levels, fewer when the
+    raster shrinks to one pixel.
+    """
+    chain = [raster]
+    while len(chain) < levels and min(chain[-1].shape[:2]) > 1:
+        x = chain[-1].permute(2, 0, 1).float().unsqueeze(0)
+        coarse = torch.nn.functional.avg_pool2d(x, 2, ceil_mode=True)[0].permute(1, 2, 0)
+        chain.append(coarse.round().to(torch.uint8).contiguous())
+    return chain
+
+
+def sample_mipmap(chain: list[Tensor], pix: Tensor, level: Tensor) -> Tensor:
+    """Trilinear sample of a mip ``chain`` at level-0 pixel coordinates ``pix [..., 2]`` (centres at +0.5).
+
+    ``level [...]`` (broadcast with pix's batch dims) is the fractional mip level log2(footprint /
+    resolution), clamped to the chain; levels floor(level) and floor(level) + 1 are blended. Returns
+    ``[..., C]`` float32 in raster units.
+    """
+    level = level.clamp(0, len(chain) - 1).expand(pix.shape[:-1])
+    low = level.floor().clamp(max=max(len(chain) - 2, 0))
+    weight = (level - low).unsqueeze(-1)
+    out = torch.empty(*pix.shape[:-1], chain[0].shape[-1])
+    for lvl in range(len(chain) - 1 if len(chain) > 1 else 1):
+        sel = low == lvl
+        if not sel.any():
+            continue
+        p = pix[sel]
+        fine = sample_raster(chain[lvl], p / 2**lvl)
+        coarse = sample_raster(chain[min(lvl + 1, len(chain) - 1)], p / 2 ** (lvl + 1))
+        out[sel] = fine + weight[sel] * (coarse - fine)
+    return out
 
 
 def _hash_unit(ix: np.ndarray, iy: np.ndarray, seed: int) -> np.ndarray:
@@ -313,7 +360,7 @@ class SceneRenderer:
         camera: the front camera (``CameraConfig``); ``far`` also sets the raster margin.
         bev: the BEV raster (``BEVConfig``).
         raster_resolution: metres per pixel of the global map raster (default 0.2). Smaller is
-            sharper and costs memory quadratically (6 bytes per raster pixel).
+            sharper and costs memory quadratically (``raster_nbytes``).
 
     Agents: ``agent_pose`` (x, y, z, yaw) is the box centre. The centre height above the ego's ground
     is z minus the ego pose's z at that frame; where that is within ``GROUND_Z_EPS`` of 0 the source
@@ -327,15 +374,22 @@ class SceneRenderer:
                              f"got {raster_resolution!r}")
         self.scene, self.camera, self.bev_config = scene, camera, bev
         self.resolution = float(raster_resolution)
-        self._build_raster(scene)
+        rgb, semantic = self._build_rasters(scene)
+        self._rgb = build_mipmaps(rgb, MIP_LEVELS)  # [Hr / 2^l, Wr / 2^l, 3] uint8 per level
+        self._semantic = build_mipmaps(semantic, MIP_LEVELS)
         self._build_agents(scene)
-        self._rays = pixel_rays(camera).reshape(-1, 3).float()  # [HW, 3] ego frame
-        self._bev_super = max(1, math.ceil(bev.resolution / self.resolution - 1e-9))
-        self._bev_samples = self._bev_grid(self._bev_super)  # [(size s)^2, 2] ego x, y
-        self._bev_centres = self._bev_grid(1)  # [size^2, 2]
+        self._build_camera(camera)
+        self._bev_pixels = self._bev_grid()  # [size^2, 2] ego x, y of the BEV pixel centres
+        self._bev_level = torch.tensor(math.log2(bev.resolution / self.resolution), dtype=torch.float32)
+
+    @property
+    def raster_nbytes(self) -> int:
+        """Bytes held by the colour and semantic rasters and their mip-maps."""
+        return sum(level.numel() for level in self._rgb + self._semantic)
 
     # ------------------------------------------------------------------ construction
-    def _build_raster(self, scene: Scene) -> None:
+    def _build_rasters(self, scene: Scene) -> tuple[Tensor, Tensor]:
+        """Colour ``[Hr, Wr, 3]`` and semantic (drivable, boundary, divider) ``[Hr, Wr, 3]`` uint8 rasters."""
         res = self.resolution
         path = scene.ego_xyyaw()[:, :2]
         margin = max(self.camera.far, self.bev_config.size * self.bev_config.resolution / math.sqrt(2)) + 5.0
@@ -349,9 +403,9 @@ class SceneRenderer:
             img = Image.new("L", (width, height), 0)
             return img, ImageDraw.Draw(img)
 
-        def to_px(line: np.ndarray) -> list[tuple[float, float]]:
-            # PIL puts integer coordinates at pixel centres; ours are at +0.5
-            return [tuple(p) for p in ((np.asarray(line) - lo) / res - 0.5).tolist()]
+        def to_px(line: np.ndarray) -> list[float]:
+            # flat x0, y0, x1, y1, ...; PIL puts integer coordinates at pixel centres, ours are at +0.5
+            return ((np.asarray(line, dtype=np.float64) - lo) / res - 0.5).ravel().tolist()
 
         drivable, draw_drivable = canvas()
         filled, holes = self._drivable_polygons(scene)
@@ -369,20 +423,21 @@ class SceneRenderer:
             for piece in dash_pieces(line):
                 draw_dashes.line(to_px(piece), fill=255, width=paint, joint="curve")
 
-        layers = [np.asarray(img, dtype=np.float32)[..., None] / 255 for img in (drivable, boundary, dashes)]
-        drv, curb, dash = layers
+        drv, curb, dash = (torch.from_numpy(np.array(img)).float() / 255 for img in (drivable, boundary, dashes))
         xs = lo[0] + (np.arange(width) + 0.5) * res
         ys = lo[1] + (np.arange(height) + 0.5) * res
         seed = _scene_seed(scene.scene_id)
-        tex = sum(w * value_noise(xs, ys, s, seed + k) for k, (s, w) in enumerate(zip(NOISE_SPACING, NOISE_WEIGHTS,
-                                                                                      strict=True)))
-        tex = tex[..., None]
-        rgb = (np.asarray(OFFROAD, np.float32) * (0.7 + 0.6 * tex) * (1 - drv)
-               + np.asarray(ASPHALT, np.float32) * (0.8 + 0.4 * tex) * drv)
-        rgb = rgb * (1 - curb) + np.asarray(CURB, np.float32) * curb
-        rgb = rgb * (1 - dash) + np.asarray(PAINT, np.float32) * dash
-        self._rgb = torch.from_numpy(np.clip(np.rint(rgb * 255), 0, 255).astype(np.uint8))  # [Hr, Wr, 3]
-        self._semantic = torch.from_numpy(np.stack([np.asarray(img) for img in (drivable, boundary, divider)], -1))
+        tex = sum(w * torch.from_numpy(value_noise(xs, ys, s, seed + k))
+                  for k, (s, w) in enumerate(zip(NOISE_SPACING, NOISE_WEIGHTS, strict=True)))  # [Hr, Wr]
+        channels = []
+        for offroad, asphalt, kerb, paint in zip(OFFROAD, ASPHALT, CURB, PAINT, strict=True):  # R, G, B
+            ground = offroad * (0.7 + 0.6 * tex)
+            value = ground + drv * (asphalt * (0.8 + 0.4 * tex) - ground)
+            value = value + curb * (kerb - value)
+            channels.append(value + dash * (paint - value))
+        rgb = torch.stack(channels, -1)  # [Hr, Wr, 3]
+        semantic = torch.from_numpy(np.stack([np.asarray(img) for img in (drivable, boundary, divider)], -1))
+        return (rgb * 255).round().clamp(0, 255).to(torch.uint8), semantic
 
     @staticmethod
     def _drivable_polygons(scene: Scene) -> tuple[list[np.ndarray], list[np.ndarray]]:
@@ -408,9 +463,10 @@ class SceneRenderer:
         height = pose[..., 2] - np.asarray(scene.ego_pose)[None, :, 2, 3]  # [A, T] centre above ego ground
         height = np.where(np.abs(height) < GROUND_Z_EPS, size[:, 2:3] / 2, height)
         valid = np.asarray(scene.agent_valid, dtype=bool) & np.isfinite(pose).all(-1)
+        yaw = np.nan_to_num(pose[..., 3])
         self._agent_xy = torch.from_numpy(np.nan_to_num(pose[..., :2] - self.origin)).float()  # [A, T, 2]
         self._agent_z = torch.from_numpy(np.nan_to_num(height)).float()  # [A, T]
-        self._agent_yaw = torch.from_numpy(np.nan_to_num(pose[..., 3])).float()  # [A, T]
+        self._agent_heading = torch.from_numpy(np.stack([np.cos(yaw), np.sin(yaw)], -1)).float()  # [A, T, 2]
         self._agent_valid = torch.from_numpy(valid)  # [A, T]
         self._agent_half = torch.from_numpy(size / 2).float()  # [A, 3]
         category = np.asarray(scene.agent_category).tolist()
@@ -418,16 +474,38 @@ class SceneRenderer:
         group = {c: k for k, name in enumerate(BEV_CHANNELS[3:]) for c in AGENT_GROUPS[name]}
         self._agent_group = torch.tensor([group[c] for c in category], dtype=torch.long)  # [A]
 
-    def _bev_grid(self, sub: int) -> Tensor:
-        """Ego x, y ``[(size sub)^2, 2]`` of the BEV (sub-)pixel centres, row-major."""
+    def _build_camera(self, camera: CameraConfig) -> None:
+        """Per-pixel constants of ``front``: rays, sky, ground hits and their mip levels."""
+        rays = pixel_rays(camera).reshape(-1, 3)  # [HW, 3] float64, ego frame
+        self._rays = rays.float()
+        self._camera_origin = torch.tensor([camera.mount_x, 0.0, camera.mount_z])
+        up = (rays[:, 2:] / 0.5).clamp(0, 1).float()
+        horizon, zenith = torch.tensor(SKY_HORIZON), torch.tensor(SKY_ZENITH)
+        self._sky = horizon + up * (zenith - horizon)  # [HW, 3]
+        v, u = torch.meshgrid(torch.arange(camera.height, dtype=torch.float64) + 0.5,
+                              torch.arange(camera.width, dtype=torch.float64) + 0.5, indexing="ij")
+        uv = torch.stack([u, v], -1).reshape(-1, 2)
+        hit, t = _ground_hits(uv, camera)
+        self._ground_pixels = ((t <= camera.far) & torch.isfinite(t)).nonzero().squeeze(-1)  # [P]
+        self._ground_local = hit[self._ground_pixels].float()  # [P, 2] ego x, y of the ground point
+        self._ground_range = t[self._ground_pixels].float()  # [P] m
+        half = torch.tensor([[0.5, 0.0], [0.0, 0.5]], dtype=torch.float64)
+        uvg = uv[self._ground_pixels]
+        du = (_ground_hits(uvg + half[0], camera)[0] - _ground_hits(uvg - half[0], camera)[0]).norm(dim=-1)
+        dv = (_ground_hits(uvg + half[1], camera)[0] - _ground_hits(uvg - half[1], camera)[0]).norm(dim=-1)
+        footprint = (du * dv).sqrt().nan_to_num(math.inf, math.inf)  # m; inf where a neighbour is sky
+        self._ground_level = torch.log2(footprint / self.resolution).clamp(0, MIP_LEVELS - 1).float()  # [P]
+
+    def _bev_grid(self) -> Tensor:
+        """Ego x, y ``[size^2, 2]`` of the BEV pixel centres, row-major."""
         size, res = self.bev_config.size, self.bev_config.resolution
-        k = torch.arange(size * sub, dtype=torch.float64)
-        offset = (size / 2 - (k + 0.5) / sub) * res
+        offset = (size / 2 - (torch.arange(size, dtype=torch.float64) + 0.5)) * res
         x, y = torch.meshgrid(offset, offset, indexing="ij")
         return torch.stack([x, y], -1).reshape(-1, 2).float()
 
     # ------------------------------------------------------------------ per-call helpers
     def _check_inputs(self, ego_xyyaw: Tensor, frame: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Validated poses as raster-relative x, y ``[N, 2]``, heading (cos, sin) ``[N, 2]``, ``frame [N]``."""
         ego = torch.as_tensor(ego_xyyaw).detach()
         frame = torch.as_tensor(frame).detach()
         if ego.ndim != 2 or ego.shape[-1] != 3:
@@ -442,32 +520,27 @@ class SceneRenderer:
             raise ValueError(f"frame values must lie in [0, {T}) (the scene's frames), got "
                              f"[{int(frame.min())}, {int(frame.max())}]")
         ego = ego.double()
-        xy = (ego[:, :2] - torch.from_numpy(self.origin)).float()  # [N, 2] relative to the raster corner
-        return xy, ego[:, 2].float(), frame.long()
+        xy = (ego[:, :2] - torch.from_numpy(self.origin)).float()
+        heading = torch.stack([torch.cos(ego[:, 2]), torch.sin(ego[:, 2])], -1).float()
+        return xy, heading, frame.long()
 
-    def _agents_in_ego(self, xy: Tensor, yaw: Tensor, frame: Tensor) -> tuple[Tensor, ...]:
-        """Agents at each pose's frame in that ego frame: centre [N, A, 3], yaw rel [N, A], valid [N, A]."""
+    def _agents_in_ego(self, xy: Tensor, heading: Tensor, frame: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Agents at each pose's frame in its ego frame: centre [N, A, 3], heading (cos, sin) [N, A, 2], valid."""
+        cos, sin = heading[:, None, 0], heading[:, None, 1]  # [N, 1]
         delta = self._agent_xy[:, frame].transpose(0, 1) - xy[:, None]  # [N, A, 2]
-        cos, sin = torch.cos(yaw)[:, None], torch.sin(yaw)[:, None]
         x = cos * delta[..., 0] + sin * delta[..., 1]
         y = -sin * delta[..., 0] + cos * delta[..., 1]
         z = self._agent_z[:, frame].transpose(0, 1)
-        rel_yaw = self._agent_yaw[:, frame].transpose(0, 1) - yaw[:, None]
-        return torch.stack([x, y, z], -1), rel_yaw, self._agent_valid[:, frame].transpose(0, 1)
+        g = self._agent_heading[:, frame].transpose(0, 1)  # [N, A, 2] global heading
+        rel = torch.stack([g[..., 0] * cos + g[..., 1] * sin, g[..., 1] * cos - g[..., 0] * sin], -1)
+        return torch.stack([x, y, z], -1), rel, self._agent_valid[:, frame].transpose(0, 1)
 
-    @staticmethod
-    def _select(keep: Tensor) -> tuple[Tensor, Tensor]:
-        """Per row of ``keep [N, A]``, the kept agent indices first in their order: idx [N, A'], ok [N, A']."""
-        count = int(keep.sum(-1).max()) if keep.numel() else 0
-        order = torch.argsort((~keep).to(torch.int8), dim=-1, stable=True)[:, :count]
-        return order, torch.gather(keep, 1, order)
-
-    def _ground_colour(self, xy: Tensor, yaw: Tensor, local: Tensor) -> Tensor:
-        """Colour raster at ego-frame ground points ``local [P, 2]`` for each pose: ``[N, P, 3]`` in [0, 1]."""
-        cos, sin = torch.cos(yaw)[:, None], torch.sin(yaw)[:, None]
+    def _to_raster(self, xy: Tensor, heading: Tensor, local: Tensor) -> Tensor:
+        """Level-0 raster pixel coordinates ``[N, P, 2]`` of ego-frame points ``local [P, 2]`` per pose."""
+        cos, sin = heading[:, :1], heading[:, 1:]
         gx = xy[:, :1] + cos * local[:, 0] - sin * local[:, 1]  # [N, P] global, raster-relative
         gy = xy[:, 1:] + sin * local[:, 0] + cos * local[:, 1]
-        return sample_raster(self._rgb, torch.stack([gx, gy], -1) / self.resolution) / 255
+        return torch.stack([gx, gy], -1) / self.resolution
 
     # ------------------------------------------------------------------ rendering
     @torch.no_grad()
@@ -477,113 +550,134 @@ class SceneRenderer:
         ``ego_xyyaw [N, 3]`` global x, y (m), yaw (rad) of the ego pose of each image; ``frame [N]`` long,
         the scene frame whose agents are drawn. The ego stands on the ground plane z = 0.
         """
-        xy, yaw, frame = self._check_inputs(ego_xyyaw, frame)
-        cam = self.camera
-        rays = self._rays  # [HW, 3]
-        origin = torch.tensor([cam.mount_x, 0.0, cam.mount_z])
-        down = rays[:, 2] < 0
-        t_ground = torch.where(down, cam.mount_z / -rays[:, 2].clamp(max=-1e-12), torch.full_like(rays[:, 0], math.inf))
-        ground = (t_ground <= cam.far).nonzero().squeeze(-1)  # pixels that see the ground, [P]
-        n, hw = len(frame), rays.shape[0]
-        sky = torch.lerp(torch.tensor(SKY_HORIZON), torch.tensor(SKY_ZENITH), (rays[:, 2:] / 0.5).clamp(0, 1))
-        colour = sky.expand(n, hw, 3).clone()  # [N, HW, 3]
+        xy, heading, frame = self._check_inputs(ego_xyyaw, frame)
+        cam, n, ground = self.camera, len(frame), self._ground_pixels
+        hw = self._rays.shape[0]
+        colour = self._sky.expand(n, hw, 3).clone()  # [N, HW, 3]
         depth = torch.full((n, hw), math.inf)  # range of the visible surface, m
-        local = origin[:2] + t_ground[ground, None] * rays[ground, :2]  # [P, 2] ego-frame ground points
-        colour[:, ground] = self._ground_colour(xy, yaw, local)
-        depth[:, ground] = t_ground[ground]
+        pix = self._to_raster(xy, heading, self._ground_local)
+        colour[:, ground] = sample_mipmap(self._rgb, pix, self._ground_level) / 255
+        depth[:, ground] = self._ground_range
         if self.scene.num_agents:
-            self._draw_boxes(colour, depth, xy, yaw, frame, origin)
-        fog = ((depth - FOG_START * cam.far) / ((1 - FOG_START) * cam.far)).clamp(0, 1).nan_to_num(1.0)
-        colour = torch.lerp(colour, sky.expand_as(colour), fog.unsqueeze(-1))  # inf depth -> pure sky
+            self._draw_boxes(colour, depth, xy, heading, frame)
+        fog = ((depth - FOG_START * cam.far) / ((1 - FOG_START) * cam.far)).clamp(0, 1).unsqueeze(-1)
+        colour = colour + fog * (self._sky - colour)
+        colour = torch.where((depth < cam.far).unsqueeze(-1), colour, self._sky)
         return colour.clamp(0, 1).transpose(1, 2).reshape(n, 3, cam.height, cam.width).contiguous()
 
-    def _draw_boxes(self, colour: Tensor, depth: Tensor, xy: Tensor, yaw: Tensor, frame: Tensor,
-                    origin: Tensor) -> None:
+    def _draw_boxes(self, colour: Tensor, depth: Tensor, xy: Tensor, heading: Tensor, frame: Tensor) -> None:
         """Overwrite ``colour [N, HW, 3]`` and ``depth [N, HW]`` where an agent box is nearer, in place."""
-        cam = self.camera
-        centre, rel_yaw, valid = self._agents_in_ego(xy, yaw, frame)
+        cam, origin, hw = self.camera, self._camera_origin, self._rays.shape[0]
+        centre, rel, valid = self._agents_in_ego(xy, heading, frame)
         radius = self._agent_half.norm(dim=-1)  # [A] bounding sphere
-        ahead = centre[..., 0] - origin[0]
-        side = centre[..., 1].abs()
-        tan_half = math.tan(math.radians(cam.hfov_deg) / 2)
-        reach = ((centre - origin).norm(dim=-1) < cam.far + radius) & (ahead > -radius)
-        in_view = side <= ahead.clamp(min=0) * tan_half + radius / math.cos(math.radians(cam.hfov_deg) / 2)
-        idx, ok = self._select(valid & reach & in_view)  # [N, A']
-        if idx.shape[1] == 0:
+        keep = valid & ((centre - origin).norm(dim=-1) < cam.far + radius)  # beyond far: all sky anyway
+        pair_frame, pair_agent = keep.nonzero(as_tuple=True)  # [Q] (frame, agent) pairs, agent-ordered
+        if len(pair_frame) == 0:
             return
-        light = torch.tensor(LIGHT_DIR)
-        light = light / light.norm()
-        chunk = max(1, _CHUNK_ELEMENTS // (idx.shape[1] * self._rays.shape[0]))
-        for lo in range(0, len(frame), chunk):
-            sl = slice(lo, lo + chunk)
-            i, k = idx[sl], ok[sl]
-            c = torch.gather(centre[sl], 1, i[..., None].expand(-1, -1, 3))  # [n, A', 3]
-            ry = torch.gather(rel_yaw[sl], 1, i)  # [n, A']
-            half = self._agent_half[i]  # [n, A', 3]
-            t, face = ray_box_intersection(origin, self._rays, c[:, :, None], ry[:, :, None], half[:, :, None])
-            t = torch.where(k[..., None], t, torch.full_like(t, math.inf))  # [n, A', HW]
-            t_min, nearest = t.min(dim=1)  # [n, HW]
-            face = torch.gather(face, 1, nearest[:, None]).squeeze(1)
-            g_yaw = ry + yaw[sl, None]  # [n, A'] global yaw
-            cos, sin = torch.cos(g_yaw), torch.sin(g_yaw)
-            lx = cos * light[0] + sin * light[1]  # light in box axes
-            ly = -sin * light[0] + cos * light[1]
-            lz = torch.full_like(lx, float(light[2]))
-            n_dot_l = torch.stack([-lx, lx, -ly, ly, -lz, lz], -1)  # [n, A', 6] per face
-            shade = AMBIENT + (1 - AMBIENT) * (1 + n_dot_l) / 2
-            shade = torch.gather(shade.flatten(1), 1, nearest * 6 + face)  # [n, HW]
-            base = self._agent_color[torch.gather(i, 1, nearest)]  # [n, HW, 3]
-            win = t_min < depth[sl]
-            colour[sl] = torch.where(win[..., None], base * shade[..., None], colour[sl])
-            depth[sl] = torch.where(win, t_min, depth[sl])
+        c, hd, half = centre[pair_frame, pair_agent], rel[pair_frame, pair_agent], self._agent_half[pair_agent]
+        rows, cols = _box_rectangles(c, hd, half, cam)  # [Q, H], [Q, W] bool
+        area = rows.sum(-1) * cols.sum(-1)
+        # best[n * HW + p] packs (range bits, pair, face) so one amin picks the nearest hit and breaks
+        # ties by the lower agent index, independently of how frames are batched
+        best = torch.full((len(frame) * hw,), _NO_HIT, dtype=torch.int64)
+        chunk = torch.div(torch.cumsum(area, 0) - area, _CHUNK_TRIPLES, rounding_mode="floor")
+        for pairs in torch.split(torch.arange(len(area)), torch.unique_consecutive(chunk, return_counts=True)[1].tolist()):
+            q, r, col = (rows[pairs, :, None] & cols[pairs, None, :]).nonzero(as_tuple=True)
+            q, p = pairs[q], r * cam.width + col  # [M] pair and pixel of each (frame, agent, pixel) triple
+            t, face = ray_box_intersection(origin, self._rays[p], c[q], hd[q], half[q])
+            key = (t.view(torch.int32).long() << 32) | (q << 3) | face
+            key = torch.where(torch.isfinite(t), key, torch.full_like(key, _NO_HIT))
+            best.scatter_reduce_(0, pair_frame[q] * hw + p, key, reduce="amin")
+        hit = (best != _NO_HIT).nonzero().squeeze(-1)
+        key = best[hit]
+        t = (key >> 32).to(torch.int32).view(torch.float32)
+        q, face = (key >> 3) & ((1 << 29) - 1), key & 7
+        n_idx, p_idx = hit // hw, hit % hw
+        nearer = t < depth[n_idx, p_idx]
+        q, face, n_idx, p_idx, t = q[nearer], face[nearer], n_idx[nearer], p_idx[nearer], t[nearer]
+        light = torch.tensor(LIGHT_DIR, dtype=torch.float64)
+        light = (light / light.norm()).float()
+        g = self._agent_heading[pair_agent[q], frame[pair_frame[q]]]  # [M', 2] global heading of the box
+        lx = g[:, 0] * light[0] + g[:, 1] * light[1]  # light in box axes
+        ly = g[:, 0] * light[1] - g[:, 1] * light[0]
+        n_dot_l = torch.stack([-lx, lx, -ly, ly, torch.full_like(lx, -light[2]), torch.full_like(lx, light[2])], -1)
+        n_dot_l = torch.gather(n_dot_l, 1, face[:, None])  # [M', 1]
+        shade = AMBIENT + (1 - AMBIENT) * (1 + n_dot_l) / 2
+        colour[n_idx, p_idx] = self._agent_color[pair_agent[q]] * shade
+        depth[n_idx, p_idx] = t
 
     @torch.no_grad()
     def bev(self, ego_xyyaw: Tensor, frame: Tensor) -> Tensor:
         """Ego-centred BEV rasters ``[N, 6, size, size]`` float32 in [0, 1], channels ``BEV_CHANNELS``.
 
         ``ego_xyyaw [N, 3]`` global x, y (m), yaw (rad); ``frame [N]`` long, the scene frame whose agents
-        are drawn. Layout: ``BEVConfig``. Map channels are area coverages; agents are drawn where a
-        pixel centre lies in the box, boxes thinner than sqrt(2) pixels widened to sqrt(2) pixels so
-        every agent covers at least one pixel.
+        are drawn. Layout: ``BEVConfig``. Map channels are area coverages over the BEV pixel (sampled
+        from the mip level of the BEV resolution); agents are drawn where a pixel centre lies in the
+        box, boxes thinner than sqrt(2) pixels widened to sqrt(2) pixels so every agent covers at least
+        one pixel.
         """
-        xy, yaw, frame = self._check_inputs(ego_xyyaw, frame)
-        size, res, sub = self.bev_config.size, self.bev_config.resolution, self._bev_super
-        n = len(frame)
-        cos, sin = torch.cos(yaw)[:, None], torch.sin(yaw)[:, None]
-        p = self._bev_samples
-        gx = xy[:, :1] + cos * p[:, 0] - sin * p[:, 1]  # [N, (size s)^2]
-        gy = xy[:, 1:] + sin * p[:, 0] + cos * p[:, 1]
-        sem = sample_raster(self._semantic, torch.stack([gx, gy], -1) / self.resolution) / 255
-        sem = sem.transpose(1, 2).reshape(n, 3, size * sub, size * sub)
-        maps = torch.nn.functional.avg_pool2d(sem, sub) if sub > 1 else sem
-        agents = torch.zeros(n, 3, size * size)
+        xy, heading, frame = self._check_inputs(ego_xyyaw, frame)
+        size, n = self.bev_config.size, len(frame)
+        pix = self._to_raster(xy, heading, self._bev_pixels)
+        maps = sample_mipmap(self._semantic, pix, self._bev_level) / 255  # [N, size^2, 3]
+        agents = torch.zeros(n, size * size, 3)
         if self.scene.num_agents:
-            self._draw_bev_agents(agents, xy, yaw, frame)
-        return torch.cat([maps, agents.reshape(n, 3, size, size)], 1).clamp(0, 1)
+            self._draw_bev_agents(agents, xy, heading, frame)
+        return torch.cat([maps, agents], -1).clamp(0, 1).transpose(1, 2).reshape(n, 6, size, size).contiguous()
 
-    def _draw_bev_agents(self, out: Tensor, xy: Tensor, yaw: Tensor, frame: Tensor) -> None:
-        """Set ``out [N, 3, size^2]`` to 1 at pixel centres inside an agent box of that group, in place."""
+    def _draw_bev_agents(self, out: Tensor, xy: Tensor, heading: Tensor, frame: Tensor) -> None:
+        """Set ``out [N, size^2, 3]`` to 1 at pixel centres inside an agent box of that group, in place."""
         res = self.bev_config.resolution
-        centre, rel_yaw, valid = self._agents_in_ego(xy, yaw, frame)
+        centre, rel, valid = self._agents_in_ego(xy, heading, frame)
         radius = self._agent_half[:, :2].norm(dim=-1)
-        reach = centre[..., :2].norm(dim=-1) < self.bev_config.size * res / math.sqrt(2) + radius + res
-        idx, ok = self._select(valid & reach)  # [N, A']
-        if idx.shape[1] == 0:
+        keep = valid & (centre[..., :2].norm(dim=-1) < self.bev_config.size * res / math.sqrt(2) + radius + res)
+        pair_frame, pair_agent = keep.nonzero(as_tuple=True)  # [Q]
+        if len(pair_frame) == 0:
             return
-        half = self._agent_half[:, :2].clamp(min=res / math.sqrt(2))  # [A, 2]
-        p = self._bev_centres  # [size^2, 2]
-        chunk = max(1, _CHUNK_ELEMENTS // (idx.shape[1] * p.shape[0]))
-        for lo in range(0, len(frame), chunk):
+        c = centre[pair_frame, pair_agent, None, :2]  # [Q, 1, 2]
+        cos, sin = rel[pair_frame, pair_agent, None, 0], rel[pair_frame, pair_agent, None, 1]  # [Q, 1]
+        half = self._agent_half[pair_agent, None, :2].clamp(min=res / math.sqrt(2))  # [Q, 1, 2]
+        p = self._bev_pixels
+        chunk = max(1, _CHUNK_TRIPLES // p.shape[0])
+        for lo in range(0, len(pair_frame), chunk):
             sl = slice(lo, lo + chunk)
-            i, k = idx[sl], ok[sl]
-            c = torch.gather(centre[sl, :, :2], 1, i[..., None].expand(-1, -1, 2))[:, :, None]  # [n, A', 1, 2]
-            ry = torch.gather(rel_yaw[sl], 1, i)[:, :, None]
-            cos, sin = torch.cos(ry), torch.sin(ry)
-            dx, dy = p[:, 0] - c[..., 0], p[:, 1] - c[..., 1]  # [n, A', size^2]
-            h = half[i][:, :, None]  # [n, A', 1, 2]
-            inside = ((cos * dx + sin * dy).abs() <= h[..., 0]) & ((-sin * dx + cos * dy).abs() <= h[..., 1])
-            inside &= k[..., None]
-            group = torch.nn.functional.one_hot(self._agent_group[i], 3).bool()  # [n, A', 3]
-            hit = (inside[:, :, None] & group[..., None]).any(dim=1)  # [n, 3, size^2]
-            out[sl] = torch.where(hit, torch.ones_like(out[sl]), out[sl])
+            dx, dy = p[:, 0] - c[sl, :, 0], p[:, 1] - c[sl, :, 1]  # [q, size^2]
+            inside = (((cos[sl] * dx + sin[sl] * dy).abs() <= half[sl, :, 0])
+                      & ((cos[sl] * dy - sin[sl] * dx).abs() <= half[sl, :, 1]))
+            q, pixel = inside.nonzero(as_tuple=True)
+            out[pair_frame[sl][q], pixel, self._agent_group[pair_agent[sl][q]]] = 1.0
 
+
+def _ground_hits(uv: Tensor, camera: CameraConfig) -> tuple[Tensor, Tensor]:
+    """Ego x, y ``[..., 2]`` and range ``[...]`` (m) where the rays through pixel coordinates ``uv [..., 2]``
+    meet the ground z = 0; inf for rays at or above the horizon. float64."""
+    f = camera.focal
+    cam = torch.stack([(uv[..., 0] - camera.width / 2) / f, (uv[..., 1] - camera.height / 2) / f,
+                       torch.ones_like(uv[..., 0])], -1)
+    rays = cam @ camera_from_ego(camera)
+    rays = rays / rays.norm(dim=-1, keepdim=True)
+    down = rays[..., 2] < -1e-9
+    t = torch.where(down, camera.mount_z / -rays[..., 2].clamp(max=-1e-9), torch.full_like(rays[..., 2], math.inf))
+    hit = torch.tensor([camera.mount_x, 0.0]) + t.unsqueeze(-1) * rays[..., :2]
+    return hit, t
+
+
+def _box_rectangles(centres: Tensor, heading: Tensor, half: Tensor, camera: CameraConfig) -> tuple[Tensor, Tensor]:
+    """Image rows ``[Q, H]`` and columns ``[Q, W]`` (bool) that may see boxes (ego frame, ``[Q, 3]`` centres,
+    ``[Q, 2]`` heading, ``[Q, 3]`` half extents): the projected corners' bounding rectangle grown by one
+    pixel; none for boxes wholly behind the camera plane, the whole image for boxes crossing it."""
+    signs = torch.tensor([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=torch.float32)
+    off = signs * half[:, None]  # [Q, 8, 3] box axes
+    cos, sin = heading[:, None, 0], heading[:, None, 1]
+    corners = centres[:, None] + torch.stack([cos * off[..., 0] - sin * off[..., 1],
+                                              sin * off[..., 0] + cos * off[..., 1], off[..., 2]], -1)
+    uv, depth = project_points(corners, camera)  # [Q, 8, 2], [Q, 8]
+    crossing = (depth <= 1e-3).any(-1, keepdim=True)  # [Q, 1]
+    behind = (depth <= 0).all(-1, keepdim=True)  # the box is convex: wholly behind the camera plane
+    lo = torch.where(crossing, -math.inf, uv.amin(1).nan_to_num(-math.inf))  # [Q, 2]
+    hi = torch.where(crossing, math.inf, uv.amax(1).nan_to_num(math.inf))
+    lo, hi = torch.where(behind, math.inf, lo), torch.where(behind, -math.inf, hi)
+    cols = torch.arange(camera.width) + 0.5  # pixel centres
+    rows = torch.arange(camera.height) + 0.5
+    return ((rows >= lo[:, 1:] - 1) & (rows <= hi[:, 1:] + 1),
+            (cols >= lo[:, :1] - 1) & (cols <= hi[:, :1] + 1))

@@ -1,31 +1,31 @@
-"""Dense safety-aware scoring of executed trajectories (paper Sec. 3.3 Eq. dense_reward; App. "More Details of
-Reward Terms"; Sec. 4 "Evaluation Metrics" for the Driving Score).
+"""Dense safety-aware scoring of executed trajectories (paper Sec. 3.3 Eq. dense_reward; appendix "More
+Details of Reward Terms"; Sec. 4 "Evaluation Metrics" for the Driving Score).
 
-All geometry is in the scene's global frame (metres); yaw is counter-clockwise from +x. A trajectory of n points
-starting at scene frame ``f`` has its point i (0-based) at scene frame ``f + 1 + i``; frames past the scene's last
-frame are clamped to it (the last logged agents and the last expert pose stand in for the unlogged future).
+All geometry is in the scene's global frame (metres); yaw is counter-clockwise from +x. A trajectory of n
+points starting at scene frame ``f`` has its point i (0-based) at scene frame ``f + 1 + i``; frames past the
+scene's last frame are clamped to it (the last logged agents and expert pose stand in for the unlogged
+future).
 
 Decisions the paper leaves open, taken once here:
 
-* Clearance saturates: phi(d) = 1 for every d >= delta_plus, so only targets within delta_plus of the ego box are
-  measured (an STRtree ``dwithin`` query, then exact distances on those pairs). Reported distances ``d_obj`` and
-  ``d_lane`` are therefore ``min(true distance, delta_plus)``; they equal a brute-force minimum wherever that is
-  below delta_plus, and both saturate otherwise.
-* The nuScenes clearance term is the *mean* of q_obj and q_lane, so its weight 2 splits into 1 + 1. This is the
-  only choice under which the step reward of a safe step equals the paper's Driving Score
-  DS = (5 q_prog + 3 q_comf + q_obj + q_lane) / 10, i.e. the training reward and the evaluation metric agree.
-* Objects whose clearance is measured are the ones checked for collision at that frame: valid cars and trucks
-  (``EVERY_FRAME_CATEGORIES``) at every frame, valid agents of other categories only where
-  ``agent_keyframe`` is True.
-* Progress when the expert stands still (its endpoint within 1e-6 m of the start): there is no direction to
-  project on, so progress means staying put: q_prog = clip(1 - |final - start| / e_max, 0, 1) (1 for a stationary
-  ego, falling linearly with the distance moved).
-* A non-terminal step with no valid reward term (every term switched off or unavailable) gets reward 0.
-* Ablation switches follow the paper's reward-component ablation (App. Table "reward components"): ``use_collision``
-  is R_col (agent contact is terminal; q_obj enters clearance / the progress gate), ``use_lane`` is R_lane (boundary
-  contact is terminal; q_lane enters clearance / the gate), ``use_quality`` is R_dq (progress, comfort and
-  centering). The measured quantities (distances, contact flags, every q) are reported whatever the switches; the
-  switches change only ``is_terminal``, ``terminal_index`` and ``reward``.
+* Clearance saturates: phi(d) = 1 for every d >= delta_plus, so only targets within delta_plus of the ego box
+  are measured exactly (STRtree candidates, then exact distances on those pairs). Reported ``d_obj`` and
+  ``d_lane`` are therefore ``min(true distance, delta_plus)``: equal to a brute-force minimum wherever that is
+  below delta_plus, both saturated otherwise.
+* The nuScenes clearance term is the *mean* of q_obj and q_lane, so its weight 2 splits into 1 + 1. This is
+  the only choice under which the reward of a safe step equals the paper's Driving Score
+  DS = (5 q_prog + 3 q_comf + q_obj + q_lane) / 10: training reward and evaluation metric agree.
+* The objects whose clearance is measured are those checked for collision at that frame: valid cars and trucks
+  (``EVERY_FRAME_CATEGORIES``) at every frame, valid agents of other categories only where ``agent_keyframe``.
+* Progress when the expert stands still (its endpoint within ``STATIONARY_TOL`` of the start) has no direction
+  to project on, so progress means staying put: q_prog = clip(1 - |final - start| / e_max, 0, 1) (1 for a
+  stationary ego, falling linearly with the distance moved).
+* A non-terminal step with no valid reward term (all switched off or unavailable) gets reward 0.
+* The ablation switches follow the paper's reward-component ablation (appendix, "More ablation studies"):
+  ``use_collision`` is R_col (agent contact is terminal; q_obj enters clearance and the progress gate),
+  ``use_lane`` is R_lane (boundary contact is terminal; q_lane enters clearance and the gate), ``use_quality``
+  is R_dq (progress, comfort, centering). Measurements (distances, contacts, every q) are reported whatever
+  the switches; they change only ``is_terminal``, ``terminal_index`` and ``reward``.
 """
 
 from __future__ import annotations
@@ -45,8 +45,8 @@ QUALITY_TERMS = ("clearance", "centering")
 
 @dataclass
 class ScorerConfig:
-    """Knobs of the dense safety-aware scorer; defaults are the paper's nuScenes setting (App. "More Details of Reward
-    Terms", App. "More Implementation Details").
+    """Knobs of the dense safety-aware scorer; defaults are the paper's nuScenes setting (appendices "More
+    Details of Reward Terms" and "More Implementation Details").
 
     Args:
         c_fail: reward of a terminal step (collision or boundary contact).
@@ -57,9 +57,10 @@ class ScorerConfig:
         dv_max: speed change (m/s) per step that drives q_comf to 0 when sustained over all n steps.
         w_prog: weight of q_prog in Eq. dense_reward.
         w_comf: weight of q_comf.
-        w_clear: weight of the quality term: clearance mean(q_obj, q_lane) on nuScenes, centering q_ctr in-house.
-        quality_term: ``"clearance"`` (nuScenes) or ``"centering"`` (in-house; clearance then only gates progress
-            when ``gate_progress``).
+        w_clear: weight of the quality term: clearance mean(q_obj, q_lane) on nuScenes, centering q_ctr
+            in-house.
+        quality_term: ``"clearance"`` (nuScenes) or ``"centering"`` (in-house; clearance then only gates
+            progress, when ``gate_progress``).
         gate_progress: in-house rule q_prog <- q_prog * min(q_obj, q_lane) over the enabled safety terms.
         centering_radius: a point enters q_ctr only when both boundaries of its nearest lane lie within this
             distance (m) of the ego centre.
@@ -96,7 +97,8 @@ class ScorerConfig:
         if not np.isfinite(self.c_fail):
             problems.append(f"c_fail must be finite, got {self.c_fail}")
         if not (0 <= self.delta_minus < self.delta_plus < np.inf):
-            problems.append(f"need 0 <= delta_minus < delta_plus < inf, got {self.delta_minus}, {self.delta_plus}")
+            problems.append(f"need 0 <= delta_minus < delta_plus < inf, got delta_minus={self.delta_minus}, "
+                            f"delta_plus={self.delta_plus}")
         for name in ("e_max", "dv_max", "centering_radius", "eps"):
             value = getattr(self, name)
             if not (0 < value < np.inf):
@@ -108,9 +110,11 @@ class ScorerConfig:
         if self.quality_term not in QUALITY_TERMS:
             problems.append(f"quality_term must be one of {QUALITY_TERMS}, got {self.quality_term!r}")
         if (self.ego_length is None) != (self.ego_width is None):
-            problems.append("ego_length and ego_width must both be set or both be None (None: the scene's ego_size)")
-        elif self.ego_length is not None and not (0 < self.ego_length < np.inf and 0 < self.ego_width < np.inf):
-            problems.append(f"ego_length and ego_width must be positive, got {self.ego_length}, {self.ego_width}")
+            problems.append("ego_length and ego_width must both be set or both be None (scene ego_size)")
+        elif self.ego_length is not None and not (0 < self.ego_length < np.inf
+                                                  and 0 < self.ego_width < np.inf):
+            problems.append(f"ego_length and ego_width must be positive, got {self.ego_length}, "
+                            f"{self.ego_width}")
         if not np.isfinite(self.ego_shift):
             problems.append(f"ego_shift must be finite, got {self.ego_shift}")
         if problems:
@@ -124,7 +128,8 @@ class ScorerConfig:
     @classmethod
     def inhouse(cls, **overrides) -> ScorerConfig:
         """In-house: the scene's ego size, no shift, centering term, progress gated by min(q_obj, q_lane)."""
-        preset = dict(ego_length=None, ego_width=None, ego_shift=0.0, quality_term="centering", gate_progress=True)
+        preset = dict(ego_length=None, ego_width=None, ego_shift=0.0, quality_term="centering",
+                      gate_progress=True)
         return cls(**{**preset, **overrides})
 
 
@@ -132,11 +137,11 @@ class ScorerConfig:
 class RewardTerms:
     """Per-trajectory reward terms, every field ``[M]``.
 
-    ``q_prog`` is the value that enters the reward (gated in-house). ``q_ctr`` is NaN where centering is not the
-    quality term or no point had both lane boundaries within ``centering_radius``. ``d_obj`` / ``d_lane`` are
-    clearances in metres capped at ``delta_plus`` (0 on contact). ``is_collision`` / ``is_lane_violation`` are
-    the geometric contacts; ``is_terminal`` counts only the enabled ones, and ``terminal_index`` is the first
-    trajectory point (0-based) of a terminal contact, -1 for none.
+    ``q_prog`` is the value that enters the reward (gated in-house). ``q_ctr`` is NaN where centering is not
+    the quality term or no point had both lane boundaries within ``centering_radius``. ``d_obj`` / ``d_lane``
+    are clearances in metres capped at ``delta_plus`` (0 on contact). ``is_collision`` / ``is_lane_violation``
+    are the geometric contacts; ``is_terminal`` counts only the enabled ones, and ``terminal_index`` is the
+    first trajectory point (0-based) of a terminal contact, -1 for none.
     """
 
     reward: np.ndarray
@@ -154,7 +159,7 @@ class RewardTerms:
 
 
 def phi(d: np.ndarray | float, delta_minus: float, delta_plus: float) -> np.ndarray:
-    """Clearance score clip((d - delta-) / (delta+ - delta-), 0, 1) (Sec. 3.3). ``d [...]`` metres -> ``[...]``."""
+    """Clearance score clip((d - delta-) / (delta+ - delta-), 0, 1) (Sec. 3.3); ``d [...]`` m -> ``[...]``."""
     if not delta_plus > delta_minus:
         raise ValueError(f"delta_plus must exceed delta_minus, got {delta_plus} <= {delta_minus}")
     return np.clip((np.asarray(d, dtype=np.float64) - delta_minus) / (delta_plus - delta_minus), 0.0, 1.0)
@@ -189,33 +194,39 @@ def box_polygons(xyyaw: np.ndarray, length, width, shift: float = 0.0) -> np.nda
     return shapely.polygons(ring).reshape(corners.shape[:-2])
 
 
-def clearance(queries: np.ndarray, tree: shapely.STRtree | None, max_distance: float) -> tuple[np.ndarray, np.ndarray]:
+def clearance(queries: np.ndarray, tree: shapely.STRtree | None,
+              max_distance: float) -> tuple[np.ndarray, np.ndarray]:
     """Contact and capped clearance of each query geometry to the geometries of ``tree``.
 
     ``queries [N]`` shapely geometries; ``tree`` an STRtree of targets (``None``: no targets). Returns
     ``is_contact [N]`` (the query intersects some target; touching counts) and ``distance [N]`` =
-    min(min distance to any target, ``max_distance``) in the geometries' units (0 on contact). Only pairs within
-    ``max_distance`` are measured exactly (STRtree ``dwithin`` query).
+    min(distance to the nearest target, ``max_distance``) in the geometries' units (0 on contact). Only pairs
+    within ``max_distance`` can matter, so the tree returns the pairs whose bounding boxes come within
+    ``max_distance`` of each other (a superset of those pairs) and only these are measured exactly. This beats
+    a ``dwithin`` predicate query plus the same distances, which measures most pairs twice (whole
+    ``SceneScorer.score`` on the benchmarks/bench_scoring.py scene: 11.4 vs 12.8 ms, best of 25).
     """
     queries = np.asarray(queries, dtype=object).reshape(-1)
     is_contact = np.zeros(len(queries), dtype=bool)
     distance = np.full(len(queries), float(max_distance))
     if tree is None or len(tree) == 0 or len(queries) == 0:
         return is_contact, distance
-    q, t = tree.query(queries, predicate="dwithin", distance=max_distance)  # (P,), (P,)
+    reach = shapely.bounds(queries) + np.array([-1.0, -1.0, 1.0, 1.0]) * max_distance  # (N, 4)
+    q, t = tree.query(shapely.box(*reach.T))  # (P,), (P,) bounding-box candidates
     targets = tree.geometries.take(t)
     np.logical_or.at(is_contact, q, shapely.intersects(queries[q], targets))
-    np.minimum.at(distance, q, shapely.distance(queries[q], targets))
+    np.minimum.at(distance, q, np.minimum(shapely.distance(queries[q], targets), max_distance))
     return is_contact, distance
 
 
-def progress_score(final_xy: np.ndarray, start_xy: np.ndarray, expert_xy: np.ndarray, e_max: float) -> np.ndarray:
+def progress_score(final_xy: np.ndarray, start_xy: np.ndarray, expert_xy: np.ndarray,
+                   e_max: float) -> np.ndarray:
     """Raw progress q_prog = clip(e_prog / e_max, 0, 1) (Sec. 3.3), ungated.
 
-    ``final_xy``, ``start_xy``, ``expert_xy`` ``[..., 2]`` global metres: the trajectory's last point, its start and
-    the logged ego position at the same horizon. e_prog is the projection of final - start on the unit direction
-    start -> expert. If the expert endpoint lies within ``STATIONARY_TOL`` of the start the score is
-    clip(1 - |final - start| / e_max, 0, 1) (see the module docstring). Returns ``[...]``.
+    ``final_xy``, ``start_xy``, ``expert_xy`` ``[..., 2]`` global metres: the trajectory's last point, its
+    start and the logged ego position at the same horizon. e_prog is the projection of final - start on the
+    unit direction start -> expert. If the expert endpoint lies within ``STATIONARY_TOL`` of the start the
+    score is clip(1 - |final - start| / e_max, 0, 1) (see the module docstring). Returns ``[...]``.
     """
     moved = np.asarray(final_xy, dtype=np.float64) - start_xy
     expert = np.asarray(expert_xy, dtype=np.float64) - start_xy
@@ -230,22 +241,26 @@ def comfort_score(xy: np.ndarray, start_xy: np.ndarray, start_speed: np.ndarray,
                   dv_max: float) -> np.ndarray:
     """Comfort q_comf = clip(1 - sum_i |v_i - v_{i-1}| / (n dv_max), 0, 1) (Sec. 3.3).
 
-    ``xy [..., n, 2]`` trajectory points (m) one frame apart at ``frame_rate`` Hz, ``start_xy [..., 2]`` the point
-    before them, ``start_speed [...]`` (m/s) is v_0; v_i is the speed between consecutive points. Returns ``[...]``.
+    ``xy [..., n, 2]`` trajectory points (m) one frame apart at ``frame_rate`` Hz, ``start_xy [..., 2]`` the
+    point before them, ``start_speed [...]`` (m/s) is v_0; v_i is the speed between consecutive points.
+    Returns ``[...]``.
     """
     xy = np.asarray(xy, dtype=np.float64)
-    path = np.concatenate([np.asarray(start_xy, dtype=np.float64)[..., None, :], xy], axis=-2)  # (..., n+1, 2)
+    start_xy = np.asarray(start_xy, dtype=np.float64)[..., None, :]  # (..., 1, 2)
+    path = np.concatenate([start_xy, xy], axis=-2)  # (..., n+1, 2)
     speed = np.linalg.norm(np.diff(path, axis=-2), axis=-1) * frame_rate  # (..., n) v_1..v_n
-    speed = np.concatenate([np.asarray(start_speed, dtype=np.float64)[..., None], speed], axis=-1)  # v_0..v_n
+    v0 = np.asarray(start_speed, dtype=np.float64)[..., None]  # (..., 1)
+    speed = np.concatenate([v0, speed], axis=-1)  # (..., n+1) v_0..v_n
     jerk = np.abs(np.diff(speed, axis=-1)).sum(axis=-1)
     return np.clip(1.0 - jerk / (xy.shape[-2] * dv_max), 0.0, 1.0)
 
 
-def centering_score(d_left: np.ndarray, d_right: np.ndarray, is_valid: np.ndarray, eps: float = 1e-12) -> np.ndarray:
+def centering_score(d_left: np.ndarray, d_right: np.ndarray, is_valid: np.ndarray,
+                    eps: float = 1e-12) -> np.ndarray:
     """Lane centering q_ctr = mean_i (1 - |d_l - d_r| / (d_l + d_r + eps)) over valid points (Sec. 3.3).
 
-    ``d_left``, ``d_right`` ``[..., n]`` distances (m) from the ego centre to its lane's left / right boundary;
-    ``is_valid [..., n]`` marks the points that count. Returns ``[...]``, NaN where no point is valid.
+    ``d_left``, ``d_right`` ``[..., n]`` distances (m) from the ego centre to its lane's left / right
+    boundary; ``is_valid [..., n]`` marks the points that count. Returns ``[...]``, NaN where none is valid.
     """
     per_point = 1.0 - np.abs(d_left - d_right) / (d_left + d_right + eps)
     count = is_valid.sum(axis=-1)
@@ -255,7 +270,7 @@ def centering_score(d_left: np.ndarray, d_right: np.ndarray, is_valid: np.ndarra
 
 
 def dense_reward(q: np.ndarray, w: np.ndarray, is_terminal: np.ndarray, c_fail: float) -> np.ndarray:
-    """Step reward of Eq. dense_reward: c_fail on terminal, else sum_m w_m q_m / sum_m w_m over valid terms.
+    """Step reward of Eq. dense_reward: c_fail if terminal, else sum_m w_m q_m / sum_m w_m over valid terms.
 
     ``q [..., m]`` term scores in [0, 1], NaN where a term is unavailable (dropped, the rest renormalised);
     ``w [m]`` non-negative weights; ``is_terminal [...]``. A step with no valid (positive-weight) term gets 0.
@@ -278,7 +293,8 @@ def driving_score(q_prog: np.ndarray, q_comf: np.ndarray, q_obj: np.ndarray, q_l
     All arguments broadcast to a common ``[...]``; ``is_safe`` is True where there was no collision or lane
     violation. Returns ``[...]``.
     """
-    quality = (5.0 * np.asarray(q_prog) + 3.0 * np.asarray(q_comf) + np.asarray(q_obj) + np.asarray(q_lane)) / 10.0
+    quality = (5.0 * np.asarray(q_prog) + 3.0 * np.asarray(q_comf) + np.asarray(q_obj)
+               + np.asarray(q_lane)) / 10.0
     return np.where(np.asarray(is_safe, dtype=bool), quality, 0.0)
 
 
@@ -293,11 +309,11 @@ def _polylines(scene: Scene, layer: str) -> np.ndarray:
 class SceneScorer:
     """Scores executed trajectories against one scene's agents and map (Eq. dense_reward).
 
-    Construction validates the scene and precomputes, per frame, the polygons of the agents checked at that
-    frame (valid ``EVERY_FRAME_CATEGORIES`` agents always, other valid agents at their keyframes) in one STRtree
-    per frame, an STRtree of the ``boundary`` polylines, and (for centering) the lane centerlines with their
-    left / right boundaries. ``score`` is then vectorised over any number of trajectories with their own start
-    frames (candidates and sessions flattened into M).
+    Construction validates the scene and precomputes the polygons of the agents checked at each frame (valid
+    ``EVERY_FRAME_CATEGORIES`` agents always, other valid agents at their keyframes) in one STRtree per frame,
+    an STRtree of the ``boundary`` polylines, and one of the lane centerlines (with their left / right
+    boundaries) for centering. ``score`` is then vectorised over any number of trajectories, each with its own
+    start frame (candidates and sessions flattened into M).
     """
 
     def __init__(self, scene: Scene, config: ScorerConfig | None = None):
@@ -327,25 +343,28 @@ class SceneScorer:
 
         boundary = _polylines(scene, "boundary")
         self.boundary_tree = shapely.STRtree(boundary) if len(boundary) else None
-        self.lane_centerline = _polylines(scene, "lane_centerline")
+        centerline = _polylines(scene, "lane_centerline")
+        self.centerline_tree = shapely.STRtree(centerline) if len(centerline) else None
         self.lane_left = _polylines(scene, "lane_left")
         self.lane_right = _polylines(scene, "lane_right")
-        self.centerline_tree = shapely.STRtree(self.lane_centerline) if len(self.lane_centerline) else None
 
     def _check_inputs(self, traj, start_frame, start_xyyaw, start_speed):
         traj = np.asarray(traj, dtype=np.float64)
         if traj.ndim != 3 or traj.shape[-1] != 3 or traj.shape[1] < 1:
-            raise ValueError(f"traj must have shape [M, n >= 1, 3] (global x, y, yaw), got {list(traj.shape)}")
+            raise ValueError(f"traj must have shape [M, n >= 1, 3] (global x, y, yaw), "
+                             f"got {list(traj.shape)}")
         M = traj.shape[0]
         start_frame = np.asarray(start_frame)
         if not np.issubdtype(start_frame.dtype, np.integer):
             raise ValueError(f"start_frame must be integer frame indices, got dtype {start_frame.dtype}")
-        start_frame = np.broadcast_to(start_frame, (M,)).astype(np.int64) if start_frame.ndim == 0 else start_frame
+        if start_frame.ndim == 0:
+            start_frame = np.full(M, start_frame, dtype=np.int64)
         if start_frame.shape != (M,):
-            raise ValueError(f"start_frame must be an int or have shape [M={M}], got {list(start_frame.shape)}")
+            raise ValueError(f"start_frame must be an int or have shape [M={M}], "
+                             f"got {list(start_frame.shape)}")
         if M and (start_frame.min() < 0 or start_frame.max() >= self.num_frames):
-            raise ValueError(f"start_frame must lie in [0, {self.num_frames - 1}] (the scene's frames), got "
-                             f"[{start_frame.min()}, {start_frame.max()}]")
+            raise ValueError(f"start_frame must lie in [0, {self.num_frames - 1}] (the scene's frames), "
+                             f"got [{start_frame.min()}, {start_frame.max()}]")
         start_xyyaw = np.asarray(start_xyyaw, dtype=np.float64)
         if start_xyyaw.shape != (M, 3):
             raise ValueError(f"start_xyyaw must have shape [M={M}, 3], got {list(start_xyyaw.shape)}")
@@ -360,7 +379,8 @@ class SceneScorer:
         return traj, start_frame, start_xyyaw, start_speed
 
     def _agent_clearance(self, ego: np.ndarray, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Contact and capped clearance ``[P]`` of ego polygons ``[P]`` to the agents checked at ``frame [P]``."""
+        """Contact and capped clearance ``[P]`` of ego polygons ``[P]`` to the agents checked at ``frame [P]``
+        (one vectorised tree query per distinct frame)."""
         is_contact = np.zeros(len(ego), dtype=bool)
         distance = np.full(len(ego), self.config.delta_plus)
         for f in np.unique(frame):
@@ -369,7 +389,7 @@ class SceneScorer:
         return is_contact, distance
 
     def _lane_sides(self, centre: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Distances ``[P]`` from points ``[P, 2]`` to the left / right boundary of the lane nearest each point."""
+        """Distances ``[P]`` from points ``[P, 2]`` to the left / right boundaries of their nearest lanes."""
         points = shapely.points(centre)
         _, lane = self.centerline_tree.query_nearest(points, all_matches=False)  # (P,) one lane per point
         return shapely.distance(points, self.lane_left[lane]), shapely.distance(points, self.lane_right[lane])
@@ -389,7 +409,8 @@ class SceneScorer:
             RewardTerms with every field ``[M]``.
         """
         cfg = self.config
-        traj, start_frame, start_xyyaw, start_speed = self._check_inputs(traj, start_frame, start_xyyaw, start_speed)
+        traj, start_frame, start_xyyaw, start_speed = self._check_inputs(traj, start_frame, start_xyyaw,
+                                                                         start_speed)
         M, n, _ = traj.shape
         frame = np.minimum(start_frame[:, None] + 1 + np.arange(n), self.num_frames - 1)  # (M, n)
         ego = box_polygons(traj, self.ego_length, self.ego_width, cfg.ego_shift).reshape(-1)  # (M*n,)
@@ -398,7 +419,8 @@ class SceneScorer:
         lane_contact, lane_dist = clearance(ego, self.boundary_tree, cfg.delta_plus)
         obj_contact, lane_contact = obj_contact.reshape(M, n), lane_contact.reshape(M, n)  # (M, n)
         d_obj, d_lane = obj_dist.reshape(M, n).min(axis=1), lane_dist.reshape(M, n).min(axis=1)  # (M,)
-        q_obj, q_lane = phi(d_obj, cfg.delta_minus, cfg.delta_plus), phi(d_lane, cfg.delta_minus, cfg.delta_plus)
+        q_obj = phi(d_obj, cfg.delta_minus, cfg.delta_plus)
+        q_lane = phi(d_lane, cfg.delta_minus, cfg.delta_plus)
 
         terminal_pt = (obj_contact & cfg.use_collision) | (lane_contact & cfg.use_lane)  # (M, n)
         is_terminal = terminal_pt.any(axis=1)
@@ -416,7 +438,8 @@ class SceneScorer:
             centre = traj[..., :2] + cfg.ego_shift * heading  # (M, n, 2) ego box centre
             d_left, d_right = self._lane_sides(centre.reshape(-1, 2))
             is_valid = (d_left <= cfg.centering_radius) & (d_right <= cfg.centering_radius)
-            q_ctr = centering_score(d_left.reshape(M, n), d_right.reshape(M, n), is_valid.reshape(M, n), cfg.eps)
+            q_ctr = centering_score(d_left.reshape(M, n), d_right.reshape(M, n), is_valid.reshape(M, n),
+                                    cfg.eps)
 
         terms, weights = [], []
         if cfg.use_quality:
@@ -430,7 +453,7 @@ class SceneScorer:
             weights.append(cfg.w_clear)
         q = np.stack(terms, axis=-1) if terms else np.full((M, 0), np.nan)  # (M, m)
         reward = dense_reward(q, np.asarray(weights, dtype=np.float64), is_terminal, cfg.c_fail)
-        return RewardTerms(reward=reward, q_obj=q_obj, q_lane=q_lane, q_prog=q_prog, q_comf=q_comf, q_ctr=q_ctr,
-                           d_obj=d_obj, d_lane=d_lane, is_collision=obj_contact.any(axis=1),
+        return RewardTerms(reward=reward, q_obj=q_obj, q_lane=q_lane, q_prog=q_prog, q_comf=q_comf,
+                           q_ctr=q_ctr, d_obj=d_obj, d_lane=d_lane, is_collision=obj_contact.any(axis=1),
                            is_lane_violation=lane_contact.any(axis=1), is_terminal=is_terminal,
                            terminal_index=terminal_index)

@@ -36,7 +36,8 @@ def _synth(args: argparse.Namespace) -> int:
 def _convert_nuscenes(args: argparse.Namespace) -> int:
     from roxdrive.scenes.nuscenes import convert
 
-    convert(args.dataroot, version=args.version, out=args.out, workers=args.workers)
+    convert(args.dataroot, version=args.version, out=args.out, workers=args.workers,
+            map_radius_m=args.map_radius, command_threshold_m=args.command_threshold)
     return 0
 
 
@@ -60,9 +61,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--version", default="v1.0-trainval", choices=["v1.0-trainval", "v1.0-mini"])
     p.add_argument("--out", required=True)
     p.add_argument("--workers", type=int, default=4)
+    p.add_argument("--map-radius", type=float, default=80.0, help="metres of map kept around the ego path")
+    p.add_argument("--command-threshold", type=float, default=2.0,
+                   help="lateral offset (m) 3 s ahead beyond which the driving command is left/right")
     p.set_defaults(fn=_convert_nuscenes)
     args = parser.parse_args(argv)
-    return args.fn(args)
+    try:
+        return args.fn(args)
+    except ValueError as err:  # SceneError, NuScenesError and bad arguments carry a message naming the file
+        print(f"error: {err}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

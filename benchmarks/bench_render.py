@@ -1,0 +1,99 @@
+"""Throughput of ``roxdrive.render.SceneRenderer`` on a 20 s, 12 Hz scene with 30 agents.
+
+Builds a gently curving two-lane road (drivable ring, boundaries, divider) with the ego driving its
+right lane at 12 m/s, 24 vehicles and 6 pedestrians/cyclists moving along it, then times the
+construction of a ``SceneRenderer`` and ``front()`` / ``bev()`` at the default configs in batches of
+48 frames over the whole scene. Run: ``python benchmarks/bench_render.py [--threads 2]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+
+from roxdrive.render import SceneRenderer
+from roxdrive.scenes import Polylines, Scene
+
+
+def curved_road(s: np.ndarray, offset: float) -> np.ndarray:
+    """Global x, y, yaw ``[len(s), 3]`` at arc length ``s`` (m) and lateral ``offset`` (m, left > 0)."""
+    yaw = 0.004 * s  # constant curvature: 0.004 1/m (250 m radius)
+    x = np.sin(yaw) / 0.004 - offset * np.sin(yaw)
+    y = (1 - np.cos(yaw)) / 0.004 + offset * np.cos(yaw)
+    return np.stack([x, y, yaw], -1)
+
+
+def bench_scene(seconds: float = 20.0, rate: float = 12.0, num_agents: int = 30, seed: int = 0) -> Scene:
+    """A 20 s scene on ``curved_road`` with ``num_agents`` agents (4 of 5 vehicles, the rest VRUs)."""
+    rng = np.random.default_rng(seed)
+    T = int(seconds * rate)
+    ts = np.arange(T) / rate
+    ego = curved_road(12.0 * ts, -1.75)
+    pose = np.tile(np.eye(4), (T, 1, 1))
+    pose[:, 0, 0], pose[:, 0, 1] = np.cos(ego[:, 2]), -np.sin(ego[:, 2])
+    pose[:, 1, 0], pose[:, 1, 1] = np.sin(ego[:, 2]), np.cos(ego[:, 2])
+    pose[:, :2, 3] = ego[:, :2]
+    s_road = np.linspace(-60.0, 420.0, 481)
+    edges = [curved_road(s_road, off)[:, :2] for off in (-3.5, 3.5)]
+    categories, sizes, poses = [], [], []
+    for a in range(num_agents):
+        vehicle = a < num_agents * 4 // 5
+        cat = rng.choice(["car", "car", "truck", "bus"]) if vehicle else rng.choice(["pedestrian", "cyclist"])
+        size = {"car": (4.5, 1.9, 1.6), "truck": (8.0, 2.5, 3.4), "bus": (11.0, 2.9, 3.2),
+                "pedestrian": (0.6, 0.6, 1.8), "cyclist": (1.8, 0.6, 1.7)}[cat]
+        lane = rng.choice([-1.75, 1.75]) if vehicle else rng.choice([-5.0, 5.0])
+        speed = rng.uniform(8.0, 14.0) if vehicle else rng.uniform(0.8, 4.0)
+        direction = 1.0 if lane < 0 else -1.0
+        xyyaw = curved_road(rng.uniform(0.0, 300.0) + direction * speed * ts, lane)
+        xyyaw[:, 2] += 0.0 if direction > 0 else np.pi
+        poses.append(np.concatenate([xyyaw[:, :2], np.zeros((T, 1)), xyyaw[:, 2:]], -1))
+        categories.append(cat)
+        sizes.append(size)
+    valid = np.ones((num_agents, T), bool)
+    road_map = {
+        "boundary": Polylines.from_list(edges),
+        "divider": Polylines.from_list([curved_road(s_road, 0.0)[:, :2]]),
+        "lane_centerline": Polylines.from_list([curved_road(s_road, -1.75)[:, :2],
+                                                curved_road(s_road, 1.75)[::-1, :2]]),
+        "drivable": Polylines.from_list([np.concatenate([edges[0], edges[1][::-1], edges[0][:1]])]),
+    }
+    return Scene(scene_id="bench", split="train", source="synthetic", frame_rate=rate, timestamps=ts,
+                 ego_pose=pose, ego_size=np.array([4.5, 1.9, 1.6], np.float32), command=np.ones(T, np.int8),
+                 agent_id=np.array([f"a{i}" for i in range(num_agents)]), agent_category=np.array(categories),
+                 agent_size=np.array(sizes, np.float32), agent_pose=np.stack(poses), agent_valid=valid,
+                 agent_keyframe=valid.copy(), map=road_map)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--threads", type=int, default=2, help="torch intra-op threads (default 2)")
+    parser.add_argument("--batch", type=int, default=48, help="frames per render call (default 48)")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    scene = bench_scene()
+    start, cpu = time.perf_counter(), time.process_time()
+    renderer = SceneRenderer(scene)
+    build, build_cpu = time.perf_counter() - start, time.process_time() - cpu
+    h, w = renderer.raster_hw
+    print(f"scene: {scene.num_frames} frames, {scene.num_agents} agents; raster {h}x{w} px "
+          f"({renderer.raster_nbytes / 2**20:.1f} MiB with mip-maps); SceneRenderer construction "
+          f"{build * 1e3:.0f} ms wall, {build_cpu * 1e3:.0f} ms CPU")
+    ego = torch.from_numpy(scene.ego_xyyaw())
+    frames = torch.arange(scene.num_frames)
+    for name in ("front", "bev"):
+        render = getattr(renderer, name)
+        render(ego[: args.batch], frames[: args.batch])  # warm-up
+        start, cpu = time.perf_counter(), time.process_time()
+        for lo in range(0, scene.num_frames, args.batch):
+            out = render(ego[lo : lo + args.batch], frames[lo : lo + args.batch])
+        seconds, cpu = time.perf_counter() - start, time.process_time() - cpu
+        # CPU time (all threads) is the figure to trust on a shared machine, where wall time waits
+        print(f"{name}: {scene.num_frames / seconds:7.1f} frames/s wall, {cpu / scene.num_frames * 1e3:5.2f} "
+              f"CPU-ms/frame (batches of {args.batch}, output {list(out.shape[1:])}, {args.threads} threads)")
+
+
+if __name__ == "__main__":
+    main()

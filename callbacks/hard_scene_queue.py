@@ -1,0 +1,149 @@
+"""HardSceneQueue: scenes where no valid rollout succeeded, replayed with expert-guided revision (paper
+Sec. "Hard-Scene Revision", Eq. hard_revision_loss; Algorithm 1 lines "if no valid rollout ... add xi to
+D_hard"; appendix "More Implementation Details": queue size 4, revision every four updates, at most 10 steps
+per hard scene, alpha 1.0, gradient clipping 30.0).
+
+Decisions taken here, once:
+
+* The safety-progress criterion is judged on RAW outcomes, not the shaped reward: a rollout succeeds iff it
+  had no terminal event (collision or boundary contact) and its mean raw progress ``q_prog`` over its valid
+  steps is at least ``min_progress`` (0.5: half of ``e_max`` of progress toward the expert endpoint per
+  step). A scene is hard iff none of its VALID rollouts (faithful and not failed: the ``keep`` mask) succeeds;
+  a scene with no valid rollout at all is therefore hard too (its expert log is still a safe target).
+* The queue is first-in first-out with ``size`` slots; a scene already queued (same scene id and start
+  frame) is not queued twice; admitting into a full queue evicts the oldest scene.
+* A revision consumes the queue: every queued scene is revised once, then the queue is emptied (a scene
+  that stays hard is admitted again by a later rollout).
+* "At most 10 steps per hard scene": a hard scene contributes the logged (expert) states of its first
+  ``max_steps_per_scene`` decision steps, frames ``start + l * decision_frames`` (only those with a full
+  history and a full expert future), each an imitation sample (observation + expert future) for L_hard.
+* The queue holds scene ids and start frames only; the samples are re-read through the DataModule's
+  training dataset when a revision runs, so ``state_dict`` is small and a resumed run continues with the
+  same queue. Under DDP each rank keeps its own queue (its scenes stay on it); the checkpoint holds rank 0's.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+from typing import Any
+
+import lightning as L
+from torch import Tensor
+
+from datamodules.batches import ImitationBatch
+from datamodules.driving import collate, imitation_item
+
+
+def is_hard_scene(is_terminal: Tensor, progress: Tensor, keep: Tensor, min_progress: float = 0.5) -> Tensor:
+    """Admission rule: no valid rollout meets the safety-progress criterion (see the module docstring).
+
+    Args:
+        is_terminal: ``[B, G]`` bool, the rollout hit a terminal event (raw collision or boundary contact).
+        progress: ``[B, G]`` mean raw ``q_prog`` over the rollout's valid steps, in [0, 1].
+        keep: ``[B, G]`` bool, the valid rollouts (faithful and not failed).
+        min_progress: the progress a successful rollout needs.
+
+    Returns:
+        ``[B]`` bool, the scenes to queue.
+    """
+    if not (is_terminal.shape == progress.shape == keep.shape) or is_terminal.dim() != 2:
+        raise ValueError(f"is_terminal, progress and keep must share a [B, G] shape, got {list(is_terminal.shape)}, "
+                         f"{list(progress.shape)}, {list(keep.shape)}")
+    is_success = keep & ~is_terminal & (progress >= min_progress)  # (B, G)
+    return ~is_success.any(-1)
+
+
+@dataclass(frozen=True)
+class HardScene:
+    """A queued scene: its id and the frame its rollout started from."""
+
+    scene_id: str
+    start_frame: int
+
+
+class HardSceneQueue(L.Callback):
+    """The hard-scene queue D_hard and its revision schedule; the GRPO module finds it by type.
+
+    Args:
+        size: queue slots (paper 4).
+        every_n_updates: a revision runs after every this many RL updates (paper 4).
+        max_steps_per_scene: logged decision states revised per hard scene (paper 10).
+        alpha: weight of L_hard (paper 1.0).
+        gradient_clip: gradient-norm clipping of the revision step (paper 30.0).
+        min_progress: the safety-progress criterion's mean-``q_prog`` threshold (see the module docstring).
+    """
+
+    def __init__(self, size: int = 4, every_n_updates: int = 4, max_steps_per_scene: int = 10, alpha: float = 1.0,
+                 gradient_clip: float = 30.0, min_progress: float = 0.5):
+        super().__init__()
+        problems = [f"{name}={value}: must be >= 1" for name, value in
+                    (("size", size), ("every_n_updates", every_n_updates), ("max_steps_per_scene", max_steps_per_scene))
+                    if value < 1]
+        if alpha < 0 or not gradient_clip > 0:
+            problems.append(f"alpha={alpha} must be >= 0 and gradient_clip={gradient_clip} > 0")
+        if not 0 <= min_progress <= 1:
+            problems.append(f"min_progress={min_progress}: must lie in [0, 1]")
+        if problems:
+            raise ValueError("HardSceneQueue: " + "; ".join(problems))
+        self.size, self.every_n_updates, self.max_steps_per_scene = size, every_n_updates, max_steps_per_scene
+        self.alpha, self.gradient_clip, self.min_progress = float(alpha), float(gradient_clip), float(min_progress)
+        self.queue: deque[HardScene] = deque(maxlen=size)
+        self.admitted = 0
+        self.revisions = 0
+
+    def __len__(self) -> int:
+        return len(self.queue)
+
+    def admit(self, scene_id: list[str], start_frame: Tensor, is_hard: Tensor) -> int:
+        """Queue the scenes flagged ``is_hard [B]``; returns how many entered (duplicates do not)."""
+        entered = 0
+        for sid, start, hard in zip(scene_id, start_frame.tolist(), is_hard.tolist(), strict=True):
+            scene = HardScene(sid, int(start))
+            if hard and scene not in self.queue:
+                self.queue.append(scene)
+                entered += 1
+        self.admitted += entered
+        return entered
+
+    def is_due(self, update: int) -> bool:
+        """A revision runs after update ``update`` (1-based count of RL updates) every ``every_n_updates``."""
+        return update > 0 and update % self.every_n_updates == 0
+
+    def revision_frames(self, start_frame: int, num_frames: int, decision_frames: int, before: int,
+                        future_frames: int) -> list[int]:
+        """Logged decision frames revised for one hard scene: ``start + l * decision_frames`` for
+        ``l < max_steps_per_scene`` with ``before`` history frames and ``future_frames`` expert frames."""
+        frames = [start_frame + step * decision_frames for step in range(self.max_steps_per_scene)]
+        return [t for t in frames if t - before >= 0 and t + future_frames <= num_frames - 1]
+
+    def pop_batch(self, datamodule: Any, decision_frames: int) -> ImitationBatch | None:
+        """Empty the queue into one imitation batch of logged states (None when there is nothing to revise).
+
+        ``datamodule`` is the running ``DrivingDataModule``; its training dataset re-reads the scenes and its
+        history / future settings shape the samples (they must match the planner's).
+        """
+        dataset = datamodule.train_dataset
+        entries = {entry.scene_id: entry for entry, _ in dataset.windows}
+        missing = [h.scene_id for h in self.queue if h.scene_id not in entries]
+        if missing:
+            raise ValueError(f"hard scenes {missing} are not in the training split of {datamodule.root}; the queue "
+                             "was saved with another dataset")
+        before = (datamodule.history_frames - 1) * datamodule.history_stride
+        items = [imitation_item(dataset.store, entries[h.scene_id], t, datamodule)
+                 for h in self.queue
+                 for t in self.revision_frames(h.start_frame, entries[h.scene_id].num_frames, decision_frames,
+                                               before, datamodule.future_frames)]
+        self.queue.clear()
+        if not items:
+            return None
+        self.revisions += 1
+        return collate(items)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"queue": [[h.scene_id, h.start_frame] for h in self.queue], "admitted": self.admitted,
+                "revisions": self.revisions}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self.queue = deque((HardScene(str(sid), int(start)) for sid, start in state_dict["queue"]), maxlen=self.size)
+        self.admitted, self.revisions = int(state_dict["admitted"]), int(state_dict["revisions"])

@@ -1,0 +1,141 @@
+"""Closed-loop evaluation stage: ``python train.py test --config configs/eval.yaml`` (paper Sec. "Experiments":
+evaluation metrics, Tables 3-4).
+
+``ClosedLoopEvalModule.test_step`` runs a ``ClosedLoopEvaluator`` on each ``ClosedLoopBatch``; at the end of the
+test epoch it logs the closed-loop metrics, prints the table, writes it as ``closed_loop.csv`` / ``closed_loop.md``
+into the logger's folder and logs BEV pictures of a few rollouts (PNG files there, and to wandb).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+import lightning as L
+from lightning.pytorch.loggers import WandbLogger
+from lightning.pytorch.utilities import rank_zero_only
+
+from datamodules.batches import ClosedLoopBatch
+from roxdrive.evaluation import PRESETS, ClosedLoopEvaluator, format_table, rollout_pictures, write_table
+from roxdrive.planner import ConstantVelocityPlanner, Planner
+from roxdrive.scoring import ScorerConfig
+from roxdrive.world_model import EmbeddedWorldModel, SessionWorldModel
+
+CONSTANT_VELOCITY = "constant_velocity"
+
+
+class ClosedLoopEvalModule(L.LightningModule):
+    """Evaluates one planner in closed loop against a world model on the DataModule's ``closed_loop`` test split.
+
+    Args:
+        planner: a ``pretrain`` or ``grpo`` stage checkpoint (rebuilt with ``roxdrive.stages.pretrain.load_planner``)
+            or ``constant_velocity`` for the ``ConstantVelocityPlanner`` baseline.
+        preset: ``embedded`` (4 steps x 12 frames = 4 s, the default), ``nuscenes`` (2 x 24) or ``inhouse``
+            (10 x 8); sets ``steps`` and ``chunk_frames`` unless those are given.
+        steps: decision steps L (overrides the preset).
+        chunk_frames: frames per step (overrides the preset; must equal a given world model's).
+        scorer: scorer preset, ``nuscenes`` (clearance column) or ``inhouse`` (centering column, gated progress).
+        world_model: any ``SessionWorldModel`` (subclass mode); None builds the ``EmbeddedWorldModel`` with the
+            DataModule's camera and history window, ``chunk_frames`` and ``unfaithful_prob``.
+        unfaithful_prob: action-following error probability of the default embedded world model.
+        group_size: sessions per scene (1: each scene is one episode).
+        select: ``argmax`` (greedy, the paper's evaluation) or ``sample``; temperature: of ``sample``.
+        bev_images: BEV pictures of the first scenes' rollouts to log.
+        name: the table row's name (default: ``constant_velocity`` or the checkpoint's path).
+        seed: seed of sampling and of the embedded model's error draws.
+
+    The DataModule must have ``task: closed_loop`` and ``rollout_frames >= steps * chunk_frames``.
+    """
+
+    def __init__(self, planner: str = "runs/pretrain/checkpoints/last.ckpt",
+                 preset: Literal["embedded", "nuscenes", "inhouse"] = "embedded", steps: int | None = None,
+                 chunk_frames: int | None = None, scorer: Literal["nuscenes", "inhouse"] = "nuscenes",
+                 world_model: SessionWorldModel | None = None, unfaithful_prob: float = 0.0, group_size: int = 1,
+                 select: Literal["argmax", "sample"] = "argmax", temperature: float = 1.0, bev_images: int = 4,
+                 name: str | None = None, seed: int = 0):
+        super().__init__()
+        problems = []
+        if preset not in PRESETS:
+            problems.append(f"preset={preset!r}: choose one of {sorted(PRESETS)}")
+        if scorer not in ("nuscenes", "inhouse"):
+            problems.append(f"scorer={scorer!r}: choose 'nuscenes' or 'inhouse'")
+        default_steps, default_chunk = PRESETS.get(preset, (1, 1))
+        self.steps = steps if steps is not None else default_steps
+        self.chunk_frames = chunk_frames if chunk_frames is not None else default_chunk
+        if world_model is not None and chunk_frames is None:
+            self.chunk_frames = world_model.chunk_frames
+        if world_model is not None and world_model.chunk_frames != self.chunk_frames:
+            problems.append(f"chunk_frames={self.chunk_frames} but the world model generates "
+                            f"{world_model.chunk_frames} frames per step")
+        if self.steps < 1 or self.chunk_frames < 1 or group_size < 1:
+            problems.append(f"steps={self.steps}, chunk_frames={self.chunk_frames} and group_size={group_size} "
+                            "must be >= 1")
+        if problems:
+            raise ValueError("ClosedLoopEvalModule:\n  " + "\n  ".join(problems))
+        self.planner_source = planner
+        self.planner = self._load_planner(planner)
+        self.scorer_config = ScorerConfig.nuscenes() if scorer == "nuscenes" else ScorerConfig.inhouse()
+        self.world_model = world_model
+        self.unfaithful_prob, self.group_size = unfaithful_prob, group_size
+        self.select, self.temperature, self.seed = select, temperature, seed
+        self.bev_images = bev_images
+        self.row_name = name if name is not None else planner
+        self.evaluator: ClosedLoopEvaluator | None = None
+        self._pictures: list = []
+
+    def _load_planner(self, planner: str) -> Planner:
+        if planner == CONSTANT_VELOCITY:
+            return ConstantVelocityPlanner(horizon=max(36, self.chunk_frames))
+        from roxdrive.stages.pretrain import load_planner
+
+        return load_planner(planner)
+
+    def setup(self, stage: str) -> None:
+        dm = self.trainer.datamodule
+        problems = []
+        if getattr(dm, "task", "closed_loop") != "closed_loop":
+            problems.append(f"data.task={dm.task!r}: closed-loop evaluation needs task: closed_loop")
+        if getattr(dm, "rollout_frames", self.steps * self.chunk_frames) < self.steps * self.chunk_frames:
+            problems.append(f"data.rollout_frames={dm.rollout_frames} < steps x chunk_frames = "
+                            f"{self.steps} x {self.chunk_frames}; raise rollout_frames")
+        if problems:
+            raise ValueError("ClosedLoopEvalModule:\n  " + "\n  ".join(problems))
+        history_frames, history_stride = dm.history_frames, dm.history_stride
+        if self.world_model is None:
+            self.world_model = EmbeddedWorldModel(
+                dm.camera_config(), chunk_frames=self.chunk_frames, unfaithful_prob=self.unfaithful_prob,
+                frame_rate=dm.frame_rate, context_frames=(history_frames - 1) * history_stride + 1, seed=self.seed)
+        self.evaluator = ClosedLoopEvaluator(self.world_model, self.steps, self.scorer_config, self.group_size,
+                                             self.select, self.temperature, history_frames, history_stride,
+                                             self.seed)
+        self.metrics = self.evaluator.metrics
+
+    def test_step(self, batch: ClosedLoopBatch, batch_idx: int) -> None:
+        record = self.evaluator(self.planner, batch.scenes, batch.start_frame.cpu())
+        if len(self._pictures) < self.bev_images:
+            size = (self.scorer_config.ego_length or 4.084, self.scorer_config.ego_width or 1.85)
+            self._pictures += rollout_pictures(record, batch.scenes, self.bev_images - len(self._pictures), size)
+
+    def on_test_epoch_end(self) -> None:
+        values = {k: v.float() for k, v in self.metrics.compute().items()}
+        self.log_dict(values)
+        self._report({k: float(v) for k, v in values.items()})
+        self.metrics.reset()
+        self._pictures = []
+
+    @rank_zero_only
+    def _report(self, values: dict[str, float]) -> None:
+        folder = Path(self.trainer.log_dir or self.trainer.default_root_dir)
+        rows = {self.row_name: values}
+        print(f"\nClosed-loop evaluation ({self.steps} steps x {self.chunk_frames} frames, {self.select}):")
+        print(format_table(rows, "planner"))
+        for path in write_table(rows, folder, "closed_loop", "planner"):
+            print(f"wrote {path}")
+        bev = folder / "bev"
+        bev.mkdir(parents=True, exist_ok=True)
+        for i, (_, image) in enumerate(self._pictures):
+            image.save(bev / f"rollout_{i}.png")
+        for logger in self.loggers:
+            if isinstance(logger, WandbLogger) and self._pictures:
+                logger.log_image("closed_loop/bev", [img for _, img in self._pictures],
+                                 caption=[c for c, _ in self._pictures])

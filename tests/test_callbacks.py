@@ -1,0 +1,132 @@
+"""AVFEFilter eligibility and retention rules (a stand-in estimator replaces the AVFE), and the HardSceneQueue's
+admission rule, revision cadence, revision samples and state round trip."""
+
+import pytest
+import torch
+from factories import RATE, arc_scene
+
+from callbacks import AVFEFilter, HardScene, HardSceneQueue, avfe_eligible, is_hard_scene
+from datamodules import DrivingDataModule, ImitationBatch
+from roxdrive.scenes import write_index, write_scene
+
+
+# ------------------------------------------------------------------------------------------- AVFE filter
+def straight(speed: float, frames: int) -> torch.Tensor:
+    """``[frames, 3]`` ego-frame poses driving straight at ``speed`` m/s."""
+    x = speed * torch.arange(1, frames + 1, dtype=torch.float64) / RATE
+    return torch.stack([x, torch.zeros_like(x), torch.zeros_like(x)], -1)
+
+
+def test_eligibility_needs_a_consumed_generated_frame_and_speed_above_threshold():
+    commanded = torch.stack([straight(5.0, 4), straight(5.0, 4), straight(0.6, 4), straight(0.61, 4),
+                             straight(5.0, 4)])
+    commanded[4, 2:] = float("nan")  # ended after two frames: the NaN rows are ignored
+    consumed = torch.tensor([True, False, True, True, True])
+    executed = torch.tensor([4, 4, 4, 4, 2])
+    assert avfe_eligible(consumed, commanded, executed, RATE, 0.6).tolist() == [True, False, False, True, True]
+    slow_start = straight(5.0, 4)
+    slow_start[0, 0] = 0.04  # the first step moves 0.04 m in 1/12 s = 0.48 m/s
+    assert not avfe_eligible(torch.tensor([True]), slow_start[None], torch.tensor([4]), RATE, 0.6).item()
+
+
+@pytest.fixture(scope="module")
+def rollouts():
+    """One scene, five rollouts of 6 frames: commanded poses, marker videos (pixel = session / 10), flags."""
+    local = torch.stack([straight(5.0, 6), straight(5.0, 6), straight(5.0, 6), straight(0.3, 6), straight(5.0, 6)])
+    local[4, 3:] = float("nan")  # session 4 stopped at a terminal event after three frames
+    video = torch.arange(5, dtype=torch.float32).view(5, 1, 1, 1, 1).expand(5, 7, 3, 8, 16).clone() / 10
+    return dict(video=video[None], commanded=local[None], frames_executed=torch.tensor([[6, 6, 6, 6, 3]]),
+                consumed_generated=torch.tensor([[True, True, False, True, True]]),
+                is_session_failed=torch.zeros(1, 5, dtype=torch.bool))
+
+
+def marker_estimator(local, calls, offset_session=None):
+    """Stand-in AVFE: reads the session id from the marker pixel and returns its commanded poses (session
+    ``offset_session`` read 2 m off to the left)."""
+
+    def estimate(video, steps, generator):
+        ids = (video[:, 0, 0, 0, 0] * 10).round().long()
+        calls.append((ids.tolist(), video.shape[1]))
+        out = local[ids, : video.shape[1] - 1].clone()
+        out[ids == offset_session, :, 1] += 2.0
+        return out.float()
+
+    return estimate
+
+
+def test_filter_keeps_ineligible_and_thresholds_eligible_rollouts(rollouts):
+    calls = []
+    estimator = marker_estimator(rollouts["commanded"][0], calls, offset_session=1)
+    result = AVFEFilter.from_estimator(estimator, eta=0.75).faithful_mask(**rollouts)
+    assert result.is_eligible.tolist() == [[True, True, False, False, True]]
+    assert result.is_faithful.tolist() == [[True, False, True, True, True]]  # 2 (no WM frame) and 3 (slow) kept
+    assert result.score[0, 0].item() == pytest.approx(0.0, abs=1e-6) and result.score[0, 1] > 0.75
+    assert torch.isnan(result.score[0, 2]) and torch.isnan(result.score[0, 3])
+    # one AVFE batch per rollout length: the full rollouts read 1 + 6 frames, the stopped one 1 + 3
+    assert sorted(calls) == [([0, 1], 7), ([4], 4)]
+
+
+def test_failed_sessions_are_not_sent_to_the_avfe(rollouts):
+    calls = []
+    failed = dict(rollouts, is_session_failed=torch.tensor([[True, False, False, False, False]]))
+    result = AVFEFilter.from_estimator(marker_estimator(rollouts["commanded"][0], calls)).faithful_mask(**failed)
+    assert all(0 not in ids for ids, _ in calls) and not result.is_eligible[0, 0]
+
+
+def test_filter_without_estimator_and_bad_knobs_fail_clearly(rollouts):
+    with pytest.raises(RuntimeError, match="from_estimator"):
+        AVFEFilter().faithful_mask(**rollouts)
+    with pytest.raises(ValueError, match="eta"):
+        AVFEFilter(eta=0.0)
+
+
+# ---------------------------------------------------------------------------------------- hard scenes
+def test_admission_rule_on_raw_outcomes():
+    is_terminal = torch.tensor([[True, False, False], [False, False, False], [True, True, True], [False, False, True]])
+    progress = torch.tensor([[0.9, 0.4, 0.6], [0.2, 0.3, 0.49], [0.9, 0.9, 0.9], [0.8, 0.9, 0.9]])
+    keep = torch.tensor([[True, True, True], [True, True, True], [True, True, True], [False, False, True]])
+    # scene 0: rollout 2 is safe with progress 0.6; scene 1: all too slow; scene 2: all crash;
+    # scene 3: its successful rollouts are unfaithful, the kept one crashed
+    assert is_hard_scene(is_terminal, progress, keep, min_progress=0.5).tolist() == [False, True, True, True]
+
+
+def test_queue_is_fifo_without_duplicates_and_revises_every_n_updates():
+    queue = HardSceneQueue(size=2, every_n_updates=4)
+    assert queue.admit(["a", "b"], torch.tensor([8, 8]), torch.tensor([True, False])) == 1
+    assert queue.admit(["a", "c"], torch.tensor([8, 8]), torch.tensor([True, True])) == 1  # "a" already queued
+    assert queue.admit(["a"], torch.tensor([20]), torch.tensor([True])) == 1  # another start frame: another entry
+    assert list(queue.queue) == [HardScene("c", 8), HardScene("a", 20)]  # the oldest was evicted
+    assert [u for u in range(13) if queue.is_due(u)] == [4, 8, 12]
+
+
+def test_revision_frames_respect_history_future_and_step_cap():
+    queue = HardSceneQueue(max_steps_per_scene=10)
+    frames = queue.revision_frames(start_frame=8, num_frames=80, decision_frames=6, before=8, future_frames=24)
+    assert frames == [8, 14, 20, 26, 32, 38, 44, 50]  # 56 + 24 > 79: no full expert future
+    assert HardSceneQueue(max_steps_per_scene=3).revision_frames(8, 80, 6, 8, 24) == [8, 14, 20]
+
+
+def test_pop_batch_rereads_logged_states_and_state_round_trip(tmp_path):
+    for i in range(2):
+        write_scene(arc_scene(f"s{i}", "train"), tmp_path / f"s{i}.npz")
+    write_scene(arc_scene("v0", "val"), tmp_path / "v0.npz")
+    write_index(tmp_path)
+    dm = DrivingDataModule(source="scenes", root=str(tmp_path), task="closed_loop", num_workers=0, image_height=16,
+                           image_width=32, future_frames=24, rollout_frames=24)
+    queue = HardSceneQueue(size=4, max_steps_per_scene=2)
+    queue.admit(["s1", "s0"], torch.tensor([8, 14]), torch.tensor([True, True]))
+
+    restored = HardSceneQueue(size=4, max_steps_per_scene=2)
+    restored.load_state_dict(queue.state_dict())
+    assert list(restored.queue) == list(queue.queue) and restored.admitted == 2
+
+    batch = restored.pop_batch(dm, decision_frames=12)
+    assert isinstance(batch, ImitationBatch) and len(restored) == 0 and restored.revisions == 1
+    assert batch.scene_id == ["s1", "s1", "s0", "s0"] and batch.frame.tolist() == [8, 20, 14, 26]
+    assert batch.frames.shape == (4, 3, 1, 3, 16, 32) and batch.future.shape == (4, 24, 3)
+    torch.testing.assert_close(batch.speed, torch.full((4,), 6.0), atol=0.01, rtol=0)  # the logged ego state
+    assert restored.pop_batch(dm, decision_frames=12) is None
+
+    queue.load_state_dict({"queue": [["nope", 8]], "admitted": 1, "revisions": 0})
+    with pytest.raises(ValueError, match="not in the training split"):
+        queue.pop_batch(dm, decision_frames=12)

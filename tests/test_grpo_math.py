@@ -1,0 +1,121 @@
+"""roxdrive.grpo against independent computations: hand numbers, brute-force sums, the analytic REINFORCE
+gradient of a two-anchor toy policy."""
+
+import math
+
+import pytest
+import torch
+
+from roxdrive import grpo
+
+
+def test_discounted_returns_hand_numbers():
+    rewards = torch.tensor([[[1.0, 0.5, -5.0], [0.2, float("nan"), 9.0]]], dtype=torch.float64)  # (1, 2, 3)
+    valid = torch.tensor([[[True, True, True], [True, False, False]]])
+    returns = grpo.discounted_returns(rewards, valid, gamma=0.9)
+    assert returns.shape == (1, 2)
+    assert returns[0, 0].item() == pytest.approx(1.0 + 0.9 * 0.5 + 0.81 * -5.0)
+    assert returns[0, 1].item() == pytest.approx(0.2)  # the NaN of a step not taken is ignored
+
+
+def test_group_advantages_hand_numbers_all_equal_and_singleton():
+    returns = torch.tensor([[1.0, 2.0, 3.0, 100.0],     # last rollout dropped (unfaithful)
+                            [0.7, 0.7, 0.7, 0.7],       # all equal: no signal
+                            [5.0, 1.0, 2.0, 3.0],       # one kept rollout: skipped
+                            [0.0, 0.0, 0.0, 10.0]], dtype=torch.float64)  # clipping at A_max
+    keep = torch.tensor([[True, True, True, False], [True] * 4, [True, False, False, False], [True] * 4])
+    out = grpo.group_advantages(returns, keep, a_max=1.5, eps=1e-12)
+    sigma = math.sqrt(2.0 / 3.0)  # population std of {1, 2, 3}
+    assert out.advantage[0].tolist() == pytest.approx([-1 / sigma, 0.0, 1 / sigma, 0.0])
+    assert out.advantage[1].tolist() == [0.0] * 4
+    assert out.advantage[2].tolist() == [0.0] * 4
+    # {0, 0, 0, 10}: mean 2.5, std sqrt(18.75); (10 - 2.5) / 4.33 = 1.73 -> clipped to 1.5
+    assert out.advantage[3].tolist() == pytest.approx([-2.5 / math.sqrt(18.75)] * 3 + [1.5])
+    assert out.is_zero_std_group.tolist() == [False, True, False, False]
+    assert out.is_skipped_group.tolist() == [False, False, True, False]
+
+
+def test_all_equal_group_in_float32_gives_exact_zeros_not_noise():
+    returns = torch.full((1, 6), 0.1, dtype=torch.float32) + torch.tensor([0, 1e-8, 0, -1e-8, 0, 0])
+    out = grpo.group_advantages(returns, torch.ones(1, 6, dtype=torch.bool))
+    assert out.is_zero_std_group.item() and out.advantage.abs().max().item() == 0.0
+
+
+def test_rollout_logprob_and_masked_mean():
+    logp = torch.tensor([[-1.0, -2.0, -30.0], [-0.5, -0.5, -0.5]])
+    valid = torch.tensor([[True, True, False], [False, False, False]])
+    assert grpo.rollout_logprob(logp, valid).tolist() == [-1.5, 0.0]
+
+
+def test_selected_logprob_matches_softmax():
+    logits = torch.tensor([[0.0, math.log(3.0)]])  # p = (1/4, 3/4)
+    assert grpo.selected_logprob(logits, torch.tensor([1])).item() == pytest.approx(math.log(0.75))
+    with pytest.raises(ValueError, match="index"):
+        grpo.selected_logprob(logits, torch.tensor([2]))
+
+
+def test_cl_grpo_gradient_equals_analytic_reinforce_on_two_anchor_policy():
+    """Policy pi(k) = softmax(theta) over K = 2 anchors, shared by every state. Two scenes:
+    scene 0 keeps 3 rollouts, scene 1 keeps 1 (skipped). d/dtheta log pi(k) = onehot(k) - p."""
+    theta = torch.tensor([0.3, -0.4], dtype=torch.float64, requires_grad=True)
+    actions = torch.tensor([[[0, 1], [1, 1], [0, 0]], [[1, 0], [0, 0], [1, 1]]])  # (B=2, G=3, L=2)
+    valid = torch.tensor([[[True, True], [True, False], [True, True]], [[True, True]] * 3])
+    keep = torch.tensor([[True, True, True], [True, False, False]])
+    adv = torch.tensor([[1.0, -0.5, 2.0], [3.0, 0.0, 0.0]], dtype=torch.float64)
+    logits = theta.expand(2, 3, 2, 2)
+    logp = grpo.selected_logprob(logits, actions)
+    loss = grpo.cl_grpo_loss(adv, grpo.rollout_logprob(logp, valid), keep)
+    (grad,) = torch.autograd.grad(loss, theta)
+
+    p = torch.softmax(theta.detach(), 0)
+    expected = torch.zeros(2, dtype=torch.float64)
+    for g in range(3):  # scene 0 only; the skipped scene contributes nothing
+        steps = [s for s in range(2) if valid[0, g, s]]
+        score = sum(torch.nn.functional.one_hot(actions[0, g, s], 2).double() - p for s in steps) / len(steps)
+        expected -= adv[0, g] * score / 3
+    assert torch.allclose(grad, expected)
+
+
+def test_cl_grpo_loss_all_skipped_is_differentiable_zero():
+    theta = torch.zeros(2, requires_grad=True)
+    mean_logp = torch.log_softmax(theta, 0)[None, :].expand(3, 2)
+    loss = grpo.cl_grpo_loss(torch.ones(3, 2), mean_logp, torch.tensor([[True, False]] * 3))
+    loss.backward()
+    assert loss.item() == 0.0 and theta.grad.abs().sum().item() == 0.0
+
+
+def test_categorical_kl_and_entropy_vs_brute_force():
+    torch.manual_seed(0)
+    p_logits, q_logits = torch.randn(5, 7, dtype=torch.float64), torch.randn(5, 7, dtype=torch.float64)
+    kl, ent = grpo.categorical_kl(p_logits, q_logits), grpo.categorical_entropy(p_logits)
+    for i in range(5):
+        zp = sum(math.exp(v) for v in p_logits[i].tolist())
+        zq = sum(math.exp(v) for v in q_logits[i].tolist())
+        p = [math.exp(v) / zp for v in p_logits[i].tolist()]
+        q = [math.exp(v) / zq for v in q_logits[i].tolist()]
+        assert kl[i].item() == pytest.approx(sum(a * math.log(a / b) for a, b in zip(p, q, strict=True)), rel=1e-10)
+        assert ent[i].item() == pytest.approx(-sum(a * math.log(a) for a in p), rel=1e-10)
+    assert (grpo.categorical_kl(torch.randn(100, 9) * 5, torch.randn(100, 9) * 5) >= -1e-6).all()
+    assert grpo.categorical_kl(p_logits, p_logits + 2.0).abs().max().item() < 1e-12  # same distribution
+    assert grpo.categorical_entropy(torch.zeros(4)).item() == pytest.approx(math.log(4))
+
+
+def test_regularization_averages_steps_then_rollouts_then_scenes():
+    per_step = torch.tensor([[[1.0, 3.0], [5.0, 100.0], [7.0, 7.0]],
+                             [[2.0, 2.0], [4.0, 4.0], [9.0, 9.0]],
+                             [[50.0, 50.0], [0.0, 0.0], [0.0, 0.0]]])  # (B=3, G=3, L=2)
+    valid = torch.tensor([[[True, True], [True, False], [True, True]]] * 3)
+    keep = torch.tensor([[True, True, False], [True, True, True], [True, False, False]])
+    # scene 0: mean(2, 5) = 3.5; scene 1: mean(2, 4, 9) = 5; scene 2 skipped
+    assert grpo.regularization(per_step, valid, keep).item() == pytest.approx((3.5 + 5.0) / 2)
+
+
+def test_total_loss_and_bad_arguments():
+    assert grpo.total_loss(torch.tensor(1.0), torch.tensor(2.0), torch.tensor(3.0), beta=0.4, lam=0.1).item() \
+        == pytest.approx(1.0 + 0.8 - 0.3)
+    with pytest.raises(ValueError, match="gamma"):
+        grpo.discounted_returns(torch.zeros(1, 2), torch.ones(1, 2, dtype=torch.bool), gamma=0.0)
+    with pytest.raises(ValueError, match="keep"):
+        grpo.group_advantages(torch.zeros(2, 3), torch.ones(2, 4, dtype=torch.bool))
+    with pytest.raises(ValueError, match="valid"):
+        grpo.rollout_logprob(torch.zeros(2, 3), torch.ones(2, 3))
