@@ -101,7 +101,7 @@ def test_deterministic_per_seed():
         other = b.to_arrays()[key]
         assert value.dtype == other.dtype and value.tobytes() == other.tobytes(), key
     c = syn.generate_scene(4, 5, "val")
-    assert not np.array_equal(a.ego_pose, c.ego_pose) or a.scene_id != c.scene_id
+    assert not np.array_equal(a.ego_pose, c.ego_pose)
 
 
 def test_mix_covers_road_types_categories_and_hard_share(mix):

@@ -155,8 +155,9 @@ class Planner(HyperparametersMixin, nn.Module, ABC):
 class CameraPlanner(Planner):
     """A small camera planner, TransFuser-like in spirit: frames + ego status -> feature -> per-anchor heads.
 
-    The history frames of every camera are stacked on channels (early fusion) and encoded by a strided
-    CNN pooled to a 4 x 8 grid (so it keeps where things are); the ego status (speed, acceleration,
+    The history frames of every camera are stacked on channels (early fusion) and encoded by a CNN (a
+    4 x 4 stride-4 patchify stem, then stride-2 3 x 3 stages) pooled to a 4 x 8 grid (so it keeps where
+    things are); the ego status (speed, acceleration,
     one-hot driving command) joins through an MLP. Each anchor is embedded from its own (x, y, yaw)
     sequence; a per-anchor query ``GELU(LN(scene + anchor))`` feeds the two heads: the anchor-selection
     head (one logit per anchor) and the offset regression head (n x 3 offsets added to the anchor,
@@ -167,13 +168,13 @@ class CameraPlanner(Planner):
         horizon: n points per trajectory (36 = 3 s at 12 Hz; the data's ``future_frames``).
         history_frames: T_h frames per observation (the data's ``history_frames``).
         cameras: C cameras per frame (the data's ``len(cameras)``).
-        channels: output channels of the stride-2 conv stages.
+        channels: output channels of the stem, then of each stride-2 stage.
         hidden_dim: width d of the scene feature, the anchor embedding and the per-anchor query.
         speed_scale: m/s that maps to 1 in the status input; accel_scale: m/s^2 likewise.
     """
 
     def __init__(self, num_anchors: int = 128, horizon: int = 36, history_frames: int = 3, cameras: int = 1,
-                 channels: tuple[int, ...] = (16, 32, 64, 64), hidden_dim: int = 128, speed_scale: float = 10.0,
+                 channels: tuple[int, ...] = (32, 64, 64), hidden_dim: int = 128, speed_scale: float = 10.0,
                  accel_scale: float = 3.0):
         super().__init__(num_anchors, horizon)
         self.save_hyperparameters()
@@ -182,9 +183,11 @@ class CameraPlanner(Planner):
                              "cameras must be >= 1")
         self.history_frames, self.cameras = history_frames, cameras
         self.speed_scale, self.accel_scale = speed_scale, accel_scale
-        layers: list[nn.Module] = []
         c_in = history_frames * cameras * 3
-        for c_out in channels:
+        layers: list[nn.Module] = [nn.Conv2d(c_in, channels[0], 4, stride=4), nn.GroupNorm(min(8, channels[0]),
+                                                                                           channels[0]), nn.GELU()]
+        c_in = channels[0]
+        for c_out in channels[1:]:
             layers += [nn.Conv2d(c_in, c_out, 3, stride=2, padding=1), nn.GroupNorm(min(8, c_out), c_out), nn.GELU()]
             c_in = c_out
         layers += [nn.AdaptiveAvgPool2d((4, 8)), nn.Flatten(), nn.Linear(c_in * 32, hidden_dim), nn.GELU()]

@@ -61,6 +61,7 @@ ADMIT_CLEARANCE_M = 0.35  # distance (m) an agent must keep from the expert box 
 AGENT_GAP_M = 0.1  # distance (m) admitted agents keep from each other
 HARD_FRACTION = 0.3  # share of hard scenes (narrower gaps, closer crossings, denser traffic)
 MIN_DURATION_S = 20.0
+FRAME_RATE = 12.0  # Hz of the scenes ``generate_dataset`` writes
 MAX_ATTEMPTS = 40
 PASS_MARGIN_S = 1.5  # a driver passes a crossing walker/cyclist only if it is clear this long before it arrives
 MAP_STEP_M = 0.5  # spacing of lane and boundary polylines
@@ -435,7 +436,7 @@ def _speed_profile(T: int, dt: float, v_cruise: float, rng: np.random.Generator,
     if brake:
         t = np.arange(T) * dt
         t_b, hold = rng.uniform(2.0, 0.6 * T * dt), rng.uniform(1.5, 5.0)
-        v_low = 0.0 if rng.random() < (0.3 if hard else 0.1) else v_cruise * rng.uniform(0.25, 0.6)
+        v_low = 0.0 if rng.random() < (0.15 if hard else 0.05) else v_cruise * rng.uniform(0.25, 0.6)
         rate = rng.uniform(2.5, 4.0) if hard else rng.uniform(1.5, 3.0)
         t_low = t_b + (v_cruise - v_low) / rate
         down = v_cruise - rate * (t - t_b)
@@ -536,7 +537,7 @@ class _Builder:
         route = road.paths[0]
         ego_p = _IDM(a=rng.uniform(1.2, 1.8), b=2.0, th=1.4, s0=2.5, b_max=6.0)
         v_ego_des = min(road.v_road * rng.uniform(0.9, 1.05), 15.0)
-        v0 = 0.0 if rng.random() < 0.05 else v_ego_des * rng.uniform(0.6, 1.0)
+        v0 = 0.0 if rng.random() < 0.03 else v_ego_des * rng.uniform(0.6, 1.0)
         v0 = min(v0, float(np.interp(road.ego_s0, route.s, route.v_env)))
         # Yielded crossings: walkers/cyclists ahead on the route that start before the ego arrives.
         for _ in range(1 + int(rng.random() < 0.3) if hard else int(rng.random() < 0.35)):
@@ -554,7 +555,7 @@ class _Builder:
             if not self.admit(track):
                 return None
             self._add_crossing_obstacles(track, vru_path, skip_route=False)
-        if road.stop_s is not None and rng.random() < 0.3:  # red light at the junction
+        if road.stop_s is not None and rng.random() < 0.2:  # red light at the junction
             t_release = (road.stop_s - road.ego_s0) / max(v0, 4.0) + rng.uniform(2.0, 9.0)
             active = self.t < t_release
             for k in road.entering:
@@ -771,7 +772,7 @@ def _check_common(seed: int, duration_s: float) -> None:
         raise ValueError(f"duration_s must be >= {MIN_DURATION_S} s, got {duration_s}")
 
 
-def generate_scene(seed: int, index: int, split: str, duration_s: float = 20.0, frame_rate: float = 12.0) -> Scene:
+def generate_scene(seed: int, index: int, split: str, duration_s: float = 20.0, frame_rate: float = FRAME_RATE) -> Scene:
     """One synthetic scene, deterministic in ``(seed, index)``; ``duration_s`` (s) at ``frame_rate`` (Hz) gives
     ``T = round(duration_s * frame_rate)`` frames. Attempts use sub-seeds ``(seed, index, attempt)`` until the
     expert is safe (module doc); RuntimeError if none of ``MAX_ATTEMPTS`` is."""
@@ -810,7 +811,7 @@ def generate_dataset(out: str | Path, num_scenes: int, seed: int = 0, duration_s
     if not isinstance(num_scenes, (int, np.integer)) or num_scenes < 1:
         raise ValueError(f"num_scenes must be a positive integer, got {num_scenes!r}")
     out = Path(out)
-    T = int(round(duration_s * 12.0))
+    T = int(round(duration_s * FRAME_RATE))
     paths = []
     for index in range(num_scenes):
         path = out / "scenes" / f"{scene_id(seed, index)}.npz"
@@ -820,7 +821,8 @@ def generate_dataset(out: str | Path, num_scenes: int, seed: int = 0, duration_s
                     raise ValueError(f"{path} has {len(data['timestamps'])} frames, duration_s={duration_s} needs "
                                      f"{T}; generate into a fresh out folder")
         else:
-            write_scene(generate_scene(seed, index, scene_split(seed, index, fractions), duration_s), path)
+            split = scene_split(seed, index, fractions)
+            write_scene(generate_scene(seed, index, split, duration_s, FRAME_RATE), path)
         paths.append(path)
     write_index(out)
     return paths

@@ -1,0 +1,40 @@
+# Stage 0: imitation pre-training of the built-in camera planner on the embedded synthetic world
+# (paper Alg. 1 line 1; App. "More Implementation Details": anchor-selection + offset regression heads).
+#   python train.py fit --config configs/pretrain.yaml        # ~10 min on 2 CPU cores
+#   python train.py validate --config configs/pretrain.yaml --ckpt_path runs/pretrain/checkpoints/last.ckpt
+# The vocabulary (K = num_anchors) is k-means-built from the training split into runs/pretrain/vocabulary.npz on
+# first use; the checkpoint is runs/pretrain/checkpoints/last.ckpt (read by configs/grpo.yaml and configs/eval.yaml).
+model:
+  class_path: roxdrive.stages.pretrain.PlannerPretrainModule
+  init_args:
+    planner:
+      class_path: roxdrive.planner.CameraPlanner
+      init_args:
+        num_anchors: 128
+        horizon: 36            # = data future_frames (3 s at 12 Hz)
+        history_frames: 3      # = data history_frames
+        cameras: 1
+    vocabulary: runs/pretrain/vocabulary.npz
+    lr: 2.0e-3
+data:
+  class_path: datamodules.DrivingDataModule
+  init_args:
+    source: synthetic
+    root: data/synthetic
+    task: imitation
+    batch_size: 32
+    num_workers: 2
+    scene_cache: 64            # keep every scene's renderer per worker (building one takes ~2 s)
+trainer:
+  accelerator: cpu
+  devices: 1
+  max_epochs: 6
+  log_every_n_steps: 10
+  logger:
+    class_path: lightning.pytorch.loggers.WandbLogger
+    init_args: {project: roxdrive, name: pretrain, save_dir: runs/pretrain, offline: true}
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args: {dirpath: runs/pretrain/checkpoints, save_last: true, save_top_k: 1, monitor: val/l2_2s, mode: min}
+    - class_path: lightning.pytorch.callbacks.LearningRateMonitor
+      init_args: {logging_interval: step}

@@ -1,0 +1,203 @@
+"""Closed-loop rollout, metrics, tables, BEV pictures, action-following helpers and the evaluation stage."""
+
+import math
+
+import lightning as L
+import numpy as np
+import pytest
+import torch
+from closed_loop_scenes import TINY_CAMERA, straight_scene
+from lightning.pytorch.loggers import CSVLogger
+from torch import nn
+
+from datamodules import DrivingDataModule
+from roxdrive.evaluation import (
+    ClosedLoopEvaluator,
+    ClosedLoopMetrics,
+    RolloutRecord,
+    action_following_row,
+    draw_bev,
+    episode_summary,
+    format_table,
+    rollout,
+    rollout_pictures,
+    select_candidates,
+    trajectory_errors,
+)
+from roxdrive.planner import ConstantVelocityPlanner, PlannerOutput
+from roxdrive.scenes import write_index, write_scene
+from roxdrive.stages.evaluation import ClosedLoopEvalModule
+from roxdrive.world_model import EmbeddedWorldModel
+
+CHUNK = 12
+
+
+class ThreeSpeedPlanner(nn.Module):
+    """K = 3 straight candidates at 0, 6 and 9 m/s; candidate 0's logit grows with the mean pixel of the
+    observation, so logits depend on what the planner saw."""
+
+    def forward(self, obs):
+        S = len(obs.speed)
+        t = torch.arange(1, 13, dtype=torch.float32) / 12.0
+        traj = torch.zeros(S, 3, 12, 3)
+        traj[..., 0] = torch.tensor([0.0, 6.0, 9.0])[:, None] * t
+        logits = torch.tensor([0.0, 1.0, 0.5]).repeat(S, 1)
+        logits[:, 0] += obs.frames.mean(dim=(1, 2, 3, 4, 5))
+        return PlannerOutput(traj, logits)
+
+
+@pytest.fixture(scope="module")
+def scenes():
+    return [straight_scene("car_ahead", car_x=20.0), straight_scene("free")]
+
+
+def test_rollout_stops_at_the_first_terminal_event(scenes):
+    wm = EmbeddedWorldModel(TINY_CAMERA, chunk_frames=CHUNK)
+    rec = rollout(ConstantVelocityPlanner(), wm, scenes, torch.tensor([10, 10]), group_size=1, steps=4)
+    # By hand: the ego (box 4.084 m shifted 0.5 m forward) at x = 5 + 0.5 j after j frames touches the car's rear
+    # (20 - 2.25 = 17.75 m) once x + 0.5 + 2.042 >= 17.75, i.e. x >= 15.208: j = 21, the 9th point of step 1.
+    assert rec.is_valid[0, 0].tolist() == [True, True, False, False]
+    assert rec.is_terminal[0, 0].tolist() == [False, True, False, False]
+    assert rec.terminal_index[0, 0, 1].item() == 8 and rec.is_collision[0, 0, 1]
+    assert rec.reward[0, 0, 1].item() == -5.0 and math.isnan(rec.reward[0, 0, 2].item())
+    assert torch.isnan(rec.executed[0, 0, 2:]).all()
+    assert rec.is_valid[1, 0].all() and not rec.is_terminal[1].any()
+    # the executed chunks continue the log at 6 m/s: step 3 ends 48 frames after the start, at x = 5 + 24
+    assert rec.executed[1, 0, 3, -1, 0].item() == pytest.approx(29.0)
+    assert rec.video.shape == (2, 1, 1 + 4 * CHUNK, 3, 16, 32)
+    assert rec.video_valid[0, 0].sum().item() == 1 + 2 * CHUNK
+    assert rec.consumed_generated.all()  # steps >= 1 observed generated frames
+    ep = episode_summary(rec)
+    assert ep["obj_collision"].tolist() == [[True], [False]] and ep["driving_score"][0, 0].item() == 0.0
+    assert ep["steps"].tolist() == [[2], [4]]
+
+
+def test_driving_score_and_table_on_hand_numbers():
+    B, G, Lh = 1, 2, 2
+    nan = math.nan
+    rec = hand_record(B, G, Lh,
+                      q_prog=[[[0.8, 0.6], [0.4, nan]]], q_comf=[[[1.0, 0.5], [0.9, nan]]],
+                      q_obj=[[[1.0, 0.5], [0.0, nan]]], q_lane=[[[1.0, 1.0], [1.0, nan]]],
+                      is_terminal=[[[False, False], [True, False]]], is_collision=[[[False, False], [True, False]]],
+                      is_valid=[[[True, True], [True, False]]])
+    ep = episode_summary(rec)
+    # session 0: means 0.7, 0.75, 0.75, 1.0 -> DS = (5 * 0.7 + 3 * 0.75 + 0.75 + 1.0) / 10 = 0.75
+    assert ep["driving_score"][0, 0].item() == pytest.approx(0.75)
+    assert ep["clearance"][0, 0].item() == pytest.approx((0.75 + 1.0) / 2)
+    assert ep["driving_score"][0, 1].item() == 0.0 and ep["steps"].tolist() == [[2, 1]]
+    metrics = ClosedLoopMetrics()
+    metrics.update(rec)
+    out = {k: v.item() for k, v in metrics.compute().items()}
+    assert out["closed_loop/obj_collisions"] == 1 and out["closed_loop/lane_violations"] == 0
+    assert out["closed_loop/driving_score"] == pytest.approx(0.375)
+    assert out["closed_loop/progress"] == pytest.approx((0.7 + 0.4) / 2)
+    assert out["closed_loop/comfort"] == pytest.approx((0.75 + 0.9) / 2)
+    assert out["closed_loop/episodes"] == 2 and out["closed_loop/steps"] == pytest.approx(1.5)
+    table = format_table({"hand": out})
+    assert "| hand | 1 | 0 | 0.550 | 0.825 |" in table and "driving_score" in table
+
+
+def hand_record(B, G, Lh, **fields) -> RolloutRecord:
+    """A RolloutRecord of given step terms; the rest is empty."""
+    t = {k: torch.tensor(v) for k, v in fields.items()}
+    zeros = torch.zeros(B, G, Lh, dtype=torch.float64)
+    flags = torch.zeros(B, G, Lh, dtype=torch.bool)
+    return RolloutRecord(
+        scene_id=["hand"] * B, group_size=G, chunk_frames=1, index=torch.zeros(B, G, Lh, dtype=torch.long),
+        log_prob=zeros, logits=torch.zeros(B, G, Lh, 1), executed=torch.zeros(B, G, Lh, 1, 3),
+        executed_ego=torch.zeros(B, G, Lh, 1, 3), start_xyyaw=torch.zeros(B, G, Lh, 3),
+        start_frame=torch.zeros(B, G, Lh, dtype=torch.long), reward=zeros, q_obj=t["q_obj"].double(),
+        q_lane=t["q_lane"].double(), q_prog=t["q_prog"].double(), q_comf=t["q_comf"].double(),
+        q_ctr=torch.full_like(zeros, math.nan), d_obj=zeros, d_lane=zeros, is_collision=t["is_collision"],
+        is_lane_violation=flags, is_terminal=t["is_terminal"], terminal_index=torch.full((B, G, Lh), -1),
+        is_valid=t["is_valid"], obs_frames=torch.zeros(B, G, Lh, 1, 1, 3, 1, 1), obs_speed=zeros.float(),
+        obs_acceleration=zeros.float(), obs_command=torch.ones(B, G, Lh, dtype=torch.long),
+        video=torch.zeros(B, G, 1, 3, 1, 1), video_valid=torch.ones(B, G, 1, dtype=torch.bool),
+        is_session_failed=torch.zeros(B, G, dtype=torch.bool), failure_reason=[[None] * G] * B,
+        consumed_generated=torch.zeros(B, G, dtype=torch.bool), is_faithful=torch.ones(B, G, dtype=torch.bool))
+
+
+def test_sampling_log_probs_and_stored_observations(scenes):
+    logits = torch.tensor([[0.0, 1.0, 0.5], [2.0, 0.0, 0.0]])
+    k, log_p = select_candidates(logits, "argmax")
+    assert k.tolist() == [1, 0]
+    assert log_p[0].item() == pytest.approx(1.0 - math.log(1 + math.e + math.exp(0.5)))
+    draws = [select_candidates(logits.repeat(500, 1), "sample", 2.0, torch.Generator().manual_seed(3))
+             for _ in range(2)]
+    assert torch.equal(draws[0][0], draws[1][0])
+    share = (draws[0][0][0::2] == 1).float().mean().item()  # softmax([0, 1, 0.5] / 2)[1] = 0.419
+    assert abs(share - 0.419) < 0.07
+
+    wm = EmbeddedWorldModel(TINY_CAMERA, chunk_frames=CHUNK)
+    planner = ThreeSpeedPlanner()
+    rec = rollout(planner, wm, scenes[1:], torch.tensor([10]), group_size=3, steps=2, select="sample",
+                  generator=torch.Generator().manual_seed(0))
+    # the sessions of one scene share the initial observation, so their first-step logits are equal
+    assert torch.equal(rec.logits[0, 0, 0], rec.logits[0, 1, 0]) and torch.equal(rec.logits[0, 0, 0], rec.logits[0, 2, 0])
+    # the GRPO stage re-runs the policy on the stored observations: it must see what the rollout saw
+    again = planner(rec.observations())
+    assert torch.allclose(again.logits, rec.logits.flatten(0, 2))
+    expect = torch.log_softmax(rec.logits, -1).gather(-1, rec.index[..., None]).squeeze(-1)
+    assert torch.allclose(rec.log_prob, expect)
+    # the executed chunk is the selected candidate: speed 0, 6 or 9 m/s over 12 frames
+    assert torch.allclose(rec.executed_ego[..., -1, 0], torch.tensor([0.0, 6.0, 9.0])[rec.index].double())
+
+
+def test_bev_picture_marks_the_terminal_event(scenes):
+    executed = torch.zeros(24, 3, dtype=torch.float64)
+    executed[:, 0] = 5 + 0.5 * torch.arange(1, 25)
+    start = torch.tensor([5.0, 0.0, 0.0], dtype=torch.float64)
+    hit = np.asarray(draw_bev(scenes[0], executed, start, 31, terminal_point=20))
+    safe = np.asarray(draw_bev(scenes[0], executed, start, 31))
+    red = lambda img: ((img[..., 0] == 255) & (img[..., 1] == 40)).sum()  # noqa: E731
+    assert hit.shape == (256, 256, 3) and red(hit) > 10 and red(safe) == 0
+    green = ((safe[..., 1] == 220) & (safe[..., 0] == 60)).sum()
+    assert green > 20  # the ego path is drawn
+
+
+def test_action_following_errors_by_hand():
+    commanded = torch.zeros(2, 4, 3, dtype=torch.float64)
+    commanded[..., 0] = torch.arange(1, 5).double()
+    estimated = commanded.clone()
+    estimated[0, -1, :2] += torch.tensor([3.0, 4.0])  # 5 m off at the end only
+    estimated[1, :, 2] += math.radians(10.0)
+    err = trajectory_errors(estimated, commanded)
+    assert err["fde"].tolist() == pytest.approx([5.0, 0.0]) and err["ade"].tolist() == pytest.approx([1.25, 0.0])
+    assert err["rot_mean"].tolist() == pytest.approx([0.0, 10.0]) and err["rot_final"][1].item() == pytest.approx(10.0)
+    # unfaithful videos whose estimates are far off are all ranked above the faithful ones
+    cmd = torch.zeros(6, 4, 3, dtype=torch.float64)
+    cmd[..., 0] = torch.arange(1, 5).double() * 2
+    est = cmd.clone()
+    faithful = torch.tensor([True, True, True, False, False, False])
+    est[~faithful, :, 1] += torch.tensor([1.0, 2.0, 3.0])[:, None]
+    row = action_following_row(est, cmd, faithful)
+    assert row["auroc"] == 1.0 and row["kept_faithful"] == 1.0 and row["rejected_unfaithful"] == 1.0
+
+
+def test_eval_stage_runs_end_to_end(tmp_path, scenes, capsys):
+    for scene in scenes:
+        write_scene(scene, tmp_path / "data" / f"{scene.scene_id}.npz")
+    write_index(tmp_path / "data")
+    dm = DrivingDataModule(source="scenes", root=str(tmp_path / "data"), task="closed_loop", batch_size=2,
+                           num_workers=0, image_height=16, image_width=32, rollout_frames=48)
+    module = ClosedLoopEvalModule(planner="constant_velocity", bev_images=2)
+    trainer = L.Trainer(accelerator="cpu", logger=CSVLogger(tmp_path / "runs"), enable_progress_bar=False,
+                        enable_checkpointing=False, enable_model_summary=False)
+    trainer.test(module, datamodule=dm)
+    metrics = trainer.callback_metrics
+    assert metrics["closed_loop/obj_collisions"].item() == 1.0 and metrics["closed_loop/episodes"].item() == 2.0
+    assert metrics["closed_loop/lane_violations"].item() == 0.0
+    folder = tmp_path / "runs" / "lightning_logs" / "version_0"
+    assert (folder / "closed_loop.csv").is_file() and "driving_score" in (folder / "closed_loop.md").read_text()
+    assert len(list((folder / "bev").glob("*.png"))) == 2
+    assert "| constant_velocity | 1 | 0 |" in capsys.readouterr().out
+    with pytest.raises(ValueError, match="preset"):
+        ClosedLoopEvalModule(planner="constant_velocity", preset="carla")
+
+
+def test_evaluator_pictures_and_sessions(scenes):
+    evaluator = ClosedLoopEvaluator(EmbeddedWorldModel(TINY_CAMERA, chunk_frames=24), steps=2)
+    rec = evaluator(ConstantVelocityPlanner(), scenes, torch.tensor([10, 10]))
+    pictures = rollout_pictures(rec, scenes)
+    assert [c.split(":")[1].split(",")[0].strip() for c, _ in pictures] == ["collision", "safe"]
+    assert evaluator.metrics.compute()["closed_loop/obj_collisions"].item() == 1.0

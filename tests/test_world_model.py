@@ -1,0 +1,206 @@
+"""World-model protocol, sessions and the embedded log-replay world model."""
+
+import logging
+import math
+
+import pytest
+import torch
+from closed_loop_scenes import SPEED, TINY_CAMERA, straight_scene
+
+from roxdrive.geometry import ego_to_global_xyyaw
+from roxdrive.render import SceneRenderer
+from roxdrive.world_model import (
+    FAITHFUL,
+    EmbeddedWorldModel,
+    WorldModel,
+    distort_trajectory,
+    observation,
+    observes_generated,
+    resample_poses,
+)
+
+CHUNK = 6
+
+
+def curve_action(S: int, n: int = 8, yaw_rate: float = 0.2) -> torch.Tensor:
+    """Ego-frame arc at SPEED m/s and ``yaw_rate`` rad/s, points at (i + 1) / 12 s: ``[S, n, 3]``."""
+    t = torch.arange(1, n + 1, dtype=torch.float64) / 12.0
+    yaw = yaw_rate * t
+    r = SPEED / yaw_rate
+    traj = torch.stack([r * torch.sin(yaw), r * (1 - torch.cos(yaw)), yaw], -1)
+    return traj.expand(S, n, 3).clone()
+
+
+def straight_action(S: int, n: int = 8, step: float = 0.5) -> torch.Tensor:
+    traj = torch.zeros(S, n, 3, dtype=torch.float64)
+    traj[..., 0] = step * torch.arange(1, n + 1)
+    return traj
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return straight_scene("straight", car_x=25.0)
+
+
+def model(**kw) -> EmbeddedWorldModel:
+    return EmbeddedWorldModel(TINY_CAMERA, chunk_frames=CHUNK, **kw)
+
+
+def test_protocol_and_grouping(scene):
+    other = straight_scene("other")
+    wm = model()
+    assert isinstance(wm, WorldModel)
+    s = wm.reset([scene, other], torch.tensor([10, 20]), group_size=3)
+    assert s.scene_index.tolist() == [0, 0, 0, 1, 1, 1]
+    assert s.frame.tolist() == [10, 10, 10, 20, 20, 20]
+    # the start pose is the logged one: x = SPEED * t / 12 Hz, and the logged speed is SPEED (straight, constant)
+    assert torch.allclose(s.ego_xyyaw[:, 0], torch.tensor([5.0, 5.0, 5.0, 10.0, 10.0, 10.0], dtype=torch.float64))
+    assert torch.allclose(s.speed, torch.full((6,), SPEED)) and torch.allclose(s.acceleration, torch.zeros(6))
+    for g in range(3):  # G sessions of a scene share the initial state
+        assert torch.equal(s.history[g], s.history[0]) and torch.equal(s.history[3 + g], s.history[3])
+    assert not torch.equal(s.history[0], s.history[3])
+    # the history holds the rendered log frames 2..10 (context 9), oldest first
+    renderer = SceneRenderer(scene, TINY_CAMERA)
+    frames = torch.arange(2, 11)
+    logged = renderer.front(torch.as_tensor(scene.ego_xyyaw()[2:11]), frames)
+    assert torch.equal(s.history[0, :, 0], logged)
+    obs = observation(s, history_frames=3, history_stride=4)
+    assert obs.frames.shape == (6, 3, 1, 3, 16, 32)
+    assert torch.equal(obs.frames[0, :, 0], logged[[0, 4, 8]])  # frames 2, 6, 10
+    assert obs.command.tolist() == [1] * 6 and obs.scene_id == ["straight"] * 3 + ["other"] * 3
+    assert not observes_generated(s).any()
+
+
+def test_faithful_sessions_pixel_identical_to_direct_rendering(scene):
+    wm = model()
+    s = wm.reset([scene], torch.tensor([10]), group_size=2)
+    renderer = SceneRenderer(scene, TINY_CAMERA)
+    actions = torch.cat([curve_action(1), curve_action(1, yaw_rate=-0.3)])
+    pose, frame = s.ego_xyyaw.clone(), 10
+    for _ in range(2):
+        result = wm.step(s, actions)
+        commanded = ego_to_global_xyyaw(actions[:, :CHUNK], pose)  # (2, chunk, 3)
+        frames = torch.arange(frame + 1, frame + 1 + CHUNK)
+        for g in range(2):
+            assert torch.equal(result.frames[g, :, 0], renderer.front(commanded[g], frames))
+        assert torch.equal(result.executed, commanded)
+        s, pose, frame = result.sessions, commanded[:, -1], frame + CHUNK
+        assert torch.equal(s.ego_xyyaw, pose) and s.frame.tolist() == [frame, frame]
+    assert s.front_video.shape == (2, 1 + 2 * CHUNK, 3, 16, 32) and s.executed.shape == (2, 2 * CHUNK, 3)
+    assert observes_generated(s).all() and s.history_is_generated[:, -2 * CHUNK:].all()
+    # the speed follows the executed arc: |step| * 12 Hz for a chord of an arc at SPEED m/s
+    assert torch.allclose(s.speed, torch.full((2,), SPEED), atol=1e-2)
+
+
+def test_speed_scale_half_renders_half_the_displacement(scene):
+    wm = model(unfaithful_prob=1.0, error_kinds=("speed_scale",), speed_scale_range=(0.5, 0.5))
+    s = wm.reset([scene], torch.tensor([10]), group_size=1)
+    assert s.state["error_kind"].tolist() == [0] and not s.state["is_faithful"].any()
+    result = wm.step(s, straight_action(1))  # commanded: x = 5 + 0.5 (i + 1)
+    # shown by hand: x = 5 + 0.25 (i + 1), y = 0, yaw = 0
+    shown = torch.zeros(CHUNK, 3, dtype=torch.float64)
+    shown[:, 0] = 5.0 + 0.25 * torch.arange(1, CHUNK + 1)
+    frames = torch.arange(11, 11 + CHUNK)
+    renderer = SceneRenderer(scene, TINY_CAMERA)
+    assert torch.allclose(result.frames[0, :, 0], renderer.front(shown, frames), atol=1e-4)
+    assert not torch.allclose(result.frames[0, :, 0], renderer.front(result.executed[0], frames), atol=1e-2)
+    # the scored context follows the command: only the pictures lie
+    assert torch.allclose(result.sessions.ego_xyyaw[0], torch.tensor([8.0, 0.0, 0.0], dtype=torch.float64))
+    # the next chunk keeps accumulating from the start: x = 5 + 0.25 (6 + i + 1)
+    second = wm.shown_poses(result.sessions, 0, ego_to_global_xyyaw(straight_action(1)[0, :CHUNK],
+                                                                   result.sessions.ego_xyyaw[0]))
+    assert torch.allclose(second[:, 0], 5.0 + 0.25 * torch.arange(CHUNK + 1, 2 * CHUNK + 1).double())
+
+
+def test_distortions_by_hand():
+    c = torch.zeros(9, 3, dtype=torch.float64)  # start + 8 frames straight at 0.5 m per frame
+    c[:, 0] = 0.5 * torch.arange(9)
+    rate = 12.0
+    drift = distort_trajectory(c, "heading_drift", math.radians(12.0), rate)  # 1 deg per frame
+    assert torch.allclose(drift[:, 2], torch.deg2rad(torch.arange(1, 9).double()))
+    # the first step is taken along the start heading, then each one turned by a further degree
+    assert torch.allclose(drift[0, :2], torch.tensor([0.5, 0.0], dtype=torch.float64))
+    expect_x = sum(0.5 * math.cos(math.radians(k)) for k in range(8))
+    assert drift[-1, 0].item() == pytest.approx(expect_x, abs=1e-12)
+    lateral = distort_trajectory(c, "lateral_drift", 1.2, rate)  # 0.1 m sideways per frame, heading kept
+    assert torch.allclose(lateral[:, 1], 0.1 * torch.arange(1, 9).double()) and torch.allclose(lateral[:, 0], c[1:, 0])
+    lag = distort_trajectory(c, "lag", 3, rate)
+    assert lag[:, 0].tolist() == [0.0, 0.0, 0.0, 0.5, 1.0, 1.5, 2.0, 2.5]
+    freeze = distort_trajectory(c, "freeze", 2, rate)
+    assert freeze[:, 0].tolist() == [0.5, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]
+    with pytest.raises(ValueError, match="kind"):
+        distort_trajectory(c, "teleport", 1.0, rate)
+
+
+def test_error_draws_seeded_and_at_the_configured_rate(scene):
+    draws = [model(unfaithful_prob=0.3, seed=7).reset([scene], torch.tensor([10]), 400).state for _ in range(2)]
+    assert torch.equal(draws[0]["error_kind"], draws[1]["error_kind"])
+    unfaithful = (draws[0]["error_kind"] != FAITHFUL).float().mean().item()
+    assert abs(unfaithful - 0.3) < 4 * math.sqrt(0.3 * 0.7 / 400)
+    kinds = draws[0]["error_kind"][draws[0]["error_kind"] != FAITHFUL]
+    assert set(kinds.tolist()) == set(range(5))
+    mags = draws[0]["error_magnitude"]
+    lag = mags[draws[0]["error_kind"] == 3]
+    assert ((lag >= 6) & (lag <= 12) & (lag == lag.round())).all()
+    speed = mags[draws[0]["error_kind"] == 1]
+    assert ((speed >= 0.4) & (speed <= 0.7)).all()
+    other = model(unfaithful_prob=0.3, seed=8).reset([scene], torch.tensor([10]), 400).state
+    assert not torch.equal(other["error_kind"], draws[0]["error_kind"])
+
+
+class FlakyWorldModel(EmbeddedWorldModel):
+    """Session 1 raises, session 2 returns NaN frames; everything else is the embedded model."""
+
+    def generate(self, sessions, index, commanded, frames):
+        if 1 in index.tolist():
+            raise RuntimeError("simulated CUDA error")
+        out = super().generate(sessions, index, commanded, frames)
+        out[index == 2] = math.nan
+        return out
+
+
+def test_failing_session_is_isolated(scene, caplog):
+    flaky = FlakyWorldModel(TINY_CAMERA, chunk_frames=CHUNK)
+    s = flaky.reset([scene], torch.tensor([10]), group_size=4)
+    actions = straight_action(4)
+    with caplog.at_level(logging.WARNING, logger="roxdrive.world_model"):
+        result = flaky.step(s, actions)
+    assert result.is_valid.tolist() == [True, False, False, True]
+    assert result.sessions.is_session_failed.tolist() == [False, True, True, False]
+    assert "simulated CUDA error" in result.sessions.failure_reason[1]
+    assert "NaN" in result.sessions.failure_reason[2]
+    assert "straight" in caplog.text and "simulated CUDA error" in caplog.text
+    # the healthy sessions are exactly what the plain model renders; the failed ones do not advance
+    plain = model().step(model().reset([scene], torch.tensor([10]), 4), actions)
+    assert torch.equal(result.frames[[0, 3]], plain.frames[[0, 3]])
+    assert result.sessions.frame.tolist() == [16, 10, 10, 16]
+    assert torch.isnan(result.executed[[1, 2]]).all()
+    again = flaky.step(result.sessions, actions)  # failed sessions stay failed; the others go on
+    assert again.is_valid.tolist() == [True, False, False, True]
+    assert again.sessions.frame.tolist() == [22, 10, 10, 22]
+
+
+def test_bad_inputs_are_clear_errors(scene):
+    wm = model()
+    s = wm.reset([scene], torch.tensor([10]), 1)
+    with pytest.raises(ValueError, match="chunk_frames"):
+        wm.step(s, straight_action(1, n=CHUNK - 1))
+    with pytest.raises(ValueError, match="start_frames"):
+        wm.reset([scene], torch.tensor([10, 11]), 1)
+    with pytest.raises(ValueError, match="unfaithful_prob"):
+        model(unfaithful_prob=1.5)
+    with pytest.raises(ValueError, match="context"):
+        observation(s, history_frames=4, history_stride=4)
+
+
+def test_resample_poses_composes_absolute_poses():
+    t12 = torch.arange(13, dtype=torch.float64) / 12.0
+    t10 = torch.arange(11, dtype=torch.float64) / 10.0
+    line = torch.stack([6.0 * t12, torch.zeros_like(t12), torch.zeros_like(t12)], -1)
+    out = resample_poses(line, t12, t10)
+    assert torch.allclose(out[:, 0], 6.0 * t10)  # a straight line at 6 m/s stays at 6 m/s
+    yaw = torch.tensor([[0.0, 0.0, 3.1], [1.0, 0.0, -3.1]], dtype=torch.float64)
+    mid = resample_poses(yaw, torch.tensor([0.0, 1.0]), torch.tensor([0.5]))
+    assert mid[0, 0].item() == pytest.approx(0.5) and abs(mid[0, 2].item()) == pytest.approx(math.pi)
+    with pytest.raises(ValueError, match="increasing"):
+        resample_poses(yaw, torch.tensor([1.0, 0.0]), torch.tensor([0.5]))
