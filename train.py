@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 
 from lightning.pytorch import LightningDataModule, LightningModule, Trainer
-from lightning.pytorch.cli import LightningCLI, SaveConfigCallback
+from lightning.pytorch.cli import LightningArgumentParser, LightningCLI, SaveConfigCallback
 from lightning.pytorch.loggers import WandbLogger
 
 CONFIG_DIR = Path(__file__).resolve().parent / "configs"
@@ -54,12 +54,31 @@ class RunConfigSaver(SaveConfigCallback):
                 logger.experiment.config.update({"cli": self.config.as_dict()}, allow_val_change=True)
 
 
+CONFIG_HELP = ("Path to a YAML or JSON config file; repeat to compose (later files override earlier ones). A bare "
+               "name that is not a file in the working directory is looked up in configs/ (with or without "
+               ".yaml): --config avfe.yaml, --config avfe and --config configs/avfe.yaml name the same file.")
+
+
 class RoXDriveCLI(LightningCLI):
     """LightningCLI with model and data in subclass mode and the config lookup of ``resolve_config_args``."""
 
+    def init_parser(self, **kwargs) -> LightningArgumentParser:
+        parser = super().init_parser(**kwargs)
+        for action in parser._actions:  # the --config LightningCLI adds: document the configs/ lookup
+            if action.dest == "config":
+                action.help = CONFIG_HELP
+        return parser
+
+    def parse_arguments(self, parser: LightningArgumentParser, args) -> None:
+        """Parse ``args`` (``sys.argv[1:]`` when None) after resolving bare ``--config`` names."""
+        if args is None or isinstance(args, list):
+            self.config = parser.parse_args(resolve_config_args(list(sys.argv[1:] if args is None else args)))
+        else:
+            super().parse_arguments(parser, args)
+
 
 def main(argv: list[str] | None = None) -> RoXDriveCLI:
-    argv = resolve_config_args(list(sys.argv[1:] if argv is None else argv))
+    """Run the CLI on ``argv`` (the command line when None)."""
     return RoXDriveCLI(
         LightningModule,
         LightningDataModule,

@@ -3,7 +3,8 @@
 Builds a gently curving two-lane road (drivable ring, boundaries, divider) with the ego driving its
 right lane at 12 m/s, 24 vehicles and 6 pedestrians/cyclists moving along it, then times the
 construction of a ``SceneRenderer`` and ``front()`` / ``bev()`` at the default configs in batches of
-48 frames over the whole scene. Run: ``python benchmarks/bench_render.py [--threads 2]``.
+48 frames over the whole scene. ``--root DIR`` times the first ``--scenes`` train scenes of a dataset
+instead. Run: ``python benchmarks/bench_render.py [--threads 2] [--root data/synthetic --scenes 4]``.
 """
 
 from __future__ import annotations
@@ -14,8 +15,8 @@ import time
 import numpy as np
 import torch
 
-from roxdrive.render import SceneRenderer
-from roxdrive.scenes import Polylines, Scene
+from roxdrive.render import BEVConfig, CameraConfig, SceneRenderer
+from roxdrive.scenes import Polylines, Scene, SceneIndex
 
 
 def curved_road(s: np.ndarray, offset: float) -> np.ndarray:
@@ -67,32 +68,54 @@ def bench_scene(seconds: float = 20.0, rate: float = 12.0, num_agents: int = 30,
                  agent_keyframe=valid.copy(), map=road_map)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--threads", type=int, default=2, help="torch intra-op threads (default 2)")
-    parser.add_argument("--batch", type=int, default=48, help="frames per render call (default 48)")
-    args = parser.parse_args()
-    torch.set_num_threads(args.threads)
-    scene = bench_scene()
+def time_renderer(scene: Scene, batch: int) -> dict[str, float]:
+    """Wall and CPU seconds of ``SceneRenderer(scene)`` and of ``front`` / ``bev`` over every frame."""
+    out = {}
     start, cpu = time.perf_counter(), time.process_time()
     renderer = SceneRenderer(scene)
-    build, build_cpu = time.perf_counter() - start, time.process_time() - cpu
-    h, w = renderer.raster_hw
-    print(f"scene: {scene.num_frames} frames, {scene.num_agents} agents; raster {h}x{w} px "
-          f"({renderer.raster_nbytes / 2**20:.1f} MiB with mip-maps); SceneRenderer construction "
-          f"{build * 1e3:.0f} ms wall, {build_cpu * 1e3:.0f} ms CPU")
+    out["build"], out["build_cpu"] = time.perf_counter() - start, time.process_time() - cpu
+    out["raster_mib"] = renderer.raster_nbytes / 2**20
     ego = torch.from_numpy(scene.ego_xyyaw())
     frames = torch.arange(scene.num_frames)
     for name in ("front", "bev"):
         render = getattr(renderer, name)
-        render(ego[: args.batch], frames[: args.batch])  # warm-up
+        render(ego[:batch], frames[:batch])  # warm-up
         start, cpu = time.perf_counter(), time.process_time()
-        for lo in range(0, scene.num_frames, args.batch):
-            out = render(ego[lo : lo + args.batch], frames[lo : lo + args.batch])
-        seconds, cpu = time.perf_counter() - start, time.process_time() - cpu
+        for lo in range(0, scene.num_frames, batch):
+            render(ego[lo : lo + batch], frames[lo : lo + batch])
+        out[name], out[f"{name}_cpu"] = time.perf_counter() - start, time.process_time() - cpu
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--threads", type=int, default=2, help="torch intra-op threads (default 2)")
+    parser.add_argument("--batch", type=int, default=48, help="frames per render call (default 48)")
+    parser.add_argument("--root", default=None, help="time the first --scenes train scenes of this dataset "
+                        "(e.g. data/synthetic) instead of the built-in 30-agent curved-road scene")
+    parser.add_argument("--scenes", type=int, default=4)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    if args.root:
+        index = SceneIndex(args.root)
+        scenes = [index.read(e) for e in index.split("train")[: args.scenes]]
+    else:
+        scenes = [bench_scene()]
+    totals: dict[str, float] = {}
+    for scene in scenes:
+        t = time_renderer(scene, args.batch)
+        for key, value in t.items():
+            totals[key] = totals.get(key, 0.0) + value
+        print(f"{scene.scene_id}: {scene.num_frames} frames, {scene.num_agents} agents; rasters "
+              f"{t['raster_mib']:.1f} MiB with mip-maps; SceneRenderer construction {t['build'] * 1e3:.0f} ms wall, "
+              f"{t['build_cpu'] * 1e3:.0f} ms CPU")
+    frames = sum(scene.num_frames for scene in scenes)
+    camera, bev = CameraConfig(), BEVConfig()  # the defaults SceneRenderer uses
+    for name, shape in (("front", f"3x{camera.height}x{camera.width}"), ("bev", f"6x{bev.size}x{bev.size}")):
         # CPU time (all threads) is the figure to trust on a shared machine, where wall time waits
-        print(f"{name}: {scene.num_frames / seconds:7.1f} frames/s wall, {cpu / scene.num_frames * 1e3:5.2f} "
-              f"CPU-ms/frame (batches of {args.batch}, output {list(out.shape[1:])}, {args.threads} threads)")
+        print(f"{name}: {frames / totals[name]:7.1f} frames/s wall, {totals[name + '_cpu'] / frames * 1e3:5.2f} "
+              f"CPU-ms/frame (batches of {args.batch}, output {shape}, {args.threads} threads, "
+              f"{len(scenes)} scene(s), {frames} frames)")
 
 
 if __name__ == "__main__":

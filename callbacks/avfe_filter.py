@@ -102,6 +102,7 @@ class AVFEFilter(L.Callback):
         self.checkpoint, self.eta, self.min_speed = checkpoint, float(eta), float(min_speed)
         self.frame_rate = float(frame_rate)
         self.sampler_steps, self.seed = sampler_steps, seed
+        self.avfe: AVFE | None = None
         self.estimator: Estimator | None = None
         self.generator = torch.Generator().manual_seed(seed)
 
@@ -113,10 +114,19 @@ class AVFEFilter(L.Callback):
         return out
 
     def setup(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
+        """Load the frozen AVFE (wrong-stage or missing checkpoints raise ``CheckpointError``)."""
         self.generator = torch.Generator().manual_seed(self.seed + trainer.global_rank)
         if self.estimator is None:
-            avfe = AVFE.from_checkpoint(self.checkpoint, map_location=pl_module.device)
-            self.estimator = avfe.estimate_trajectory
+            self.avfe = AVFE.from_checkpoint(self.checkpoint)
+            self.estimator = self.avfe.estimate_trajectory
+
+    def on_fit_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        """Move the AVFE to the policy's device (known only once the strategy has placed the module)."""
+        if self.avfe is not None:
+            self.avfe.to(pl_module.device)
+
+    def _device(self) -> torch.device:
+        return next(self.avfe.parameters()).device if self.avfe is not None else torch.device("cpu")
 
     def filter(self, record: RolloutRecord) -> FilterResult:
         """Faithful mask ``[B, G]`` of a rollout record (``roxdrive.evaluation.rollout`` or the tree rollout)."""
@@ -151,6 +161,7 @@ class AVFEFilter(L.Callback):
         for t in torch.unique(executed[is_eligible]).tolist():  # one AVFE batch per rollout length
             index = torch.nonzero(is_eligible & (executed == t)).flatten()
             clip = video.reshape(B * G, *video.shape[2:])[index.to(video.device), : t + 1]  # (N, 1 + t, 3, H, W)
+            clip = clip.to(self._device())
             estimated = self.estimator(clip, steps=self.sampler_steps, generator=self.generator)  # (N, t, 3)
             score[index] = faithfulness_score(estimated.double().cpu(), commanded[index, :t].double())
         is_faithful = ~is_eligible | (score <= self.eta)

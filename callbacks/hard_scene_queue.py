@@ -6,10 +6,12 @@ per hard scene, alpha 1.0, gradient clipping 30.0).
 Decisions taken here, once:
 
 * The safety-progress criterion is judged on RAW outcomes, not the shaped reward: a rollout succeeds iff it
-  had no terminal event (collision or boundary contact) and its mean raw progress ``q_prog`` over its valid
-  steps is at least ``min_progress`` (0.5: half of ``e_max`` of progress toward the expert endpoint per
-  step). A scene is hard iff none of its VALID rollouts (faithful and not failed: the ``keep`` mask) succeeds;
-  a scene with no valid rollout at all is therefore hard too (its expert log is still a safe target).
+  had no terminal event (collision or boundary contact) and its raw progress (the ungated q_prog of every
+  valid step, summed) reaches ``min_progress_ratio`` (0.5) of what the logged expert makes over the same
+  frames (``rollout_progress``). Relative to the expert, so a scene the log drives slowly (or stops in) is
+  not hard merely for being slow. A scene is hard iff none of its VALID rollouts (faithful and not failed:
+  the ``keep`` mask) succeeds; a scene with no valid rollout at all is therefore hard too (its expert log is
+  still a safe target).
 * The queue is first-in first-out with ``size`` slots; a scene already queued (same scene id and start
   frame) is not queued twice; admitting into a full queue evicts the oldest scene.
 * A revision consumes the queue: every queued scene is revised once, then the queue is emptied (a scene
@@ -19,7 +21,9 @@ Decisions taken here, once:
   history and a full expert future), each an imitation sample (observation + expert future) for L_hard.
 * The queue holds scene ids and start frames only; the samples are re-read through the DataModule's
   training dataset when a revision runs, so ``state_dict`` is small and a resumed run continues with the
-  same queue. Under DDP each rank keeps its own queue (its scenes stay on it); the checkpoint holds rank 0's.
+  same queue. Under DDP each rank keeps its own queue (its scenes stay on it); ``state_dict`` gathers every
+  rank's queue into the checkpoint and ``load_state_dict`` deals the saved entries out again round-robin
+  over the ranks of the resumed run (the same queues when the world size is unchanged).
 """
 
 from __future__ import annotations
@@ -29,29 +33,83 @@ from dataclasses import dataclass
 from typing import Any
 
 import lightning as L
+import numpy as np
+import torch
+import torch.distributed as dist
 from torch import Tensor
 
 from datamodules.batches import ImitationBatch
 from datamodules.driving import collate, imitation_item
+from roxdrive.scenes import Scene
+from roxdrive.scoring import progress_score
 
 
-def is_hard_scene(is_terminal: Tensor, progress: Tensor, keep: Tensor, min_progress: float = 0.5) -> Tensor:
+def rollout_progress(scenes: list[Scene], executed: Tensor, start_xyyaw: Tensor, start_frame: Tensor, valid: Tensor,
+                     e_max: float = 10.0) -> tuple[Tensor, Tensor]:
+    """Raw progress of every rollout and of the logged expert over the same frames (safety-progress criterion).
+
+    Per valid step, the rollout's raw ``q_prog`` is ``scoring.progress_score`` of its executed chunk (the
+    ungated Sec. 3.3 term: projected displacement toward the logged ego position at the chunk's end, over
+    ``e_max``), and the expert's is the same score of the log's own motion from the step's scene frame.
+
+    Args:
+        scenes: the B logged scenes.
+        executed: ``[B, G, L, chunk, 3]`` global executed poses (``RolloutRecord.executed``).
+        start_xyyaw: ``[B, G, L, 3]`` global pose each step started from; start_frame ``[B, G, L]`` its frame.
+        valid: ``[B, G, L]`` bool, the steps driven.
+        e_max: metres of progress that score 1 (the scorer's ``e_max``, paper 10 m).
+
+    Returns:
+        ``(achieved, expert)``, each ``[B, G]`` float64: the sums over the valid steps.
+    """
+    B, G, L, chunk = executed.shape[:4]
+    if len(scenes) != B or start_xyyaw.shape != (B, G, L, 3) or start_frame.shape != (B, G, L) \
+            or valid.shape != (B, G, L):
+        raise ValueError(f"rollout_progress: {len(scenes)} scenes, executed {list(executed.shape)}, start_xyyaw "
+                         f"{list(start_xyyaw.shape)}, start_frame {list(start_frame.shape)}, valid "
+                         f"{list(valid.shape)} do not describe the same [B, G, L] rollouts")
+    achieved = torch.zeros(B, G, dtype=torch.float64)
+    expert = torch.zeros(B, G, dtype=torch.float64)
+    for b, scene in enumerate(scenes):
+        log_xy = scene.ego_xyyaw()[:, :2]
+        last = scene.num_frames - 1
+        frame = start_frame[b].clamp(0, last).numpy()  # (G, L)
+        end_xy = log_xy[np.minimum(frame + chunk, last)]  # (G, L, 2) the scorer's expert endpoint
+        final = torch.nan_to_num(executed[b, :, :, -1, :2].double()).numpy()  # (G, L, 2)
+        start = torch.nan_to_num(start_xyyaw[b, ..., :2].double()).numpy()
+        mask = valid[b].numpy()
+        achieved[b] = torch.from_numpy(np.where(mask, progress_score(final, start, end_xy, e_max), 0.0).sum(-1))
+        expert[b] = torch.from_numpy(np.where(mask, progress_score(end_xy, log_xy[frame], end_xy, e_max), 0.0).sum(-1))
+    return achieved, expert
+
+
+def is_hard_scene(is_terminal: Tensor, achieved: Tensor, expert: Tensor, keep: Tensor,
+                  min_progress_ratio: float = 0.5) -> Tensor:
     """Admission rule: no valid rollout meets the safety-progress criterion (see the module docstring).
 
     Args:
         is_terminal: ``[B, G]`` bool, the rollout hit a terminal event (raw collision or boundary contact).
-        progress: ``[B, G]`` mean raw ``q_prog`` over the rollout's valid steps, in [0, 1].
+        achieved: ``[B, G]`` the rollout's raw progress, expert: ``[B, G]`` the log's over the same frames
+            (``rollout_progress``).
         keep: ``[B, G]`` bool, the valid rollouts (faithful and not failed).
-        min_progress: the progress a successful rollout needs.
+        min_progress_ratio: the share of the expert's progress a successful rollout needs.
 
     Returns:
         ``[B]`` bool, the scenes to queue.
     """
-    if not (is_terminal.shape == progress.shape == keep.shape) or is_terminal.dim() != 2:
-        raise ValueError(f"is_terminal, progress and keep must share a [B, G] shape, got {list(is_terminal.shape)}, "
-                         f"{list(progress.shape)}, {list(keep.shape)}")
-    is_success = keep & ~is_terminal & (progress >= min_progress)  # (B, G)
+    if not (is_terminal.shape == achieved.shape == expert.shape == keep.shape) or is_terminal.dim() != 2:
+        raise ValueError(f"is_terminal, achieved, expert and keep must share a [B, G] shape, got "
+                         f"{list(is_terminal.shape)}, {list(achieved.shape)}, {list(expert.shape)}, {list(keep.shape)}")
+    is_success = keep & ~is_terminal & (achieved >= min_progress_ratio * expert)  # (B, G)
     return ~is_success.any(-1)
+
+
+def rank_entries(queues: list[list], rank: int, world_size: int) -> list:
+    """The saved queue entries rank ``rank`` of ``world_size`` resumes with: ``queues[rank]`` when the run had as
+    many ranks, else every saved entry (rank-major order) dealt out round-robin."""
+    if len(queues) == world_size:
+        return list(queues[rank])
+    return [entry for queue in queues for entry in queue][rank::world_size]
 
 
 @dataclass(frozen=True)
@@ -71,23 +129,25 @@ class HardSceneQueue(L.Callback):
         max_steps_per_scene: logged decision states revised per hard scene (paper 10).
         alpha: weight of L_hard (paper 1.0).
         gradient_clip: gradient-norm clipping of the revision step (paper 30.0).
-        min_progress: the safety-progress criterion's mean-``q_prog`` threshold (see the module docstring).
+        min_progress_ratio: the share of the expert's raw progress a successful rollout needs (see the module
+            docstring; the paper names the criterion but not its numbers).
     """
 
     def __init__(self, size: int = 4, every_n_updates: int = 4, max_steps_per_scene: int = 10, alpha: float = 1.0,
-                 gradient_clip: float = 30.0, min_progress: float = 0.5):
+                 gradient_clip: float = 30.0, min_progress_ratio: float = 0.5):
         super().__init__()
         problems = [f"{name}={value}: must be >= 1" for name, value in
                     (("size", size), ("every_n_updates", every_n_updates), ("max_steps_per_scene", max_steps_per_scene))
                     if value < 1]
         if alpha < 0 or not gradient_clip > 0:
             problems.append(f"alpha={alpha} must be >= 0 and gradient_clip={gradient_clip} > 0")
-        if not 0 <= min_progress <= 1:
-            problems.append(f"min_progress={min_progress}: must lie in [0, 1]")
+        if not 0 <= min_progress_ratio <= 1:
+            problems.append(f"min_progress_ratio={min_progress_ratio}: must lie in [0, 1]")
         if problems:
             raise ValueError("HardSceneQueue: " + "; ".join(problems))
         self.size, self.every_n_updates, self.max_steps_per_scene = size, every_n_updates, max_steps_per_scene
-        self.alpha, self.gradient_clip, self.min_progress = float(alpha), float(gradient_clip), float(min_progress)
+        self.alpha, self.gradient_clip = float(alpha), float(gradient_clip)
+        self.min_progress_ratio = float(min_progress_ratio)
         self.queue: deque[HardScene] = deque(maxlen=size)
         self.admitted = 0
         self.revisions = 0
@@ -141,9 +201,23 @@ class HardSceneQueue(L.Callback):
         return collate(items)
 
     def state_dict(self) -> dict[str, Any]:
-        return {"queue": [[h.scene_id, h.start_frame] for h in self.queue], "admitted": self.admitted,
-                "revisions": self.revisions}
+        """The queue of every rank (``queues``, one list per rank; gathered under DDP) and the counters.
+
+        Lightning builds the checkpoint on every rank, so the gather is a collective every rank joins.
+        """
+        mine = [[h.scene_id, h.start_frame] for h in self.queue]
+        queues = [mine]
+        if dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1:
+            queues = [None] * dist.get_world_size()
+            dist.all_gather_object(queues, mine)
+        return {"queues": queues, "admitted": self.admitted, "revisions": self.revisions}
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
-        self.queue = deque((HardScene(str(sid), int(start)) for sid, start in state_dict["queue"]), maxlen=self.size)
+        """Restore this rank's queue: its own saved queue when the world size is unchanged, else the saved
+        entries dealt out round-robin over the ranks (at most ``size`` kept per rank, the newest)."""
+        rank, world = 0, 1
+        if dist.is_available() and dist.is_initialized():
+            rank, world = dist.get_rank(), dist.get_world_size()
+        entries = rank_entries(state_dict["queues"], rank, world)
+        self.queue = deque((HardScene(str(sid), int(start)) for sid, start in entries), maxlen=self.size)
         self.admitted, self.revisions = int(state_dict["admitted"]), int(state_dict["revisions"])

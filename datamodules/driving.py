@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import os
 from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -13,7 +14,7 @@ import lightning as L
 import numpy as np
 import torch
 from PIL import Image
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
 from datamodules.batches import ClosedLoopBatch, ImitationBatch, InverseDynamicsBatch
 from roxdrive.geometry import global_to_ego_xyyaw, poses_to_tokens
@@ -62,11 +63,12 @@ class SceneStore:
     loaded in the main process and no scene is read twice while it stays in the cache.
     """
 
-    def __init__(self, root: str | Path, camera: CameraConfig, cache_size: int = 16):
+    def __init__(self, root: str | Path, camera: CameraConfig, cache_size: int = 16, cache_frames: bool = False):
         self.root = Path(root)
         self.index = SceneIndex(self.root)
         self.camera = camera
         self.cache_size = cache_size
+        self.cache_frames = cache_frames
         self._cache: OrderedDict[str, dict] = OrderedDict()
 
     def _slot(self, entry: IndexEntry) -> dict:
@@ -91,7 +93,17 @@ class SceneStore:
                              f"available, but {camera!r} was asked for (set data.cameras: [front])")
         if "renderer" not in slot:
             slot["renderer"] = SceneRenderer(scene, self.camera)
-        xyyaw = torch.as_tensor(scene.ego_xyyaw()[frames], dtype=torch.float32)
+        if not self.cache_frames:
+            return self._render(slot, frames)
+        # a rendered frame depends only on (scene, frame, camera), so keeping it is exact
+        done = slot.setdefault("frames", {})
+        missing = sorted({int(t) for t in frames} - done.keys())
+        if missing:
+            done.update(zip(missing, self._render(slot, np.asarray(missing)), strict=True))
+        return torch.stack([done[int(t)] for t in frames])
+
+    def _render(self, slot: dict, frames: np.ndarray) -> torch.Tensor:
+        xyyaw = torch.as_tensor(slot["scene"].ego_xyyaw()[frames], dtype=torch.float64)
         return slot["renderer"].front(xyyaw, torch.as_tensor(frames, dtype=torch.long))
 
     def _load_image(self, rel: str) -> torch.Tensor:
@@ -123,6 +135,50 @@ def window_starts(num_frames: int, spec: WindowSpec, one_per_scene: bool) -> lis
     return [first] if one_per_scene else list(range(first, last + 1, spec.stride))
 
 
+class SceneGroupedSampler(DistributedSampler):
+    """Shuffled training order that keeps each worker's scene cache warm, sharded over DDP ranks.
+
+    Every epoch (seeded by ``seed`` and ``set_epoch``, identically on every rank) shuffles the scenes,
+    cuts them into groups of ``group_scenes`` and emits each group's windows, shuffled together, before
+    the next group's. A worker whose cache holds a group then builds each scene (and its renderer) about
+    once per epoch rather than once per sample, while a batch still mixes up to ``group_scenes`` scenes.
+    Rank r takes every ``num_replicas``-th index of the order, padded by wrapping to equal length as in
+    ``DistributedSampler`` (which this is, so Lightning leaves it in place instead of wrapping it).
+
+    Args:
+        window_scene: scene number of each window (dataset index -> scene).
+        group_scenes: scenes per group (>= 1).
+        seed: base seed; the epoch's order depends only on (seed, epoch).
+        num_replicas, rank: DDP world size and rank; default to the initialized process group, else 1, 0.
+    """
+
+    def __init__(self, window_scene: list[int], group_scenes: int, seed: int = 0, num_replicas: int | None = None,
+                 rank: int | None = None):
+        if group_scenes < 1:
+            raise ValueError(f"group_scenes must be >= 1, got {group_scenes}")
+        distributed = torch.distributed.is_available() and torch.distributed.is_initialized()
+        num_replicas = num_replicas if num_replicas is not None else (
+            torch.distributed.get_world_size() if distributed else 1)
+        rank = rank if rank is not None else (torch.distributed.get_rank() if distributed else 0)
+        super().__init__(window_scene, num_replicas=num_replicas, rank=rank, shuffle=True, seed=seed)
+        self.window_scene = np.asarray(window_scene)
+        self.group_scenes = group_scenes
+
+    def epoch_order(self) -> list[int]:
+        """The whole epoch's window order, before sharding (the same on every rank)."""
+        rng = np.random.default_rng([self.seed, self.epoch])
+        scenes = rng.permutation(np.unique(self.window_scene))
+        order = [rng.permutation(np.flatnonzero(np.isin(self.window_scene, scenes[lo : lo + self.group_scenes])))
+                 for lo in range(0, len(scenes), self.group_scenes)]
+        return np.concatenate(order).tolist() if order else []
+
+    def __iter__(self):
+        order = self.epoch_order()
+        while order and len(order) < self.total_size:
+            order += order[: self.total_size - len(order)]
+        return iter(order[self.rank : self.total_size : self.num_replicas])
+
+
 class WindowDataset(Dataset):
     """Map-style dataset over (scene, anchor frame) windows of one split; scenes are read lazily."""
 
@@ -141,6 +197,7 @@ class WindowDataset(Dataset):
         spec = dm.window_spec()
         one = split != "train" and dm.task == "closed_loop"
         self.windows = [(e, t) for e in entries for t in window_starts(e.num_frames, spec, one)]
+        self.window_scene = [k for k, e in enumerate(entries) for _ in window_starts(e.num_frames, spec, one)]
         if not self.windows:
             raise SceneError(f"{self.root}: split {split!r} has no window of {spec.before + spec.after + 1} frames "
                              f"for task {dm.task!r} ({len(entries)} scenes)")
@@ -149,7 +206,7 @@ class WindowDataset(Dataset):
     @property
     def store(self) -> SceneStore:
         if self._store is None:
-            self._store = SceneStore(self.root, self.dm.camera_config(), self.dm.scene_cache)
+            self._store = SceneStore(self.root, self.dm.camera_config(), self.dm.scene_cache, self.dm.cache_frames)
         return self._store
 
     def __len__(self) -> int:
@@ -262,6 +319,13 @@ class DrivingDataModule(L.LightningDataModule):
         window_stride: frames between consecutive training windows of a scene.
         max_scenes: use only the first N scenes of each split (quick experiments and tests).
         scene_cache: scenes (with their renderers) kept per worker process.
+        shuffle_scene_group: training windows are shuffled within groups of this many scenes, one group
+            after another (``SceneGroupedSampler``), so each worker builds a scene's renderer about once
+            per epoch; keep it <= ``scene_cache``. 0 shuffles all windows uniformly (then nearly every
+            sample misses the cache on a dataset much larger than ``scene_cache``).
+        cache_frames: also keep every rendered front frame of a cached scene (exact; ``12 H W`` bytes per
+            frame and scene, per worker). Pays off for ``inverse_dynamics``, whose overlapping windows
+            render each frame ``window_frames / window_stride`` times.
         synthetic_scenes, synthetic_seed, synthetic_duration_s: the embedded dataset's size, seed and
             seconds per scene, used only when ``root`` is empty and ``source`` is ``synthetic``.
     """
@@ -286,6 +350,8 @@ class DrivingDataModule(L.LightningDataModule):
         window_stride: int = 6,
         max_scenes: int | None = None,
         scene_cache: int = 16,
+        cache_frames: bool = False,
+        shuffle_scene_group: int = 16,
         synthetic_scenes: int = 64,
         synthetic_seed: int = 0,
         synthetic_duration_s: float = 20.0,
@@ -299,7 +365,8 @@ class DrivingDataModule(L.LightningDataModule):
         for name, value, low in (("batch_size", batch_size, 1), ("window_frames", window_frames, 2),
                                  ("history_frames", history_frames, 1), ("history_stride", history_stride, 1),
                                  ("future_frames", future_frames, 1), ("rollout_frames", rollout_frames, 1),
-                                 ("window_stride", window_stride, 1), ("num_workers", num_workers, 0)):
+                                 ("window_stride", window_stride, 1), ("num_workers", num_workers, 0),
+                                 ("shuffle_scene_group", shuffle_scene_group, 0)):
             if value < low:
                 problems.append(f"{name}={value}: must be >= {low}")
         if problems:
@@ -311,7 +378,8 @@ class DrivingDataModule(L.LightningDataModule):
         self.frame_rate = frame_rate
         self.window_frames, self.history_frames, self.history_stride = window_frames, history_frames, history_stride
         self.future_frames, self.rollout_frames, self.window_stride = future_frames, rollout_frames, window_stride
-        self.max_scenes, self.scene_cache = max_scenes, scene_cache
+        self.max_scenes, self.scene_cache, self.cache_frames = max_scenes, scene_cache, cache_frames
+        self.shuffle_scene_group = shuffle_scene_group
         self.synthetic_scenes, self.synthetic_seed = synthetic_scenes, synthetic_seed
         self.synthetic_duration_s = synthetic_duration_s
         self.datasets: dict[str, WindowDataset] = {}
@@ -350,7 +418,12 @@ class DrivingDataModule(L.LightningDataModule):
     def _loader(self, split: str, shuffle: bool) -> DataLoader:
         if split not in self.datasets:
             self.datasets[split] = WindowDataset(self, split)
-        return DataLoader(self.datasets[split], batch_size=self.batch_size, shuffle=shuffle,
+        dataset, sampler = self.datasets[split], None
+        if shuffle and self.shuffle_scene_group:
+            # seeded like Lightning's own DistributedSampler: from seed_everything's PL_GLOBAL_SEED
+            sampler = SceneGroupedSampler(dataset.window_scene, self.shuffle_scene_group,
+                                          seed=int(os.getenv("PL_GLOBAL_SEED", 0)))
+        return DataLoader(dataset, batch_size=self.batch_size, shuffle=shuffle and sampler is None, sampler=sampler,
                           num_workers=self.num_workers, collate_fn=collate,
                           persistent_workers=self.num_workers > 0, drop_last=False)
 

@@ -5,7 +5,8 @@ import pytest
 import torch
 from factories import RATE, arc_scene
 
-from callbacks import AVFEFilter, HardScene, HardSceneQueue, avfe_eligible, is_hard_scene
+from callbacks import AVFEFilter, HardScene, HardSceneQueue, avfe_eligible, is_hard_scene, rollout_progress
+from callbacks.hard_scene_queue import rank_entries
 from datamodules import DrivingDataModule, ImitationBatch
 from roxdrive.scenes import write_index, write_scene
 
@@ -83,11 +84,31 @@ def test_filter_without_estimator_and_bad_knobs_fail_clearly(rollouts):
 # ---------------------------------------------------------------------------------------- hard scenes
 def test_admission_rule_on_raw_outcomes():
     is_terminal = torch.tensor([[True, False, False], [False, False, False], [True, True, True], [False, False, True]])
-    progress = torch.tensor([[0.9, 0.4, 0.6], [0.2, 0.3, 0.49], [0.9, 0.9, 0.9], [0.8, 0.9, 0.9]])
+    achieved = torch.tensor([[9.0, 1.0, 2.0], [0.2, 0.3, 0.49], [9.0, 9.0, 9.0], [8.0, 9.0, 9.0]])
+    expert = torch.tensor([[4.0] * 3, [1.0] * 3, [1.0] * 3, [1.0] * 3])
     keep = torch.tensor([[True, True, True], [True, True, True], [True, True, True], [False, False, True]])
-    # scene 0: rollout 2 is safe with progress 0.6; scene 1: all too slow; scene 2: all crash;
-    # scene 3: its successful rollouts are unfaithful, the kept one crashed
-    assert is_hard_scene(is_terminal, progress, keep, min_progress=0.5).tolist() == [False, True, True, True]
+    # scene 0: rollout 2 is safe with half the expert's progress; scene 1: all too slow (< 0.5 of the log's);
+    # scene 2: all crash; scene 3: its successful rollouts are unfaithful, the kept one crashed
+    assert is_hard_scene(is_terminal, achieved, expert, keep, 0.5).tolist() == [False, True, True, True]
+    with pytest.raises(ValueError, match="shape"):
+        is_hard_scene(is_terminal, achieved[:, :2], expert, keep)
+
+
+def test_rollout_progress_against_hand_numbers():
+    """Log: +x at 6 m/s (0.5 m per frame). Chunks of 12 frames from frame 8 and 20 (the log moves 6 m: expert
+    q_prog = 6 / 10 each). Rollout 0 follows the log; rollout 1 stops dead; rollout 2 moves 3 m sideways and
+    1 m forward in its first step, then is invalid."""
+    scene = arc_scene("s", "train", yaw_rate=1e-9)
+    log = torch.as_tensor(scene.ego_xyyaw())
+    start_frame = torch.tensor([[[8, 20]] * 3])  # (1, 3, 2)
+    start = torch.stack([log[[8, 20]], log[[8, 8]], log[[8, 8]]])[None]  # (1, 3, 2, 3)
+    executed = torch.stack([torch.stack([log[9:21], log[21:33]]), start[0, 1, :, None].expand(2, 12, 3),
+                            start[0, 2, :, None].expand(2, 12, 3).clone()])[None]  # (1, 3, 2, 12, 3)
+    executed[0, 2, 0, -1, :2] += torch.tensor([1.0, 3.0], dtype=torch.float64)
+    valid = torch.tensor([[[True, True], [True, True], [True, False]]])
+    achieved, expert = rollout_progress([scene], executed, start, start_frame, valid, e_max=10.0)
+    assert achieved[0].tolist() == pytest.approx([1.2, 0.0, 0.1], abs=1e-6)
+    assert expert[0].tolist() == pytest.approx([1.2, 1.2, 0.6], abs=1e-6)
 
 
 def test_queue_is_fifo_without_duplicates_and_revises_every_n_updates():
@@ -117,7 +138,9 @@ def test_pop_batch_rereads_logged_states_and_state_round_trip(tmp_path):
     queue.admit(["s1", "s0"], torch.tensor([8, 14]), torch.tensor([True, True]))
 
     restored = HardSceneQueue(size=4, max_steps_per_scene=2)
-    restored.load_state_dict(queue.state_dict())
+    state = queue.state_dict()
+    assert state["queues"] == [[["s1", 8], ["s0", 14]]]  # one queue per rank (a single process here)
+    restored.load_state_dict(state)
     assert list(restored.queue) == list(queue.queue) and restored.admitted == 2
 
     batch = restored.pop_batch(dm, decision_frames=12)
@@ -127,6 +150,13 @@ def test_pop_batch_rereads_logged_states_and_state_round_trip(tmp_path):
     torch.testing.assert_close(batch.speed, torch.full((4,), 6.0), atol=0.01, rtol=0)  # the logged ego state
     assert restored.pop_batch(dm, decision_frames=12) is None
 
-    queue.load_state_dict({"queue": [["nope", 8]], "admitted": 1, "revisions": 0})
+    queue.load_state_dict({"queues": [[["nope", 8]]], "admitted": 1, "revisions": 0})
     with pytest.raises(ValueError, match="not in the training split"):
         queue.pop_batch(dm, decision_frames=12)
+
+
+def test_queues_of_a_ddp_run_are_dealt_to_the_ranks_of_the_resumed_run():
+    saved = [[["a", 8], ["b", 8]], [["c", 8]]]  # written by 2 ranks
+    assert [rank_entries(saved, r, 2) for r in range(2)] == saved  # same world size: each rank its own queue
+    assert rank_entries(saved, 0, 1) == [["a", 8], ["b", 8], ["c", 8]]
+    assert [rank_entries(saved, r, 3) for r in range(3)] == [[["a", 8]], [["b", 8]], [["c", 8]]]

@@ -4,10 +4,13 @@ import math
 
 import pytest
 import torch
-
-from datamodules import ClosedLoopBatch, DrivingDataModule, ImitationBatch, InverseDynamicsBatch
 from factories import RATE, arc_scene
+
+from datamodules import ClosedLoopBatch, DrivingDataModule, ImitationBatch, InverseDynamicsBatch, driving
+from datamodules.driving import SceneGroupedSampler
+from roxdrive.render import CameraConfig, SceneRenderer
 from roxdrive.scenes import SceneError, write_index, write_scene
+
 
 @pytest.fixture()
 def dataset(tmp_path):
@@ -45,12 +48,19 @@ def test_inverse_dynamics_tokens_match_hand_computation(dataset):
 def test_imitation_window(dataset):
     dm = make_dm(dataset, task="imitation", history_frames=3, history_stride=4, future_frames=24)
     dm.setup("fit")
-    batch = next(iter(dm.train_dataloader()))
-    assert isinstance(batch, ImitationBatch)
-    assert batch.frames.shape == (4, 3, 1, 3, 16, 32)
-    assert batch.future.shape == (4, 24, 3)
-    # the first window's anchor is frame 8 (history 2 x 4 frames before it)
-    assert int(batch.frame[0]) == 8
+    # anchors t need 2 x 4 history frames before and 24 future frames after, every window_stride = 6
+    assert [t for _, t in dm.train_dataset.windows] == 2 * list(range(8, 80 - 24, 6))
+    train = next(iter(dm.train_dataloader()))  # shuffled: shapes only
+    assert isinstance(train, ImitationBatch)
+    assert train.frames.shape == (4, 3, 1, 3, 16, 32) and train.future.shape == (4, 24, 3)
+    batch = next(iter(dm.val_dataloader()))  # in order: the val scene's windows from anchor 8
+    assert batch.frame.tolist() == [8, 14, 20, 26]
+    # history frames t - 8, t - 4, t, oldest first, as the renderer draws them from the logged poses
+    scene = arc_scene("s2", "val")
+    renderer = SceneRenderer(scene, CameraConfig(height=16, width=32))
+    hist = torch.tensor([0, 4, 8])
+    expected_frames = renderer.front(torch.as_tensor(scene.ego_xyyaw()[hist.numpy()]), hist)
+    assert torch.equal(batch.frames[0, :, 0], expected_frames)
     torch.testing.assert_close(batch.speed, torch.full((4,), 6.0), atol=0.01, rtol=0)
     torch.testing.assert_close(batch.acceleration, torch.zeros(4), atol=1e-3, rtol=0)
     # future point k of an arc in the ego frame: (r sin(k w dt), r (1 - cos(k w dt))), yaw k w dt
@@ -103,3 +113,50 @@ def test_bad_inputs_are_clear_errors(dataset, tmp_path_factory):
     short = make_dm(dataset, task="inverse_dynamics", window_frames=200)
     with pytest.raises(SceneError, match="no window of 200 frames"):
         short.setup("fit")
+
+
+def test_scene_grouped_sampler_groups_shuffles_and_shards():
+    window_scene = [s for s in range(7) for _ in range(5 + s)]  # 7 scenes with 5 .. 11 windows
+    n = len(window_scene)
+    sampler = SceneGroupedSampler(window_scene, group_scenes=3, seed=4, num_replicas=1, rank=0)
+    order = list(sampler)
+    assert sorted(order) == list(range(n)) and len(sampler) == n
+    scenes = [window_scene[i] for i in order]
+    by_appearance = sorted(range(7), key=scenes.index)
+    spans = []
+    for lo in range(0, 7, 3):  # groups of 3 scenes, each emitted whole before the next begins
+        positions = [p for p, s in enumerate(scenes) if s in by_appearance[lo : lo + 3]]
+        spans.append((min(positions), max(positions)))
+        assert max(positions) - min(positions) + 1 == len(positions)
+    assert spans[0][0] == 0 and spans[-1][1] == n - 1
+    first_group = scenes[: spans[0][1] + 1]
+    assert first_group != sorted(first_group), "windows of a group are interleaved, not scene by scene"
+    assert list(SceneGroupedSampler(window_scene, 3, seed=4, num_replicas=1, rank=0)) == order
+    sampler.set_epoch(1)
+    assert list(sampler) != order
+    # DDP: both ranks see the same epoch order, take alternate indices, padded by wrapping to equal length
+    ranks = [SceneGroupedSampler(window_scene, 3, seed=4, num_replicas=2, rank=r) for r in (0, 1)]
+    padded = (order + order)[: 2 * math.ceil(n / 2)]
+    assert [list(r) for r in ranks] == [padded[0::2], padded[1::2]]
+    assert len(ranks[0]) == len(ranks[1]) == math.ceil(n / 2)
+
+
+def test_grouped_shuffle_builds_each_renderer_once_per_epoch(tmp_path, monkeypatch):
+    for i in range(7):
+        write_scene(arc_scene(f"g{i}", "train" if i < 6 else "val"), tmp_path / f"g{i}.npz")
+    write_index(tmp_path)
+    builds = []
+
+    class CountingRenderer(SceneRenderer):
+        def __init__(self, scene, *args, **kwargs):
+            builds.append(scene.scene_id)
+            super().__init__(scene, *args, **kwargs)
+
+    monkeypatch.setattr(driving, "SceneRenderer", CountingRenderer)
+    dm = make_dm(tmp_path, task="imitation", future_frames=24, scene_cache=2, shuffle_scene_group=2)
+    dm.setup("fit")
+    loader = dm.train_dataloader()
+    assert isinstance(loader.sampler, SceneGroupedSampler)
+    frames = [int(t) for batch in loader for t in batch.frame]
+    assert sorted(frames) == sorted(6 * list(range(8, 80 - 24, 6)))  # one epoch: every window once
+    assert sorted(builds) == [f"g{i}" for i in range(6)]

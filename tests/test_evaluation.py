@@ -1,5 +1,6 @@
 """Closed-loop rollout, metrics, tables, BEV pictures, action-following helpers and the evaluation stage."""
 
+import csv
 import math
 
 import lightning as L
@@ -11,6 +12,7 @@ from lightning.pytorch.loggers import CSVLogger
 from torch import nn
 
 from datamodules import DrivingDataModule
+from roxdrive.checkpoints import CheckpointError, stamp
 from roxdrive.evaluation import (
     ClosedLoopEvaluator,
     ClosedLoopMetrics,
@@ -19,14 +21,17 @@ from roxdrive.evaluation import (
     draw_bev,
     episode_summary,
     format_table,
+    main,
     rollout,
     rollout_pictures,
     select_candidates,
     trajectory_errors,
 )
-from roxdrive.planner import ConstantVelocityPlanner, PlannerOutput
+from roxdrive.planner import CameraPlanner, ConstantVelocityPlanner, PlannerOutput
 from roxdrive.scenes import write_index, write_scene
 from roxdrive.stages.evaluation import ClosedLoopEvalModule
+from roxdrive.stages.pretrain import planner_meta
+from roxdrive.vocabulary import Vocabulary
 from roxdrive.world_model import EmbeddedWorldModel
 
 CHUNK = 12
@@ -201,3 +206,66 @@ def test_evaluator_pictures_and_sessions(scenes):
     pictures = rollout_pictures(rec, scenes)
     assert [c.split(":")[1].split(",")[0].strip() for c, _ in pictures] == ["collision", "safe"]
     assert evaluator.metrics.compute()["closed_loop/obj_collisions"].item() == 1.0
+
+
+def planner_checkpoints(tmp_path):
+    """A tiny CameraPlanner saved as a ``pretrain`` checkpoint and as a ``grpo`` one (the GRPO stage stores the
+    policy under ``policy.``), plus an ``avfe``-stamped file that must be refused."""
+    planner = CameraPlanner(num_anchors=3, horizon=CHUNK, history_frames=3, channels=(8, 8), hidden_dim=16)
+    anchors = torch.zeros(3, CHUNK, 3)
+    anchors[..., 0] = torch.tensor([0.0, 6.0, 9.0])[:, None] * torch.arange(1, CHUNK + 1) / 12.0
+    planner.set_vocabulary(anchors)
+    with torch.no_grad():
+        planner.classification_head.bias.add_(0.3)  # trained-looking weights
+    vocab = Vocabulary(anchors=anchors, frame_rate=12.0, horizon_frames=CHUNK, source="test", k=3, seed=0)
+    paths = {}
+    for stage, prefix in (("pretrain", "planner."), ("grpo", "policy.")):
+        ckpt = {"state_dict": {prefix + k: v for k, v in planner.state_dict().items()}}
+        stamp(ckpt, stage, **planner_meta(planner, vocab, planner.config(), state_prefix=prefix))
+        paths[stage] = tmp_path / f"{stage}.ckpt"
+        torch.save(ckpt, paths[stage])
+    paths["avfe"] = tmp_path / "avfe.ckpt"
+    torch.save({"roxdrive_stage": "avfe", "state_dict": {}}, paths["avfe"])
+    return planner, paths
+
+
+def test_eval_stage_loads_pretrain_and_grpo_checkpoints(tmp_path, scenes):
+    planner, paths = planner_checkpoints(tmp_path)
+    wm = EmbeddedWorldModel(TINY_CAMERA, chunk_frames=CHUNK)
+    expect = rollout(planner.eval(), wm, scenes, torch.tensor([10, 10]), 1, 2)
+    for stage in ("pretrain", "grpo"):
+        module = ClosedLoopEvalModule(planner=str(paths[stage]), steps=2, chunk_frames=CHUNK)
+        rec = rollout(module.planner.eval(), wm, scenes, torch.tensor([10, 10]), 1, 2)
+        assert torch.equal(rec.index, expect.index) and torch.allclose(rec.logits, expect.logits), stage
+    with pytest.raises(CheckpointError, match="written by stage 'avfe'.*pretrain or grpo"):
+        ClosedLoopEvalModule(planner=str(paths["avfe"]))
+    with pytest.raises(CheckpointError, match="does not exist.*configs/pretrain.yaml"):
+        ClosedLoopEvalModule(planner=str(tmp_path / "missing.ckpt"))
+
+
+def test_presets_pick_horizon_and_scorer():
+    for preset, (steps, chunk), quality in (("nuscenes", (2, 24), "clearance"), ("inhouse", (10, 8), "centering"),
+                                            ("embedded", (4, 12), "clearance")):
+        module = ClosedLoopEvalModule(planner="constant_velocity", preset=preset)
+        assert (module.steps, module.chunk_frames) == (steps, chunk)
+        assert module.scorer_config.quality_term == quality
+    inhouse = ClosedLoopEvalModule(planner="constant_velocity", preset="inhouse").scorer_config
+    assert inhouse.ego_length is None and inhouse.gate_progress and inhouse.ego_shift == 0.0
+    ablation = ClosedLoopEvalModule(planner="constant_velocity", scorer_overrides={"use_collision": False})
+    assert not ablation.scorer_config.use_collision and ablation.scorer_config.use_lane
+    with pytest.raises(ValueError, match="unknown ScorerConfig fields"):
+        ClosedLoopEvalModule(planner="constant_velocity", scorer_overrides={"c_fial": -1.0})
+
+
+def test_closed_loop_command_compares_planners(tmp_path, scenes, capsys):
+    _, paths = planner_checkpoints(tmp_path)
+    for scene in scenes:
+        write_scene(scene, tmp_path / "data" / f"{scene.scene_id}.npz")
+    write_index(tmp_path / "data")
+    main(["closed-loop", "--planner", str(paths["grpo"]), "constant_velocity", "--source", "scenes",
+          "--root", str(tmp_path / "data"), "--image-height", "16", "--image-width", "32", "--out", str(tmp_path)])
+    out = capsys.readouterr().out
+    assert "| planner | obj_collisions | lane_violations | progress | comfort | clearance | driving_score |" in out
+    assert f"| {paths['grpo']} |" in out and "| constant_velocity | 1 | 0 |" in out
+    rows = list(csv.reader(open(tmp_path / "closed_loop.csv")))
+    assert [r[0] for r in rows] == ["planner", str(paths["grpo"]), "constant_velocity"]

@@ -6,17 +6,24 @@ import math
 
 import numpy as np
 import pytest
+import shapely
 import torch
 
 from roxdrive.render import (
     BEV_CHANNELS,
     CATEGORY_COLORS,
+    SKY_HORIZON,
+    SKY_ZENITH,
+    SKY_ZENITH_SIN,
     BEVConfig,
     CameraConfig,
+    MipChain,
     SceneRenderer,
     build_mipmaps,
     camera_from_ego,
     dash_pieces,
+    fill_polygons,
+    line_polygons,
     pixel_rays,
     project_points,
     ray_box_intersection,
@@ -178,6 +185,27 @@ def test_mipmap_levels_are_box_averages():
     assert chain[1][0, 0, 0] == 30 and chain[1][1, 2, 0] == 140 and chain[1][0, 2, 0] == (40 + 90) // 2
 
 
+def test_mip_chain_sample_blends_bilinear_samples_of_two_levels():
+    gen = torch.Generator().manual_seed(2)
+    raster = torch.randint(0, 256, (37, 53, 3), generator=gen, dtype=torch.uint8)
+    levels = build_mipmaps(raster, 5)
+    chain = MipChain(levels)
+    assert chain.nbytes == sum(level.numel() for level in levels)
+    assert all(torch.equal(chain.level(k), level) for k, level in enumerate(levels))
+    pix = torch.rand(2, 300, 2, generator=gen) * torch.tensor([60.0, 44.0]) - 3  # includes points outside
+    level = torch.rand(2, 300, generator=gen) * 6 - 0.5  # includes levels clamped to [0, 4]
+    ours = chain.sample(pix, level)
+    for n in range(2):  # reference: a loop of single-level bilinear samples
+        for i in range(300):
+            lv = min(max(level[n, i].item(), 0.0), 4.0)
+            lo = min(math.floor(lv), 3)
+            fine = sample_raster(levels[lo], pix[n, i] / 2**lo)
+            coarse = sample_raster(levels[lo + 1], pix[n, i] / 2 ** (lo + 1))
+            assert torch.allclose(ours[n, i], fine + (lv - lo) * (coarse - fine), atol=1e-4), (n, i)
+    flat = chain.sample(pix, torch.tensor(0.0))  # a scalar level broadcasts: level 0 alone
+    assert torch.allclose(flat, sample_raster(raster, pix), atol=1e-4)
+
+
 def test_value_noise_is_world_anchored_and_seeded():
     xs, ys = np.arange(0.1, 20, 0.2), np.arange(-5.1, 5, 0.2)
     a = value_noise(xs, ys, 0.6, seed=7)
@@ -185,6 +213,42 @@ def test_value_noise_is_world_anchored_and_seeded():
     assert a.shape == (len(ys), len(xs)) and a.min() >= 0 and a.max() <= 1 and a.std() > 0.1
     assert np.array_equal(a[10:, 40:], b)
     assert not np.allclose(a, value_noise(xs, ys, 0.6, seed=8))
+
+
+def test_fill_polygons_matches_point_in_polygon_at_pixel_centres():
+    square = np.array([[2.3, 1.7], [30.6, 1.7], [30.6, 20.2], [2.3, 20.2]])
+    hole = np.array([[10.0, 5.0], [20.0, 6.0], [15.0, 15.0]])
+    star = np.array([[40 + 12 * r * math.cos(a), 12 + 12 * r * math.sin(a)]  # concave, past the right edge
+                     for a, r in zip(np.linspace(0, 2 * math.pi, 14, endpoint=False), [1, 0.4] * 7, strict=True)])
+    blob = np.random.default_rng(3).uniform(-5, 25, (9, 2))  # self-intersecting, past the top and left edges
+    polygons = [[square, hole], [star], [blob], [square[:2]]]  # a degenerate 2-point ring paints nothing
+    height, width = 24, 45
+    rows, cols = np.mgrid[0:height, 0:width] + 0.5
+    centres = shapely.points(cols, rows)
+    clear = np.min([shapely.distance(shapely.LinearRing(ring), centres) for rings in polygons[:3] for ring in rings],
+                   axis=0) > 1e-9  # centres exactly on an edge may go either way
+
+    def crossings(ring: np.ndarray) -> np.ndarray:  # brute force per pixel centre: edges crossed by a ray to +x
+        count = np.zeros((height, width), int)
+        for (px, py), (qx, qy) in zip(ring, np.roll(ring, -1, axis=0), strict=True):
+            if py != qy:
+                count += ((py > rows) != (qy > rows)) & (cols < px + (rows - py) * (qx - px) / (qy - py))
+        return count
+
+    expected = np.zeros((height, width), bool)
+    for rings in polygons[:3]:
+        expected |= sum(crossings(ring) for ring in rings) % 2 == 1  # even-odd within, union across
+    mask = fill_polygons(polygons, height, width)
+    assert mask.dtype == bool and mask.shape == (height, width) and mask[clear].sum() > 300
+    assert np.array_equal(mask[clear], expected[clear])
+    with_hole = fill_polygons(polygons[:1], height, width)  # a valid polygon: shapely agrees
+    assert np.array_equal(with_hole[clear], shapely.contains_xy(shapely.Polygon(square, [hole]), cols, rows)[clear])
+    # a painted line 2 px wide: the centres within 1 px of the segment, between its flat ends
+    (x0, y0), (x1, y1) = (1.1, 3.05), (8.3, 6.1)
+    mask = fill_polygons(line_polygons([np.array([[x0, y0], [x1, y1]])], 2.0), height, width)
+    dist = shapely.distance(shapely.LineString([[x0, y0], [x1, y1]]), centres)
+    along = ((cols - x0) * (x1 - x0) + (rows - y0) * (y1 - y0)) / ((x1 - x0) ** 2 + (y1 - y0) ** 2)
+    assert mask.sum() > 10 and np.array_equal(mask, (dist < 1.0) & (along > 0) & (along < 1))
 
 
 def test_dash_pieces_follow_arc_length():
@@ -231,8 +295,14 @@ def test_frames_differ_driving_forward_on_a_plain_straight_road():
                                                                                torch.tensor([0]))
     assert torch.equal(again[0], images[0]) and not torch.equal(other[0], images[0])
     assert images.dtype == torch.float32 and images.min() >= 0 and images.max() <= 1
-    sky = images[0, :, :20]  # above the horizon: a vertical gradient, identical in every column
-    assert torch.equal(sky, sky[:, :, :1].expand_as(sky))
+    sky = images[:, :, :20]  # above the horizon: fixed to the camera, so it does not move with the ego
+    assert torch.equal(sky[0], sky[1]) and torch.equal(sky, sky.flip(-1))  # and mirror-symmetric
+    f, horizon, zenith = CameraConfig().focal, torch.tensor(SKY_HORIZON), torch.tensor(SKY_ZENITH)
+    for r, c in ((0, 0), (0, 64), (10, 5), (19, 100)):  # colour = lerp over the sine of the ray elevation
+        ray = torch.tensor([f, 64 - (c + 0.5), 32 - (r + 0.5)], dtype=torch.float64)  # ego x, y, z; pitch 0
+        up = min(float(ray[2] / ray.norm()) / SKY_ZENITH_SIN, 1.0)
+        assert torch.allclose(images[0, :, r, c], horizon + up * (zenith - horizon), atol=1e-6), (r, c)
+    assert images[0, :, 0, 64].sum() < images[0, :, 0, 0].sum() < images[0, :, 19, 0].sum()  # bluer higher up
 
 
 def test_car_ahead_occludes_road_with_shaded_car_colour(car_road, empty_road):
@@ -262,6 +332,32 @@ def test_boxes_behind_camera_or_below_ground_are_invisible(empty_road):
     renderer = SceneRenderer(road_scene(hidden))
     ego, frame = poses([0.0, EGO_Y, 0.0]), torch.tensor([0])
     assert torch.equal(renderer.front(ego, frame), empty_road.front(ego, frame))
+
+
+@pytest.mark.parametrize("agent", [
+    ("bus", (11.0, 2.5, 3.2), (2.0, EGO_Y - 2.2, 0.0, 0.0)),  # alongside, from 4 m behind the lens to 7 m ahead
+    ("truck", (8.0, 2.5, 3.5), (2.0, EGO_Y + 3.0, 0.0, 0.7)),  # crossing the camera plane at an angle
+    ("cone", (0.05, 0.05, 0.05), (1.5 + 0.06, EGO_Y, 1.6, 0.0)),  # wholly nearer than NEAR_CLIP, at the lens
+], ids=["alongside", "angled", "at-the-lens"])
+def test_boxes_near_or_across_the_camera_plane_match_brute_force_ray_casting(agent, empty_road):
+    ego, frame = poses([0.0, EGO_Y, 0.0], [-0.01, EGO_Y, 0.01]), torch.tensor([0, 0])
+    changed = (SceneRenderer(road_scene([agent])).front(ego, frame) != empty_road.front(ego, frame)).any(1)
+    cam = CameraConfig()
+    rays = pixel_rays(cam).reshape(-1, 3)  # float64, ego frame
+    origin = torch.tensor([cam.mount_x, 0.0, cam.mount_z], dtype=torch.float64)
+    t_ground = torch.where(rays[:, 2] < 0, cam.mount_z / -rays[:, 2], torch.full_like(rays[:, 2], math.inf))
+    _, (length, width, height), (x, y, z, yaw) = agent
+    for n, (ex, ey, eyaw) in enumerate(ego.tolist()):  # every pixel's ray against the box, no culling
+        dx, dy = x - ex, y - ey
+        centre = torch.tensor([math.cos(eyaw) * dx + math.sin(eyaw) * dy, -math.sin(eyaw) * dx + math.cos(eyaw) * dy,
+                               z if z else height / 2], dtype=torch.float64)  # z = 0: standing on the ground
+        heading = torch.tensor([math.cos(yaw - eyaw), math.sin(yaw - eyaw)], dtype=torch.float64)
+        half = torch.tensor([length, width, height], dtype=torch.float64) / 2
+        t, _ = ray_box_intersection(origin, rays, centre, heading, half)
+        seen = (t < t_ground) & (t < cam.far)
+        assert seen.sum() > 200
+        mismatch = (changed[n].reshape(-1) != seen).sum().item()
+        assert mismatch <= 2, mismatch  # float32 rendering vs float64 here: grazing pixels may differ
 
 
 def test_nearest_box_wins_and_taller_box_behind_shows_above():

@@ -2,6 +2,7 @@
 
 import logging
 import math
+from pathlib import Path
 
 import pytest
 import torch
@@ -13,6 +14,7 @@ from roxdrive.world_model import (
     FAITHFUL,
     EmbeddedWorldModel,
     WorldModel,
+    compose_se2_steps,
     distort_trajectory,
     observation,
     observes_generated,
@@ -204,3 +206,45 @@ def test_resample_poses_composes_absolute_poses():
     assert mid[0, 0].item() == pytest.approx(0.5) and abs(mid[0, 2].item()) == pytest.approx(math.pi)
     with pytest.raises(ValueError, match="increasing"):
         resample_poses(yaw, torch.tensor([1.0, 0.0]), torch.tensor([0.5]))
+
+
+def doc_adapter() -> type:
+    """The ``NativeRateAdapter`` of docs/world_model.md's worked example, executed from the document."""
+    text = (Path(__file__).resolve().parents[1] / "docs" / "world_model.md").read_text()
+    block = text.split("## Worked example")[1].split("```python\n")[1].split("```")[0]
+    namespace: dict = {}
+    exec(compile(block, "docs/world_model.md", "exec"), namespace)
+    return namespace["NativeRateAdapter"]
+
+
+class FakeNativeModel:
+    """A stand-in external model: native frame k (1-based) is filled with the value k; records its actions."""
+
+    def log_frames(self, scene, frames):
+        return torch.zeros(len(frames), 1, 3, 4, 4)
+
+    def generate(self, history, actions):
+        self.actions = actions
+        s, m = actions.shape[:2]
+        return torch.arange(1.0, m + 1).view(1, m, 1, 1, 1, 1).expand(s, m, 1, 3, 4, 4).clone()
+
+
+def test_documented_adapter_resamples_absolute_poses(scene):
+    fake = FakeNativeModel()
+    wm = doc_adapter()(fake, native_rate=5.0, chunk_frames=12)
+    s = wm.reset([scene], torch.tensor([10]), group_size=2)
+    curve = curve_action(1, n=12)
+    result = wm.step(s, torch.cat([straight_action(1, n=12), curve]))
+    # 6 m/s straight: 1.2 m per 5 Hz step, no turn
+    expect = torch.tensor([[1.2, 0.0, 0.0]] * 5, dtype=torch.float64)
+    assert torch.allclose(fake.actions[0], expect, atol=1e-12)
+    # the arc's native actions compose back onto the commanded arc at t = 0.2 k s (chords of 0.5 m segments of
+    # a 30 m radius arc: within 1.1 mm), exactly at t = 1 s where a native and a data frame coincide
+    composed = compose_se2_steps(torch.zeros(3, dtype=torch.float64), fake.actions[1])
+    t = 0.2 * torch.arange(1, 6, dtype=torch.float64)
+    r = SPEED / 0.2
+    arc = torch.stack([r * torch.sin(0.2 * t), r * (1 - torch.cos(0.2 * t)), 0.2 * t], -1)
+    assert torch.allclose(composed, arc, atol=1.1e-3) and torch.allclose(composed[-1], curve[0, -1], atol=1e-9)
+    # 12 Hz frame i (i / 12 s) shows the nearest native frame round(5 i / 12); 0 is the current frame
+    assert result.frames[0, :, 0, 0, 0, 0].tolist() == [0, 1, 1, 2, 2, 2, 3, 3, 4, 4, 5, 5]
+    assert result.is_valid.all() and s.history.shape[-2:] == (4, 4)

@@ -19,6 +19,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from roxdrive.checkpoints import CheckpointError, load_stage_checkpoint
@@ -270,6 +271,9 @@ class AVFE(nn.Module):
         normalizer: token statistics; a fresh (identity) one when ``None``.
         frame_rate: frame rate of the windows (Hz), for low-speed suppression (default 12).
         min_speed: ego speeds at or below this (m/s) are zeroed by :meth:`estimate_trajectory` (paper 0.6).
+        image_size: ``(H, W)`` of the training frames; frames of another size are resized to it (area /
+            antialiased bilinear) before encoding, so a world model rendering at a larger size can be judged
+            by an AVFE trained on smaller frames. ``None`` = use frames as given.
     """
 
     def __init__(
@@ -278,20 +282,38 @@ class AVFE(nn.Module):
         normalizer: TokenNormalizer | None = None,
         frame_rate: float = 12.0,
         min_speed: float = 0.6,
+        image_size: tuple[int, int] | None = None,
     ):
         super().__init__()
         if not frame_rate > 0:
             raise ValueError(f"frame_rate must be > 0, got {frame_rate}")
         if min_speed < 0:
             raise ValueError(f"min_speed must be >= 0, got {min_speed}")
+        if image_size is not None and (len(image_size) != 2 or min(image_size) < 1):
+            raise ValueError(f"image_size must be None or (H, W) with H, W >= 1, got {image_size}")
         self.model = model
         self.normalizer = normalizer if normalizer is not None else TokenNormalizer()
         self.frame_rate = float(frame_rate)
         self.min_speed = float(min_speed)
+        self.image_size = None if image_size is None else (int(image_size[0]), int(image_size[1]))
+
+    def fit_frames(self, frames: Tensor) -> Tensor:
+        """``frames [B, T, 3, H, W]`` resized to ``image_size`` (unchanged when it matches or is ``None``)."""
+        _check_frames(frames)
+        if self.image_size is None or tuple(frames.shape[-2:]) == self.image_size:
+            return frames
+        b, t = frames.shape[:2]
+        flat = frames.flatten(0, 1)  # (B T, 3, H, W)
+        h, w = self.image_size
+        if flat.shape[-2] % h == 0 and flat.shape[-1] % w == 0:
+            out = F.interpolate(flat, size=self.image_size, mode="area")
+        else:
+            out = F.interpolate(flat, size=self.image_size, mode="bilinear", antialias=True, align_corners=False)
+        return out.clamp(0.0, 1.0).view(b, t, 3, h, w)
 
     def forward(self, frames: Tensor, a_sigma: Tensor, sigma: Tensor) -> Tensor:
         """Velocity in normalised token space, see :meth:`InverseDynamicsVelocityField.forward`."""
-        return self.model(frames, a_sigma, sigma)
+        return self.model(self.fit_frames(frames), a_sigma, sigma)
 
     @torch.no_grad()
     def estimate(self, frames: Tensor, steps: int = 10, generator: torch.Generator | None = None) -> Tensor:
@@ -300,7 +322,7 @@ class AVFE(nn.Module):
 
         ``generator`` seeds the starting noise (drawn on the generator's device, then moved to the frames').
         """
-        context = self.model.encode(frames)  # (B, L, d)
+        context = self.model.encode(self.fit_frames(frames))  # (B, L, d)
         shape = (*context.shape[:2], TOKEN_DIM)
         noise_device = generator.device if generator is not None else frames.device
         noise = torch.randn(shape, generator=generator, device=noise_device, dtype=context.dtype).to(frames.device)
@@ -353,7 +375,8 @@ class AVFE(nn.Module):
                 )
             config["backbone"] = backbone
         model = InverseDynamicsVelocityField(**config)
-        avfe = cls(model, TokenNormalizer(), frame_rate=meta["frame_rate"], min_speed=meta["min_speed"])
+        avfe = cls(model, TokenNormalizer(), frame_rate=meta["frame_rate"], min_speed=meta["min_speed"],
+                   image_size=meta.get("image_size"))
         prefix = "avfe."
         state = {k[len(prefix) :]: v for k, v in ckpt["state_dict"].items() if k.startswith(prefix)}
         avfe.load_state_dict(state)

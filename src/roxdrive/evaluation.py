@@ -9,6 +9,8 @@
 * ``action_following`` gives paper Table 2: a world model's generated front video is read back by the AVFE
   and compared with the commanded trajectory (SE(2) ADE / FDE, rotation mean / final error).
   CLI: ``python -m roxdrive.evaluation action-following --avfe runs/avfe/checkpoints/last.ckpt``.
+* ``compare_planners`` gives the closed-loop table of several planners on the same scenes and world model.
+  CLI: ``python -m roxdrive.evaluation closed-loop --planner runs/pretrain/checkpoints/last.ckpt constant_velocity``.
 """
 
 from __future__ import annotations
@@ -38,6 +40,8 @@ from roxdrive.world_model import EmbeddedWorldModel, WorldModel, observation, ob
 
 #: (decision steps L, frames per step) of the paper's and the embedded closed-loop benchmarks.
 PRESETS = {"nuscenes": (2, 24), "inhouse": (10, 8), "embedded": (4, 12)}
+#: the planner name that selects the constant-velocity baseline instead of a checkpoint.
+CONSTANT_VELOCITY = "constant_velocity"
 TERM_FIELDS = ("reward", "q_obj", "q_lane", "q_prog", "q_comf", "q_ctr", "d_obj", "d_lane")
 FLAG_FIELDS = ("is_collision", "is_lane_violation", "is_terminal")
 
@@ -351,20 +355,66 @@ class ClosedLoopEvaluator:
         return record
 
 
+def load_eval_planner(spec: str, horizon: int = 36) -> nn.Module:
+    """The planner a closed-loop evaluation runs: ``constant_velocity`` (``ConstantVelocityPlanner`` with
+    ``horizon`` points, the baseline) or the path of a ``pretrain`` or ``grpo`` stage checkpoint (rebuilt with
+    ``roxdrive.stages.pretrain.load_planner``; any other stage's checkpoint is a ``CheckpointError`` naming
+    the command that writes the right one)."""
+    from roxdrive.planner import ConstantVelocityPlanner
+    from roxdrive.stages.pretrain import load_planner
+
+    if spec == CONSTANT_VELOCITY:
+        return ConstantVelocityPlanner(horizon=horizon)
+    return load_planner(spec)
+
+
+def compare_planners(planners: dict[str, nn.Module], make_world_model, scenes: list[Scene], start_frames: Tensor,
+                     steps: int, scorer_config: ScorerConfig | None = None, batch_size: int = 8,
+                     history_frames: int = 3, history_stride: int = 4) -> dict[str, dict[str, float]]:
+    """The closed-loop table (one row per planner) on the same scenes, each planner against a fresh world model
+    from ``make_world_model()`` (same seed: the same sessions are unfaithful for every planner)."""
+    start_frames = torch.as_tensor(start_frames, dtype=torch.long)
+    rows = {}
+    for name, planner in planners.items():
+        evaluator = ClosedLoopEvaluator(make_world_model(), steps, scorer_config, history_frames=history_frames,
+                                        history_stride=history_stride)
+        planner.eval()
+        for lo in range(0, len(scenes), batch_size):
+            evaluator(planner, scenes[lo:lo + batch_size], start_frames[lo:lo + batch_size])
+        rows[name] = {k: float(v) for k, v in evaluator.metrics.compute().items()}
+    return rows
+
+
 # -------------------------------------------------------------------------------------------- tables
-def format_table(rows: dict[str, dict[str, float]], title: str = "method") -> str:
-    """A markdown table: one row per name, one column per key (keys of the first row, ``closed_loop/`` dropped)."""
+#: table columns that count episodes or sessions (printed as integers; every other column with 3 decimals).
+COUNT_COLUMNS = ("obj_collisions", "lane_violations", "episodes", "failed_sessions", "videos", "unfaithful")
+
+
+def table_columns(rows: dict[str, dict[str, float]]) -> list[str]:
+    """Every key of ``rows``, in order of first appearance (rows may add columns, e.g. the filter's AUROC)."""
     if not rows:
         raise ValueError("rows: nothing to tabulate")
-    keys = list(next(iter(rows.values())))
-    head = [title, *(k.split("/")[-1] for k in keys)]
+    return list(dict.fromkeys(k for row in rows.values() for k in row))
 
-    def cell(v: float) -> str:
+
+def format_table(rows: dict[str, dict[str, float]], title: str = "method",
+                 counts: Sequence[str] = COUNT_COLUMNS) -> str:
+    """A markdown table: one row per name, one column per key (``table_columns``, ``closed_loop/`` dropped).
+
+    Columns named in ``counts`` are printed as integers, the others with three decimals (a rate of 1 stays
+    ``1.000``, so counts and rates cannot be confused); a key a row lacks prints as ``nan``.
+    """
+    keys = table_columns(rows)
+    short = [k.split("/")[-1] for k in keys]
+
+    def cell(v: float, column: str) -> str:
         v = float(v)
-        return f"{v:.0f}" if v.is_integer() and abs(v) >= 1 else f"{v:.3f}"
+        return f"{v:.0f}" if column in counts and math.isfinite(v) else f"{v:.3f}"
 
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    lines += ["| " + " | ".join([name, *(cell(row[k]) for k in keys)]) + " |" for name, row in rows.items()]
+    lines = ["| " + " | ".join([title, *short]) + " |", "|" + "---|" * (len(short) + 1)]
+    for name, row in rows.items():
+        cells = [cell(row.get(k, math.nan), c) for k, c in zip(keys, short, strict=True)]
+        lines.append("| " + " | ".join([name, *cells]) + " |")
     return "\n".join(lines)
 
 
@@ -372,11 +422,11 @@ def write_table(rows: dict[str, dict[str, float]], folder: str | Path, stem: str
     """Write ``rows`` as ``<stem>.csv`` and ``<stem>.md`` into ``folder``; returns the two paths."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    keys = list(next(iter(rows.values())))
+    keys = table_columns(rows)
     with open(folder / f"{stem}.csv", "w", newline="") as fh:
         writer = csv.writer(fh)
         writer.writerow([title, *keys])
-        writer.writerows([[name, *(float(row[k]) for k in keys)] for name, row in rows.items()])
+        writer.writerows([[name, *(float(row.get(k, math.nan)) for k in keys)] for name, row in rows.items()])
     (folder / f"{stem}.md").write_text(format_table(rows, title) + "\n")
     return [folder / f"{stem}.csv", folder / f"{stem}.md"]
 
@@ -384,14 +434,15 @@ def write_table(rows: dict[str, dict[str, float]], folder: str | Path, stem: str
 # ---------------------------------------------------------------------------------------------- BEV
 def draw_bev(scene: Scene, executed: Tensor, start_xyyaw: Tensor, frame: int, terminal_point: int | None = None,
              size: int = 256, extent_m: float = 70.0, ego_length: float = 4.084, ego_width: float = 1.85,
-             title: str = "") -> Image.Image:
+             ego_shift: float = 0.5, title: str = "") -> Image.Image:
     """A bird's-eye picture of one rollout, drawn with Pillow in the start pose's ego frame (forward = up).
 
     ``executed [t, 3]`` global executed poses (NaN rows ignored), ``start_xyyaw [3]`` global start pose,
     ``frame`` the scene frame whose agents are drawn (usually the last driven or the terminal one),
     ``terminal_point`` the index into ``executed`` of the terminal event (marked with a red box and cross).
     Drawn: drivable area, boundaries (white), dividers (grey), the expert path (yellow), agents (category
-    colours), the ego path (green) and the ego box at its last pose (blue). ``extent_m`` metres span the width.
+    colours), the ego path (green) and the ego box at its last pose (blue), the box as the scorer places it
+    (``ego_length`` x ``ego_width``, centre ``ego_shift`` m ahead of the pose). ``extent_m`` metres span the width.
     """
     img = Image.new("RGB", (size, size), (40, 60, 35))
     draw = ImageDraw.Draw(img)
@@ -420,10 +471,10 @@ def draw_bev(scene: Scene, executed: Tensor, start_xyyaw: Tensor, frame: int, te
     path = executed[~torch.isnan(executed).any(-1)].double().numpy()
     if len(path):
         draw.line(px(np.concatenate([start[None, :2].numpy(), path[:, :2]])), fill=(60, 220, 90), width=2)
-        draw.polygon(px(box_corners(path[-1], ego_length, ego_width)), outline=(80, 140, 255))
+        draw.polygon(px(box_corners(path[-1], ego_length, ego_width, ego_shift)), outline=(80, 140, 255))
     if terminal_point is not None and 0 <= terminal_point < len(executed):
         hit = executed[terminal_point].double().numpy()
-        draw.polygon(px(box_corners(hit, ego_length, ego_width)), outline=(255, 40, 40))
+        draw.polygon(px(box_corners(hit, ego_length, ego_width, ego_shift)), outline=(255, 40, 40))
         (cx, cy), r = px(hit[None, :2])[0], 6
         draw.line([(cx - r, cy - r), (cx + r, cy + r)], fill=(255, 40, 40), width=2)
         draw.line([(cx - r, cy + r), (cx + r, cy - r)], fill=(255, 40, 40), width=2)
@@ -433,10 +484,14 @@ def draw_bev(scene: Scene, executed: Tensor, start_xyyaw: Tensor, frame: int, te
 
 
 def rollout_pictures(record: RolloutRecord, scenes: list[Scene], limit: int = 4,
-                     ego_size: tuple[float, float] = (4.084, 1.85)) -> list[tuple[str, Image.Image]]:
-    """BEV pictures ``(caption, image)`` of the first session of up to ``limit`` scenes of a rollout."""
+                     scorer_config: ScorerConfig | None = None) -> list[tuple[str, Image.Image]]:
+    """BEV pictures ``(caption, image)`` of the first session of up to ``limit`` scenes of a rollout; the ego box
+    is the one ``scorer_config`` (default nuScenes) scores: its size or the scene's own, and its shift."""
+    cfg = scorer_config if scorer_config is not None else ScorerConfig.nuscenes()
     out = []
     for b, scene in enumerate(scenes[:limit]):
+        length, width = ((cfg.ego_length, cfg.ego_width) if cfg.ego_length is not None
+                         else (float(scene.ego_size[0]), float(scene.ego_size[1])))
         valid = record.is_valid[b, 0]
         executed = record.executed[b, 0].flatten(0, 1)  # (L chunk, 3)
         terminal = torch.nonzero(record.is_terminal[b, 0] & valid).flatten()
@@ -451,7 +506,7 @@ def rollout_pictures(record: RolloutRecord, scenes: list[Scene], limit: int = 4,
                                                 else "lane violation")
         caption = f"{scene.scene_id}: {outcome}, reward {float(record.reward[b, 0].nansum()):.2f}"
         out.append((caption, draw_bev(scene, executed, record.start_xyyaw[b, 0, 0], frame, point,
-                                      ego_length=ego_size[0], ego_width=ego_size[1], title=caption)))
+                                      ego_length=length, ego_width=width, ego_shift=cfg.ego_shift, title=caption)))
     return out
 
 
@@ -475,17 +530,18 @@ def expert_actions(scene: Scene, frame: int, count: int) -> Tensor:
     return global_to_ego_xyyaw(future, xyyaw[min(frame, last)])
 
 
-def world_model_video(world_model: WorldModel, scenes: list[Scene], start_frames: Tensor, frames: int
-                      ) -> tuple[Tensor, Tensor, Tensor]:
-    """Drive ``world_model`` along each scene's expert log for ``frames`` frames (one session per scene).
+def world_model_video(world_model: WorldModel, scenes: list[Scene], start_frames: Tensor, frames: int,
+                      group_size: int = 1) -> tuple[Tensor, Tensor, Tensor]:
+    """Drive ``group_size`` sessions of ``world_model`` per scene along the scene's expert log for ``frames``
+    frames (S = B x G sessions, scene-major; each session draws its own action-following error).
 
-    Returns the front video ``[B, 1 + frames, 3, H, W]``, the commanded trajectory ``[B, frames, 3]`` in the start
-    ego frame, and the model's ground-truth faithfulness ``[B]`` (all True when it reports none).
+    Returns the front video ``[S, 1 + frames, 3, H, W]``, the commanded trajectory ``[S, frames, 3]`` in the start
+    ego frame, and the model's ground-truth faithfulness ``[S]`` (all True when it reports none).
     """
     chunk = world_model.chunk_frames
     if frames % chunk:
         raise ValueError(f"frames={frames} must be a multiple of the world model's chunk_frames={chunk}")
-    sessions = world_model.reset(scenes, start_frames, 1)
+    sessions = world_model.reset(scenes, start_frames, group_size)
     for _ in range(frames // chunk):
         actions = torch.stack([expert_actions(scenes[int(b)], int(f), chunk)
                                for b, f in zip(sessions.scene_index, sessions.frame, strict=True)])
@@ -515,15 +571,18 @@ def action_following_row(estimated: Tensor, commanded: Tensor, faithful: Tensor 
                          eta: float = 0.75) -> dict[str, float]:
     """Table 2 row (means over videos) from AVFE estimates and commanded trajectories ``[B, T, 3]``.
 
-    With both faithful and unfaithful videos (``faithful [B]``), adds the faithfulness-filter diagnostics of
-    Eq. sr: AUROC of the score S for telling unfaithful from faithful videos, the kept share of faithful videos
-    and the rejected share of unfaithful ones at ``eta``.
+    ``videos`` counts the videos. With both faithful and unfaithful videos (``faithful [B]``), adds the
+    faithfulness-filter diagnostics of Eq. sr: ``unfaithful`` (their count), AUROC of the score S for telling
+    unfaithful from faithful videos, the kept share of faithful videos and the rejected share of unfaithful ones
+    at ``eta``.
     """
     row = {k: float(v.mean()) for k, v in trajectory_errors(estimated.double(), commanded.double()).items()}
+    row["videos"] = float(len(estimated))
     if faithful is not None and 0 < int(faithful.sum()) < len(faithful):
         from sklearn.metrics import roc_auc_score
 
         score = faithfulness_score(estimated.double(), commanded.double())
+        row["unfaithful"] = float((~faithful).sum())
         row["auroc"] = float(roc_auc_score((~faithful).numpy(), score.numpy()))
         kept = is_faithful(score, eta)
         row["kept_faithful"] = float(kept[faithful].float().mean())
@@ -533,11 +592,12 @@ def action_following_row(estimated: Tensor, commanded: Tensor, faithful: Tensor 
 
 def action_following(avfe, scenes: list[Scene], start_frames: Tensor, camera: CameraConfig,
                      unfaithful_probs: Sequence[float] = (0.0, 0.5), frames: int = 48, chunk_frames: int = 12,
-                     batch_size: int = 8, seed: int = 0) -> dict[str, dict[str, float]]:
+                     batch_size: int = 8, seed: int = 0, group_size: int = 4) -> dict[str, dict[str, float]]:
     """Paper Table 2 for the embedded world model: rows ``GT video`` and ``embedded p=<prob>`` per probability.
 
     Each scene's expert log trajectory is commanded for ``frames`` frames; the AVFE (``estimate_trajectory``)
-    reads the front video back and ``action_following_row`` compares it with the command.
+    reads the front video back and ``action_following_row`` compares it with the command. The GT row has one
+    video per scene, the world-model rows ``group_size`` sessions per scene (each with its own error draw).
     """
     start_frames = torch.as_tensor(start_frames, dtype=torch.long)
     batches = [range(i, min(i + batch_size, len(scenes))) for i in range(0, len(scenes), batch_size)]
@@ -557,7 +617,8 @@ def action_following(avfe, scenes: list[Scene], start_frames: Tensor, camera: Ca
         model = EmbeddedWorldModel(camera, chunk_frames=chunk_frames, unfaithful_prob=p, seed=seed)
         est, cmd, faithful = [], [], []
         for idx in batches:
-            video, traj, ok = world_model_video(model, [scenes[i] for i in idx], start_frames[list(idx)], frames)
+            video, traj, ok = world_model_video(model, [scenes[i] for i in idx], start_frames[list(idx)], frames,
+                                                group_size)
             est.append(estimate(video))
             cmd.append(traj)
             faithful.append(ok)
@@ -565,51 +626,86 @@ def action_following(avfe, scenes: list[Scene], start_frames: Tensor, camera: Ca
     return rows
 
 
-def _action_following_main(args: argparse.Namespace) -> None:
+def _test_items(args: argparse.Namespace, frames: int) -> tuple[object, list[Scene], Tensor]:
+    """The DataModule of the CLI's data options and its ``closed_loop`` test scenes and start frames."""
     from datamodules import DrivingDataModule
-    from roxdrive.avfe import AVFE
 
-    dm = DrivingDataModule(source=args.source, root=args.root, task="closed_loop", rollout_frames=args.frames,
+    dm = DrivingDataModule(source=args.source, root=args.root, task="closed_loop", rollout_frames=frames,
                            image_height=args.image_height, image_width=args.image_width, hfov_deg=args.hfov_deg,
                            max_scenes=args.max_scenes, num_workers=0)
     dm.setup("test")
     dataset = dm.datasets["test"]
     items = [dataset[i] for i in range(len(dataset))]
+    return dm, [it["scene"] for it in items], torch.tensor([it["start_frame"] for it in items])
+
+
+def _action_following_main(args: argparse.Namespace) -> None:
+    from roxdrive.avfe import AVFE
+
+    dm, scenes, starts = _test_items(args, args.frames)
     avfe = AVFE.from_checkpoint(args.avfe)
-    rows = action_following(avfe, [it["scene"] for it in items], torch.tensor([it["start_frame"] for it in items]),
-                            dm.camera_config(), args.unfaithful_prob, args.frames, args.chunk_frames,
-                            args.batch_size, args.seed)
-    print(f"World-model action following ({len(items)} test scenes, {args.frames} frames, AVFE {args.avfe})")
+    rows = action_following(avfe, scenes, starts, dm.camera_config(), args.unfaithful_prob, args.frames,
+                            args.chunk_frames, args.batch_size, args.seed, args.group_size)
+    print(f"World-model action following ({len(scenes)} test scenes, {args.frames} frames, AVFE {args.avfe})")
     print(format_table(rows, "video"))
     if args.out:
         for path in write_table(rows, args.out, "action_following", "video"):
             print(f"wrote {path}")
 
 
+def _closed_loop_main(args: argparse.Namespace) -> None:
+    steps, chunk = PRESETS[args.preset]
+    dm, scenes, starts = _test_items(args, steps * chunk)
+    scorer = ScorerConfig.inhouse() if args.preset == "inhouse" else ScorerConfig.nuscenes()
+    planners = {spec: load_eval_planner(spec, max(36, chunk)) for spec in args.planner}
+    context = (dm.history_frames - 1) * dm.history_stride + 1
+
+    def make_world_model() -> EmbeddedWorldModel:
+        return EmbeddedWorldModel(dm.camera_config(), chunk_frames=chunk, unfaithful_prob=args.unfaithful_prob,
+                                  frame_rate=dm.frame_rate, context_frames=context, seed=args.seed)
+
+    rows = compare_planners(planners, make_world_model, scenes, starts, steps, scorer, args.batch_size,
+                            dm.history_frames, dm.history_stride)
+    print(f"Closed-loop evaluation ({len(scenes)} test scenes, preset {args.preset}: {steps} steps x {chunk} frames, "
+          f"argmax, embedded world model unfaithful_prob {args.unfaithful_prob:g})")
+    print(format_table(rows, "planner"))
+    if args.out:
+        for path in write_table(rows, args.out, "closed_loop", "planner"):
+            print(f"wrote {path}")
+
+
 def main(argv: Sequence[str] | None = None) -> None:
-    """``python -m roxdrive.evaluation action-following [options]``: paper Table 2 on the embedded world model."""
+    """``python -m roxdrive.evaluation {action-following, closed-loop} [options]`` (paper Tables 2 and 3-4)."""
     parser = argparse.ArgumentParser(prog="python -m roxdrive.evaluation", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
+    data = argparse.ArgumentParser(add_help=False)
+    data.add_argument("--source", default="synthetic", help="DataModule source (synthetic | scenes | nuscenes)")
+    data.add_argument("--root", default="data/synthetic", help="dataset folder")
+    data.add_argument("--image-height", type=int, default=64)
+    data.add_argument("--image-width", type=int, default=128)
+    data.add_argument("--hfov-deg", type=float, default=100.0)
+    data.add_argument("--max-scenes", type=int, default=None, help="use the first N test scenes")
+    data.add_argument("--batch-size", type=int, default=8)
+    data.add_argument("--seed", type=int, default=0, help="seed of the world model's error draws (and AVFE noise)")
+    data.add_argument("--out", default=None, help="folder for the table as .csv / .md")
     sub = parser.add_subparsers(dest="command", required=True)
-    af = sub.add_parser("action-following", help="AVFE read-back of world-model videos (paper Table 2)")
+    af = sub.add_parser("action-following", parents=[data],
+                        help="AVFE read-back of world-model videos (paper Table 2)")
     af.add_argument("--avfe", default="runs/avfe/checkpoints/last.ckpt", help="AVFE stage checkpoint")
-    af.add_argument("--source", default="synthetic", help="DataModule source (synthetic | scenes | nuscenes)")
-    af.add_argument("--root", default="data/synthetic", help="dataset folder")
     af.add_argument("--unfaithful-prob", type=float, nargs="+", default=[0.0, 0.5],
                     help="embedded world-model rows, one per unfaithfulness probability")
     af.add_argument("--frames", type=int, default=48, help="commanded frames per video (the AVFE window - 1)")
     af.add_argument("--chunk-frames", type=int, default=12, help="world-model frames per step")
-    af.add_argument("--image-height", type=int, default=64)
-    af.add_argument("--image-width", type=int, default=128)
-    af.add_argument("--hfov-deg", type=float, default=100.0)
-    af.add_argument("--max-scenes", type=int, default=None, help="use the first N test scenes")
-    af.add_argument("--batch-size", type=int, default=8)
-    af.add_argument("--seed", type=int, default=0)
-    af.add_argument("--out", default=None, help="folder for action_following.csv / .md")
+    af.add_argument("--group-size", type=int, default=4, help="world-model sessions (videos) per scene")
+    cl = sub.add_parser("closed-loop", parents=[data],
+                        help="closed-loop table of several planners on the embedded world model (Tables 3-4)")
+    cl.add_argument("--planner", nargs="+", default=["runs/pretrain/checkpoints/last.ckpt", CONSTANT_VELOCITY],
+                    help=f"pretrain / grpo checkpoints or {CONSTANT_VELOCITY}, one table row each")
+    cl.add_argument("--preset", choices=sorted(PRESETS), default="embedded", help="steps x frames per step")
+    cl.add_argument("--unfaithful-prob", type=float, default=0.0, help="the embedded world model's error rate")
     args = parser.parse_args(argv)
-    _action_following_main(args)
+    (_action_following_main if args.command == "action-following" else _closed_loop_main)(args)
 
 
 if __name__ == "__main__":
     main()
-

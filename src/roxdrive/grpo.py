@@ -4,9 +4,9 @@ rollout_logprob, cl_grpo_loss, regularization, total_loss; appendix Eq. sr note 
 Shapes follow the project legend: B scenes, G sessions (rollouts) per scene, L decision steps, K candidates.
 Masks: ``valid [B, G, L]`` marks the decision steps T_g a rollout took before its terminal event or the
 horizon (the terminal step itself is valid: it earned c_fail); ``keep [B, G]`` marks the rollouts that enter
-the kept group G* (the paper's calligraphic G: faithful by the AVFE and not failed). Every function is pure
-torch and differentiable where a gradient is meant to flow (log-probabilities, logits); returns and
-advantages are treated as constants.
+the kept group G* (the paper's calligraphic G: faithful by the AVFE, and not dropped because the world-model
+session failed). Every function is pure torch and differentiable where a gradient is meant to flow
+(log-probabilities, logits); returns and advantages are treated as constants.
 """
 
 from __future__ import annotations
@@ -185,8 +185,8 @@ def regularization(per_step: Tensor, valid: Tensor, keep: Tensor) -> Tensor:
 
 def total_loss(cl_grpo: Tensor, kl: Tensor, entropy: Tensor, beta: float = 0.4, lam: float = 1e-3) -> Tensor:
     """RL part of the objective ``L_cl-grpo + beta L_kl - lambda L_ae`` (Eq. total_loss; paper beta 0.4 on
-    nuScenes, 0.01 in-house, lambda 1e-3). The ``alpha L_hard`` term is minimised in its own revision step
-    (its gradient clipping norm differs, appendix "More Implementation Details").
+    nuScenes, 0.01 in-house, lambda 1e-3). The ``alpha L_hard`` term joins in the optimizer step with its own
+    gradient clipping (30 vs 10, appendix "More Implementation Details"; ``GRPOModule.update``).
     """
     if beta < 0 or lam < 0:
         raise ValueError(f"beta and lam must be >= 0, got {beta}, {lam}")

@@ -5,19 +5,22 @@ and yields the front-view sequences I from which the AVFE estimates ego motion (
 
 Design. At construction the scene map is rasterized once, in the global frame, into two uint8 rasters
 at ``raster_resolution`` m/px covering the ego path's bounding box plus a margin of the camera's
-``far`` distance: a colour raster (asphalt and off-road ground with a world-anchored value-noise
-texture seeded from the scene id, curbs, DASHED lane dividers) and a semantic raster (drivable,
-boundary, solid divider). The texture and the dashes anchor the image to the world, so forward motion
+``far`` distance, exactly at pixel centres (``fill_polygons``; painted lines are their shapely
+buffers, so a marking sits within half a raster pixel of its polyline): a colour raster (asphalt and
+off-road ground with a world-anchored value-noise texture seeded from the scene id, curbs, DASHED lane
+dividers) and a semantic raster (drivable, boundary, solid divider). The texture and the dashes anchor the image to the world, so forward motion
 on a straight road changes the frames (without them inverse dynamics would be unobservable).
 
 * ``front``: every pixel's ray is intersected with the ground plane z = 0 (ego frame) and the colour
   raster is sampled at the hit, trilinearly from a mip-map at the pixel's ground footprint (fixed per
   pixel, as the ground is flat in the ego frame), so distant markings do not alias into flicker.
   Agents are 3D boxes intersected exactly (slab method) with the rays of the pixels inside each box's
-  projected bounding rectangle, vectorized over all (frame, agent, pixel) triples; the nearest hit wins
+  projected bounding rectangle (of its part beyond ``NEAR_CLIP``, ``_box_rectangles``), vectorized
+  over all (frame, agent, pixel) triples; the nearest hit wins
   against other boxes and against the ground; faces are shaded by category colour and face normal.
-  Rays above the horizon or beyond ``far`` see a sky gradient, and surfaces fade into it over the far
-  half of the range (fog), so nothing pops at ``far``.
+  Rays above the horizon or beyond ``far`` see a sky gradient over the ray's elevation (horizon colour
+  at 0, zenith colour from ``SKY_ZENITH_SIN``; fixed to the camera, so it never moves with the ego), and
+  surfaces fade into it over the far half of the range (fog), so nothing pops at ``far``.
 * ``bev``: the semantic raster is resampled into the ego frame from the mip level of the BEV pixel
   size (map channels are area coverages) and agents are rasterized as oriented boxes by point-in-box
   tests at pixel centres.
@@ -30,8 +33,8 @@ Every trigonometric function is evaluated in float64 (or once, at construction),
 written as separate multiply/add ops, so SIMD and scalar code paths round identically.
 
 Memory: the rasters with their mip-maps hold 8 bytes per raster pixel: a 250 m curved path at
-0.2 m/px takes ~20 MB. They are sampled by gathering from the uint8 arrays (``sample_raster``; no
-float copy of a raster is made, which ``grid_sample`` would need). Poses that see beyond the raster
+0.2 m/px takes ~20 MB. They are sampled by gathering from the uint8 arrays (``sample_raster``,
+``MipChain``; no float copy of a raster is made, which ``grid_sample`` would need). Poses that see beyond the raster
 see its edge pixels stretched outward (border padding).
 """
 
@@ -44,7 +47,6 @@ from dataclasses import dataclass
 import numpy as np
 import shapely
 import torch
-from PIL import Image, ImageDraw
 from torch import Tensor
 
 from roxdrive.scenes import CATEGORIES, Polylines, Scene
@@ -82,10 +84,12 @@ NOISE_SPACING = (0.6, 5.0)  # m; value-noise lattice spacing of the fine and coa
 NOISE_WEIGHTS = (0.65, 0.35)
 FOG_START = 0.5  # fraction of ``far`` where the fade into the sky begins
 SKY_HORIZON, SKY_ZENITH = (0.78, 0.84, 0.90), (0.35, 0.55, 0.85)
+SKY_ZENITH_SIN = 0.5  # sine of the ray elevation (30 deg) from which the sky has the zenith colour
 ASPHALT, OFFROAD = (0.34, 0.34, 0.36), (0.36, 0.43, 0.26)
 CURB, PAINT = (0.78, 0.76, 0.70), (0.96, 0.96, 0.92)
 _CHUNK_TRIPLES = 1 << 20  # (frame, agent, pixel) triples evaluated at once in the agent passes
 _NO_HIT = torch.iinfo(torch.int64).max
+NEAR_CLIP = 0.1  # m; depth of the plane agent boxes are clipped at to bound their pixels (``_box_rectangles``)
 MIP_LEVELS = 8  # mip-map levels of the rasters (0.2 m .. 25.6 m texels at the default resolution)
 _EMPTY = Polylines()
 
@@ -258,40 +262,74 @@ def sample_raster(raster: Tensor, pix: Tensor) -> Tensor:
 
 
 def build_mipmaps(raster: Tensor, levels: int) -> list[Tensor]:
-    """Mip chain of a uint8 ``raster [Hr, Wr, C]``: level l is the 2^l x 2^l box average (rounded).
+    """Mip chain of a uint8 ``raster [Hr, Wr, C]``: level l is the 2^l x 2^l box average (rounded half up).
 
-    Level l pixel (i, j) covers level-0 pixels [2^l i, 2^l (i + 1)) x [2^l j, 2^l (j + 1)) (windows
-    cut by the raster edge average their in-raster pixels); at most ``levels`` levels, fewer when the
-    raster shrinks to one pixel.
+    Level l pixel (i, j) covers level-(l-1) pixels [2i, 2i + 2) x [2j, 2j + 2); windows cut by an odd
+    edge average their in-raster pixels (edge padding repeats them, which leaves the mean unchanged).
+    At most ``levels`` levels, fewer when the raster shrinks to one pixel.
     """
     chain = [raster]
     while len(chain) < levels and min(chain[-1].shape[:2]) > 1:
-        x = chain[-1].permute(2, 0, 1).float().unsqueeze(0)
-        coarse = torch.nn.functional.avg_pool2d(x, 2, ceil_mode=True)[0].permute(1, 2, 0)
-        chain.append(coarse.round().to(torch.uint8).contiguous())
+        prev = chain[-1].numpy()
+        x = np.pad(prev, ((0, prev.shape[0] % 2), (0, prev.shape[1] % 2), (0, 0)), mode="edge").astype(np.uint16)
+        total = x[0::2, 0::2] + x[1::2, 0::2] + x[0::2, 1::2] + x[1::2, 1::2]
+        chain.append(torch.from_numpy(((total + 2) // 4).astype(np.uint8)))
     return chain
 
 
-def sample_mipmap(chain: list[Tensor], pix: Tensor, level: Tensor) -> Tensor:
-    """Trilinear sample of a mip ``chain`` at level-0 pixel coordinates ``pix [..., 2]`` (centres at +0.5).
+class MipChain:
+    """A mip chain (``build_mipmaps``) in one flat ``[sum_l Hl Wl, C]`` uint8 buffer, sampled trilinearly.
 
-    ``level [...]`` (broadcast with pix's batch dims) is the fractional mip level log2(footprint /
-    resolution), clamped to the chain; levels floor(level) and floor(level) + 1 are blended. Returns
-    ``[..., C]`` float32 in raster units.
+    ``sample`` reads the eight taps of every point (2 levels x 2 x 2 pixels) with one gather, for any
+    mix of per-point levels, with the arithmetic of ``sample_raster`` on each level.
     """
-    level = level.clamp(0, len(chain) - 1).expand(pix.shape[:-1])
-    low = level.floor().clamp(max=max(len(chain) - 2, 0))
-    weight = (level - low).unsqueeze(-1)
-    out = torch.empty(*pix.shape[:-1], chain[0].shape[-1])
-    for lvl in range(len(chain) - 1 if len(chain) > 1 else 1):
-        sel = low == lvl
-        if not sel.any():
-            continue
-        p = pix[sel]
-        fine = sample_raster(chain[lvl], p / 2**lvl)
-        coarse = sample_raster(chain[min(lvl + 1, len(chain) - 1)], p / 2 ** (lvl + 1))
-        out[sel] = fine + weight[sel] * (coarse - fine)
-    return out
+
+    def __init__(self, levels: list[Tensor]):
+        self.shapes = [tuple(level.shape[:2]) for level in levels]
+        self.channels = levels[0].shape[-1]
+        self.flat = torch.cat([level.reshape(-1, self.channels) for level in levels])
+        sizes = torch.tensor([h * w for h, w in self.shapes])
+        self._offset = torch.cumsum(sizes, 0) - sizes  # [L] first flat row of each level
+        self._height = torch.tensor([h for h, _ in self.shapes])
+        self._width = torch.tensor([w for _, w in self.shapes])
+
+    @property
+    def nbytes(self) -> int:
+        return self.flat.numel() * self.flat.element_size()
+
+    def level(self, lvl: int) -> Tensor:
+        """Level ``lvl`` as a ``[Hl, Wl, C]`` view."""
+        h, w = self.shapes[lvl]
+        return self.flat[int(self._offset[lvl]) : int(self._offset[lvl]) + h * w].view(h, w, self.channels)
+
+    def sample(self, pix: Tensor, level: Tensor) -> Tensor:
+        """Trilinear sample at level-0 pixel coordinates ``pix [..., 2]`` (centres at +0.5).
+
+        ``level [...]`` (broadcast with pix's batch dims) is the fractional mip level log2(footprint /
+        resolution), clamped to the chain; levels floor(level) and floor(level) + 1 are blended, each
+        sampled bilinearly with border padding as ``sample_raster``. Returns ``[..., C]`` float32.
+        """
+        top = len(self.shapes) - 1
+        level = torch.as_tensor(level, dtype=torch.float32).clamp(0, top)
+        low = level.floor().clamp(max=max(top - 1, 0))
+        weight = (level - low).unsqueeze(-1)
+        lv = torch.stack([low, (low + 1).clamp(max=top)]).long()  # fine and coarse level
+        lv = lv.reshape(2, *[1] * (pix.ndim - 1 - level.ndim), *level.shape)  # [2, ...] broadcast with pix
+        w, h, offset = self._width[lv], self._height[lv], self._offset[lv]
+        scale = torch.exp2(-lv.float())  # exact powers of two
+        x = (pix[..., 0] * scale - 0.5).clamp(min=0).minimum(w - 1)
+        y = (pix[..., 1] * scale - 0.5).clamp(min=0).minimum(h - 1)
+        x0 = x.floor().minimum((w - 2).clamp(min=0))
+        y0 = y.floor().minimum((h - 2).clamp(min=0))
+        fx, fy = (x - x0).unsqueeze(-1), (y - y0).unsqueeze(-1)
+        x0, y0 = x0.long(), y0.long()
+        x1, y1 = (x0 + 1).minimum(w - 1), (y0 + 1).minimum(h - 1)
+        taps = torch.stack([y0 * w + x0, y0 * w + x1, y1 * w + x0, y1 * w + x1]) + offset  # [4, 2, ...]
+        v = self.flat[taps.reshape(-1)].reshape(*taps.shape, self.channels).float()
+        top_row = v[0] * (1 - fx) + v[1] * fx
+        bottom_row = v[2] * (1 - fx) + v[3] * fx
+        both = top_row * (1 - fy) + bottom_row * fy  # [2, ..., C]
+        return both[0] + weight * (both[1] - both[0])
 
 
 def _hash_unit(ix: np.ndarray, iy: np.ndarray, seed: int) -> np.ndarray:
@@ -347,6 +385,68 @@ def dash_pieces(line: np.ndarray, dash: float = DASH_LENGTH, gap: float = DASH_G
     return [piece for piece, length in zip(xy, s[:, -1] - s[:, 0], strict=True) if length > 0]
 
 
+def fill_polygons(polygons: list[list[np.ndarray]], height: int, width: int) -> np.ndarray:
+    """Exact pixel-centre rasterization of the union of ``polygons`` into a ``[height, width]`` bool mask.
+
+    Each polygon is a list of rings ``[P, 2]`` (x = column axis, y = row axis, in pixels; pixel (r, c)
+    spans [c, c + 1) x [r, r + 1), centre (c + 0.5, r + 0.5)); rings are closed implicitly. A pixel is
+    inside a polygon when its centre is, by the even-odd rule over that polygon's rings (so holes are
+    interior rings); the mask is the union over polygons. Scanline: every edge is intersected with the
+    row centres it spans (half-open in y), crossings are paired per (polygon, row) in x order and the
+    spans x_a <= c + 0.5 < x_b are summed into a difference array.
+    """
+    starts, ends, owner = [], [], []
+    for k, rings in enumerate(polygons):
+        for ring in rings:
+            ring = np.asarray(ring, dtype=np.float64).reshape(-1, 2)
+            if len(ring) >= 3:
+                starts.append(ring)
+                ends.append(np.roll(ring, -1, axis=0))
+                owner.append(np.full(len(ring), k))
+    mask = np.zeros((height, width + 1), dtype=np.int16 if len(polygons) < 2**15 else np.int32)  # overlap counts
+    if not starts:
+        return mask[:, :width].astype(bool)
+    (x0, y0), (x1, y1) = np.concatenate(starts).T, np.concatenate(ends).T
+    poly = np.concatenate(owner)
+    first = np.clip(np.ceil(np.minimum(y0, y1) - 0.5), 0, height).astype(np.int64)  # rows r: y_lo <= r + 0.5
+    stop = np.clip(np.ceil(np.maximum(y0, y1) - 0.5), 0, height).astype(np.int64)  # ... and r + 0.5 < y_hi
+    count = stop - first
+    edge = np.repeat(np.arange(len(count)), count)
+    row = first[edge] + np.arange(len(edge)) - np.repeat(np.cumsum(count) - count, count)
+    x = x0[edge] + (row + 0.5 - y0[edge]) * (x1[edge] - x0[edge]) / (y1[edge] - y0[edge])
+    order = np.lexsort((x, row, poly[edge]))
+    x, row, poly = x[order], row[order], poly[edge][order]
+    group_start = np.r_[True, (row[1:] != row[:-1]) | (poly[1:] != poly[:-1])]
+    rank = np.arange(len(x)) - np.maximum.accumulate(np.where(group_start, np.arange(len(x)), 0))
+    a, b = np.nonzero(rank % 2 == 0)[0], np.nonzero(rank % 2 == 1)[0]  # each group has an even count
+    np.add.at(mask, (row[a], np.clip(np.ceil(x[a] - 0.5), 0, width).astype(np.int64)), 1)
+    np.add.at(mask, (row[b], np.clip(np.ceil(x[b] - 0.5), 0, width).astype(np.int64)), -1)
+    return np.cumsum(mask[:, :width], axis=1, dtype=mask.dtype) > 0
+
+
+def line_polygons(lines: list[np.ndarray], width: float) -> list[list[np.ndarray]]:
+    """Polylines ``[P, 2]`` painted ``width`` wide (flat ends, round joints) as polygons for ``fill_polygons``."""
+    lines = [np.asarray(line, dtype=np.float64) for line in lines if len(line) >= 2]
+    if not lines:
+        return []
+    owner = np.repeat(np.arange(len(lines)), [len(line) for line in lines])
+    strings = shapely.linestrings(np.concatenate(lines), indices=owner)
+    return _polygon_rings(shapely.buffer(strings, width / 2, cap_style="flat", join_style="round"))
+
+
+def _polygon_rings(geoms) -> list[list[np.ndarray]]:
+    """Polygon parts of shapely geometries as lists of rings ``[P, 2]`` (exterior first, then holes)."""
+    parts = shapely.get_parts(np.asarray(geoms, dtype=object).ravel())
+    parts = parts[shapely.get_type_id(parts) == shapely.GeometryType.POLYGON]
+    rings, owner = shapely.get_rings(parts, return_index=True)
+    coords, ring_index = shapely.get_coordinates(rings, return_index=True)
+    out: list[list[np.ndarray]] = [[] for _ in parts]
+    for k, ring in zip(owner, np.split(coords, np.cumsum(np.bincount(ring_index, minlength=len(rings)))[:-1]),
+                       strict=True):
+        out[k].append(ring)
+    return out
+
+
 def _scene_seed(scene_id: str) -> int:
     return zlib.crc32(scene_id.encode("utf-8"))
 
@@ -375,8 +475,8 @@ class SceneRenderer:
         self.scene, self.camera, self.bev_config = scene, camera, bev
         self.resolution = float(raster_resolution)
         rgb, semantic = self._build_rasters(scene)
-        self._rgb = build_mipmaps(rgb, MIP_LEVELS)  # [Hr / 2^l, Wr / 2^l, 3] uint8 per level
-        self._semantic = build_mipmaps(semantic, MIP_LEVELS)
+        self._rgb = MipChain(build_mipmaps(rgb, MIP_LEVELS))  # [Hr / 2^l, Wr / 2^l, 3] uint8 per level
+        self._semantic = MipChain(build_mipmaps(semantic, MIP_LEVELS))
         self._build_agents(scene)
         self._build_camera(camera)
         self._bev_pixels = self._bev_grid()  # [size^2, 2] ego x, y of the BEV pixel centres
@@ -385,7 +485,7 @@ class SceneRenderer:
     @property
     def raster_nbytes(self) -> int:
         """Bytes held by the colour and semantic rasters and their mip-maps."""
-        return sum(level.numel() for level in self._rgb + self._semantic)
+        return self._rgb.nbytes + self._semantic.nbytes
 
     # ------------------------------------------------------------------ construction
     def _build_rasters(self, scene: Scene) -> tuple[Tensor, Tensor]:
@@ -399,60 +499,39 @@ class SceneRenderer:
         width, height = (int(v) for v in np.ceil((hi - lo) / res))
         self.raster_hw = (height, width)
 
-        def canvas() -> tuple[Image.Image, ImageDraw.ImageDraw]:
-            img = Image.new("L", (width, height), 0)
-            return img, ImageDraw.Draw(img)
+        def fill(polygons: list[list[np.ndarray]]) -> np.ndarray:  # global metres -> raster pixels
+            return fill_polygons([[(ring - lo) / res for ring in rings] for rings in polygons], height, width)
 
-        def to_px(line: np.ndarray) -> list[float]:
-            # flat x0, y0, x1, y1, ...; PIL puts integer coordinates at pixel centres, ours are at +0.5
-            return ((np.asarray(line, dtype=np.float64) - lo) / res - 0.5).ravel().tolist()
-
-        drivable, draw_drivable = canvas()
-        filled, holes = self._drivable_polygons(scene)
-        for ring, value in [(r, 255) for r in filled] + [(r, 0) for r in holes]:
-            if len(ring) >= 3:
-                draw_drivable.polygon(to_px(ring), fill=value)
-        boundary, draw_boundary = canvas()
-        for line in scene.map.get("boundary", _EMPTY).lines():
-            draw_boundary.line(to_px(line), fill=255, width=max(1, round(BOUNDARY_WIDTH / res)), joint="curve")
-        divider, draw_divider = canvas()
-        dashes, draw_dashes = canvas()
-        paint = max(1, round(DIVIDER_WIDTH / res))
-        for line in scene.map.get("divider", _EMPTY).lines():
-            draw_divider.line(to_px(line), fill=255, width=paint, joint="curve")
-            for piece in dash_pieces(line):
-                draw_dashes.line(to_px(piece), fill=255, width=paint, joint="curve")
-
-        drv, curb, dash = (torch.from_numpy(np.array(img)).float() / 255 for img in (drivable, boundary, dashes))
+        dividers = scene.map.get("divider", _EMPTY).lines()
+        drv = fill(self._drivable_polygons(scene))
+        curb = fill(line_polygons(scene.map.get("boundary", _EMPTY).lines(), BOUNDARY_WIDTH))
+        divider = fill(line_polygons(dividers, DIVIDER_WIDTH))
+        dash = fill(line_polygons([piece for line in dividers for piece in dash_pieces(line)], DIVIDER_WIDTH))
         xs = lo[0] + (np.arange(width) + 0.5) * res
         ys = lo[1] + (np.arange(height) + 0.5) * res
         seed = _scene_seed(scene.scene_id)
-        tex = sum(w * torch.from_numpy(value_noise(xs, ys, s, seed + k))
+        tex = sum(w * value_noise(xs, ys, s, seed + k)
                   for k, (s, w) in enumerate(zip(NOISE_SPACING, NOISE_WEIGHTS, strict=True)))  # [Hr, Wr]
-        channels = []
-        for offroad, asphalt, kerb, paint in zip(OFFROAD, ASPHALT, CURB, PAINT, strict=True):  # R, G, B
-            ground = offroad * (0.7 + 0.6 * tex)
-            value = ground + drv * (asphalt * (0.8 + 0.4 * tex) - ground)
-            value = value + curb * (kerb - value)
-            channels.append(value + dash * (paint - value))
-        rgb = torch.stack(channels, -1)  # [Hr, Wr, 3]
-        semantic = torch.from_numpy(np.stack([np.asarray(img) for img in (drivable, boundary, divider)], -1))
-        return (rgb * 255).round().clamp(0, 255).to(torch.uint8), semantic
+        ground, road = np.float32(0.7) + np.float32(0.6) * tex, np.float32(0.8) + np.float32(0.4) * tex
+        rgb = np.empty((height, width, 3), dtype=np.uint8)
+        for i, colours in enumerate(zip(OFFROAD, ASPHALT, CURB, PAINT, strict=True)):  # R, G, B
+            offroad, asphalt, kerb, paint = (np.float32(255 * c) for c in colours)
+            value = np.where(drv, asphalt * road, offroad * ground)
+            value[curb] = kerb
+            value[dash] = paint
+            rgb[..., i] = np.clip(np.rint(value), 0, 255)
+        semantic = np.stack([drv, curb, divider], -1).astype(np.uint8) * np.uint8(255)
+        return torch.from_numpy(rgb), torch.from_numpy(semantic)
 
     @staticmethod
-    def _drivable_polygons(scene: Scene) -> tuple[list[np.ndarray], list[np.ndarray]]:
-        """Drivable area as (filled rings, hole rings): ``map["drivable"]`` rings (all filled, holes are
-        not represented in that layer), else the lane centerlines buffered by ``LANE_HALF_WIDTH``."""
-        rings = scene.map.get("drivable", _EMPTY).lines()
+    def _drivable_polygons(scene: Scene) -> list[list[np.ndarray]]:
+        """Drivable area as polygons (lists of rings, global metres): each ``map["drivable"]`` ring filled
+        (holes are not represented in that layer), else the lane centerlines buffered by ``LANE_HALF_WIDTH``."""
+        rings = [ring for ring in scene.map.get("drivable", _EMPTY).lines() if len(ring) >= 3]
         if rings:
-            return rings, []
+            return [[ring] for ring in rings]
         lanes = [line for line in scene.map.get("lane_centerline", _EMPTY).lines() if len(line) >= 2]
-        if not lanes:
-            return [], []
-        area = shapely.union_all(shapely.buffer(shapely.linestrings(lanes), LANE_HALF_WIDTH, cap_style="flat"))
-        polygons = [p for p in shapely.get_parts(area) if isinstance(p, shapely.Polygon)]
-        return ([np.asarray(p.exterior.coords) for p in polygons],
-                [np.asarray(hole.coords) for p in polygons for hole in p.interiors])
+        return line_polygons(lanes, 2 * LANE_HALF_WIDTH)
 
     def _build_agents(self, scene: Scene) -> None:
         unknown = sorted(set(np.asarray(scene.agent_category).tolist()) - set(CATEGORIES))
@@ -479,7 +558,7 @@ class SceneRenderer:
         rays = pixel_rays(camera).reshape(-1, 3)  # [HW, 3] float64, ego frame
         self._rays = rays.float()
         self._camera_origin = torch.tensor([camera.mount_x, 0.0, camera.mount_z])
-        up = (rays[:, 2:] / 0.5).clamp(0, 1).float()
+        up = (rays[:, 2:] / SKY_ZENITH_SIN).clamp(0, 1).float()  # sky colour: a function of ray elevation
         horizon, zenith = torch.tensor(SKY_HORIZON), torch.tensor(SKY_ZENITH)
         self._sky = horizon + up * (zenith - horizon)  # [HW, 3]
         v, u = torch.meshgrid(torch.arange(camera.height, dtype=torch.float64) + 0.5,
@@ -494,7 +573,11 @@ class SceneRenderer:
         du = (_ground_hits(uvg + half[0], camera)[0] - _ground_hits(uvg - half[0], camera)[0]).norm(dim=-1)
         dv = (_ground_hits(uvg + half[1], camera)[0] - _ground_hits(uvg - half[1], camera)[0]).norm(dim=-1)
         footprint = (du * dv).sqrt().nan_to_num(math.inf, math.inf)  # m; inf where a neighbour is sky
-        self._ground_level = torch.log2(footprint / self.resolution).clamp(0, MIP_LEVELS - 1).float()  # [P]
+        level = torch.log2(footprint / self.resolution).clamp(0, MIP_LEVELS - 1).float()  # [P]
+        order = torch.argsort(level, stable=True)  # level-0 pixels first: they need one bilinear sample
+        self._ground_pixels, self._ground_local = self._ground_pixels[order], self._ground_local[order]
+        self._ground_range, self._ground_level = self._ground_range[order], level[order]
+        self._ground_sharp = int((level == 0).sum())  # the first ones sample level 0 alone
 
     def _bev_grid(self) -> Tensor:
         """Ego x, y ``[size^2, 2]`` of the BEV pixel centres, row-major."""
@@ -556,7 +639,9 @@ class SceneRenderer:
         colour = self._sky.expand(n, hw, 3).clone()  # [N, HW, 3]
         depth = torch.full((n, hw), math.inf)  # range of the visible surface, m
         pix = self._to_raster(xy, heading, self._ground_local)
-        colour[:, ground] = sample_mipmap(self._rgb, pix, self._ground_level) / 255
+        k = self._ground_sharp  # identical to the trilinear sample at level 0, at half the cost
+        colour[:, ground[:k]] = sample_raster(self._rgb.level(0), pix[:, :k]) / 255
+        colour[:, ground[k:]] = self._rgb.sample(pix[:, k:], self._ground_level[k:]) / 255
         depth[:, ground] = self._ground_range
         if self.scene.num_agents:
             self._draw_boxes(colour, depth, xy, heading, frame)
@@ -575,15 +660,17 @@ class SceneRenderer:
         if len(pair_frame) == 0:
             return
         c, hd, half = centre[pair_frame, pair_agent], rel[pair_frame, pair_agent], self._agent_half[pair_agent]
-        rows, cols = _box_rectangles(c, hd, half, cam)  # [Q, H], [Q, W] bool
-        area = rows.sum(-1) * cols.sum(-1)
+        r0, c0, n_rows, n_cols = _box_rectangles(c, hd, half, cam)  # [Q] first row, column and counts
+        area = n_rows * n_cols
         # best[n * HW + p] packs (range bits, pair, face) so one amin picks the nearest hit and breaks
         # ties by the lower agent index, independently of how frames are batched
         best = torch.full((len(frame) * hw,), _NO_HIT, dtype=torch.int64)
         chunk = torch.div(torch.cumsum(area, 0) - area, _CHUNK_TRIPLES, rounding_mode="floor")
         for pairs in torch.split(torch.arange(len(area)), torch.unique_consecutive(chunk, return_counts=True)[1].tolist()):
-            q, r, col = (rows[pairs, :, None] & cols[pairs, None, :]).nonzero(as_tuple=True)
-            q, p = pairs[q], r * cam.width + col  # [M] pair and pixel of each (frame, agent, pixel) triple
+            counts = area[pairs]
+            q = pairs[torch.repeat_interleave(torch.arange(len(pairs)), counts)]
+            k = torch.arange(len(q)) - torch.repeat_interleave(torch.cumsum(counts, 0) - counts, counts)
+            p = (r0[q] + k // n_cols[q]) * cam.width + c0[q] + k % n_cols[q]  # [M] pixel of each triple
             t, face = ray_box_intersection(origin, self._rays[p], c[q], hd[q], half[q])
             key = (t.view(torch.int32).long() << 32) | (q << 3) | face
             key = torch.where(torch.isfinite(t), key, torch.full_like(key, _NO_HIT))
@@ -619,7 +706,7 @@ class SceneRenderer:
         xy, heading, frame = self._check_inputs(ego_xyyaw, frame)
         size, n = self.bev_config.size, len(frame)
         pix = self._to_raster(xy, heading, self._bev_pixels)
-        maps = sample_mipmap(self._semantic, pix, self._bev_level) / 255  # [N, size^2, 3]
+        maps = self._semantic.sample(pix, self._bev_level) / 255  # [N, size^2, 3]
         agents = torch.zeros(n, size * size, 3)
         if self.scene.num_agents:
             self._draw_bev_agents(agents, xy, heading, frame)
@@ -662,22 +749,45 @@ def _ground_hits(uv: Tensor, camera: CameraConfig) -> tuple[Tensor, Tensor]:
     return hit, t
 
 
-def _box_rectangles(centres: Tensor, heading: Tensor, half: Tensor, camera: CameraConfig) -> tuple[Tensor, Tensor]:
-    """Image rows ``[Q, H]`` and columns ``[Q, W]`` (bool) that may see boxes (ego frame, ``[Q, 3]`` centres,
-    ``[Q, 2]`` heading, ``[Q, 3]`` half extents): the projected corners' bounding rectangle grown by one
-    pixel; none for boxes wholly behind the camera plane, the whole image for boxes crossing it."""
-    signs = torch.tensor([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=torch.float32)
-    off = signs * half[:, None]  # [Q, 8, 3] box axes
+_CORNER_SIGNS = torch.tensor([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=torch.float32)
+_BOX_EDGES = torch.tensor([[i, i | bit] for i in range(8) for bit in (1, 2, 4) if not i & bit])  # [12, 2] corners
+
+
+def _box_rectangles(centres: Tensor, heading: Tensor, half: Tensor,
+                    camera: CameraConfig) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Image rectangles that may see boxes (ego frame, ``[Q, 3]`` centres, ``[Q, 2]`` heading, ``[Q, 3]``
+    half extents): first row, first column, row count and column count ``[Q]`` long.
+
+    The rectangle holds the pixels whose centres lie within one pixel of the bounding box of the box's
+    part in front of the plane ``depth = NEAR_CLIP`` (its projection is the hull of the corners in front
+    and of the edges' crossings of that plane). The part nearer than ``NEAR_CLIP`` is visible only if
+    the box comes within ``NEAR_CLIP * |(1, W / 2f, H / 2f)|`` of the optical centre (a frustum point at
+    depth d lies within d times that norm), and such boxes get the whole image.
+    """
+    off = _CORNER_SIGNS * half[:, None]  # [Q, 8, 3] box axes
     cos, sin = heading[:, None, 0], heading[:, None, 1]
     corners = centres[:, None] + torch.stack([cos * off[..., 0] - sin * off[..., 1],
                                               sin * off[..., 0] + cos * off[..., 1], off[..., 2]], -1)
-    uv, depth = project_points(corners, camera)  # [Q, 8, 2], [Q, 8]
-    crossing = (depth <= 1e-3).any(-1, keepdim=True)  # [Q, 1]
-    behind = (depth <= 0).all(-1, keepdim=True)  # the box is convex: wholly behind the camera plane
-    lo = torch.where(crossing, -math.inf, uv.amin(1).nan_to_num(-math.inf))  # [Q, 2]
-    hi = torch.where(crossing, math.inf, uv.amax(1).nan_to_num(math.inf))
-    lo, hi = torch.where(behind, math.inf, lo), torch.where(behind, -math.inf, hi)
-    cols = torch.arange(camera.width) + 0.5  # pixel centres
-    rows = torch.arange(camera.height) + 0.5
-    return ((rows >= lo[:, 1:] - 1) & (rows <= hi[:, 1:] + 1),
-            (cols >= lo[:, :1] - 1) & (cols <= hi[:, :1] + 1))
+    depth = project_points(corners, camera)[1]  # [Q, 8]
+    a, b = corners[:, _BOX_EDGES[:, 0]], corners[:, _BOX_EDGES[:, 1]]  # [Q, 12, 3] edge ends
+    da, db = depth[:, _BOX_EDGES[:, 0]], depth[:, _BOX_EDGES[:, 1]]
+    crosses = (da - NEAR_CLIP) * (db - NEAR_CLIP) < 0
+    s = ((NEAR_CLIP - da) / torch.where(crosses, db - da, torch.ones_like(da))).unsqueeze(-1)
+    points = torch.cat([corners, a + s * (b - a)], 1)  # [Q, 20, 3]
+    use = torch.cat([depth >= NEAR_CLIP, crosses], 1)  # [Q, 20]
+    uv = project_points(torch.where(use.unsqueeze(-1), points, centres.new_tensor([1e6, 0.0, 0.0])), camera)[0]
+    lo = torch.where(use.unsqueeze(-1), uv, math.inf).amin(1)  # [Q, 2] (u, v); inf: nothing in front
+    hi = torch.where(use.unsqueeze(-1), uv, -math.inf).amax(1)
+    rel = torch.tensor([camera.mount_x, 0.0, camera.mount_z]) - centres  # optical centre, box axes
+    local = torch.stack([cos[:, 0] * rel[:, 0] + sin[:, 0] * rel[:, 1], -sin[:, 0] * rel[:, 0] + cos[:, 0] * rel[:, 1],
+                         rel[:, 2]], -1)
+    gap = (local.abs() - half).clamp(min=0).norm(dim=-1, keepdim=True)  # [Q, 1] distance to the box
+    reach = NEAR_CLIP * math.sqrt(1 + (camera.width / (2 * camera.focal)) ** 2
+                                  + (camera.height / (2 * camera.focal)) ** 2)
+    lo, hi = torch.where(gap < reach, -math.inf, lo), torch.where(gap < reach, math.inf, hi)
+    size = torch.tensor([camera.width, camera.height])
+    # pixel i (centre i + 0.5) is in when lo - 1 <= i + 0.5 <= hi + 1
+    first = torch.minimum((lo - 1.5).clamp(-1, 1 << 20).ceil().long().clamp(min=0), size)
+    stop = torch.minimum((hi + 0.5).clamp(-1, 1 << 20).floor().long() + 1, size)
+    count = (stop - first).clamp(min=0)
+    return first[:, 1], first[:, 0], count[:, 1], count[:, 0]

@@ -9,7 +9,7 @@ state; each session advances with its own actions).
   ``reset(scenes, start_frames, group_size) -> Sessions`` and ``step(sessions, actions) -> StepResult``.
 * ``SessionWorldModel`` is the base class that implements the protocol's bookkeeping once (session grouping,
   ego context, history, failure isolation); a concrete model only implements ``observe`` (the observed log
-  frames at reset) and ``generate`` (the frames of one chunk). See docs/world_models.md for an adapter of an
+  frames at reset) and ``generate`` (the frames of one chunk). See docs/world_model.md for an adapter of an
   external video model.
 * ``EmbeddedWorldModel`` is the default: agents replay the log (non-reactive, as in NAVSIM), the ego executes
   the commanded trajectory, and the frames are rendered with ``roxdrive.render`` — with a seeded, per-session
@@ -247,7 +247,7 @@ def resample_poses(poses: Tensor, times: Tensor, new_times: Tensor) -> Tensor:
 
     Positions are interpolated linearly and yaw along the shortest arc between bracketing ABSOLUTE poses (never
     the relative deltas, whose interpolation drifts once composed); ``new_times`` outside ``times`` clamp to the
-    end poses. Used by adapters of world models with another native rate (docs/world_models.md).
+    end poses. Used by adapters of world models with another native rate (docs/world_model.md).
     """
     if poses.dim() < 2 or poses.shape[-1] != 3 or times.shape != poses.shape[-2:-1]:
         raise ValueError(f"poses [..., N, 3] and times [N] must match, got {tuple(poses.shape)}, {tuple(times.shape)}")

@@ -25,7 +25,7 @@ from PIL import Image, ImageDraw
 from torch import Tensor, nn
 
 from roxdrive.avfe import AVFE, InverseDynamicsVelocityField, TokenNormalizer
-from roxdrive.checkpoints import stamp
+from roxdrive.checkpoints import STAGE_COMMANDS, STAGE_KEY, CheckpointError, stamp
 from roxdrive.flow import (
     clean_estimate,
     geo_gate,
@@ -202,7 +202,7 @@ class AVFEModule(L.LightningModule):
 
     # ------------------------------------------------------------------------------------------ setup
     def setup(self, stage: str) -> None:
-        """Check the data rate and window, and install the token statistics of the training windows."""
+        """Check the data rate and window, record the frame size, and install the training token statistics."""
         dm = self.trainer.datamodule if self._trainer is not None else None
         if dm is not None and abs(getattr(dm, "frame_rate", self.hparams.frame_rate) - self.hparams.frame_rate) > 1e-6:
             raise ValueError(f"AVFEModule: frame_rate={self.hparams.frame_rate} Hz but the data module runs at "
@@ -211,6 +211,8 @@ class AVFEModule(L.LightningModule):
             raise ValueError(f"AVFEModule needs data.init_args.task: inverse_dynamics, got {dm.task!r}")
         if dm is not None and hasattr(dm, "window_frames"):
             self.horizon_tokens(dm.window_frames - 1)
+        if dm is not None and hasattr(dm, "image_height"):
+            self.avfe.image_size = (int(dm.image_height), int(dm.image_width))  # inference resizes to it
         if dm is not None and hasattr(dm, "token_statistics") and (stage == "fit" or not self.avfe.normalizer.fitted):
             self.avfe.normalizer.set_statistics(*dm.token_statistics())
         if stage == "fit" and not self.avfe.normalizer.fitted:
@@ -294,6 +296,13 @@ class AVFEModule(L.LightningModule):
         )
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": schedule, "interval": "step"}}
 
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """Refuse a checkpoint another stage wrote (``--ckpt_path`` of a planner, say) with the command to run."""
+        found = checkpoint.get(STAGE_KEY)
+        if found != "avfe":
+            raise CheckpointError(f"checkpoint was written by stage {found!r}, but an avfe checkpoint is needed "
+                                  f"(produce one with `{STAGE_COMMANDS['avfe']}`)")
+
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         stamp(checkpoint, "avfe", avfe={"model": dict(self.avfe.model.config), "frame_rate": self.avfe.frame_rate,
-                                        "min_speed": self.avfe.min_speed})
+                                        "min_speed": self.avfe.min_speed, "image_size": self.avfe.image_size})

@@ -8,20 +8,25 @@ into the logger's folder and logs BEV pictures of a few rollouts (PNG files ther
 
 from __future__ import annotations
 
+from dataclasses import fields
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import lightning as L
 from lightning.pytorch.loggers import WandbLogger
 from lightning.pytorch.utilities import rank_zero_only
 
 from datamodules.batches import ClosedLoopBatch
-from roxdrive.evaluation import PRESETS, ClosedLoopEvaluator, format_table, rollout_pictures, write_table
-from roxdrive.planner import ConstantVelocityPlanner, Planner
+from roxdrive.evaluation import (
+    PRESETS,
+    ClosedLoopEvaluator,
+    format_table,
+    load_eval_planner,
+    rollout_pictures,
+    write_table,
+)
 from roxdrive.scoring import ScorerConfig
 from roxdrive.world_model import EmbeddedWorldModel, SessionWorldModel
-
-CONSTANT_VELOCITY = "constant_velocity"
 
 
 class ClosedLoopEvalModule(L.LightningModule):
@@ -34,7 +39,10 @@ class ClosedLoopEvalModule(L.LightningModule):
             (10 x 8); sets ``steps`` and ``chunk_frames`` unless those are given.
         steps: decision steps L (overrides the preset).
         chunk_frames: frames per step (overrides the preset; must equal a given world model's).
-        scorer: scorer preset, ``nuscenes`` (clearance column) or ``inhouse`` (centering column, gated progress).
+        scorer_preset: ``ScorerConfig.nuscenes`` (clearance column) or ``.inhouse`` (centering column, the
+            vehicle's own box, gated progress); None follows ``preset`` (``inhouse`` -> inhouse, else nuscenes).
+        scorer_overrides: ``ScorerConfig`` field overrides, e.g. ``{use_collision: false}`` for the appendix's
+            reward-component ablation or another ``delta_plus`` (every field and its default: ``ScorerConfig``).
         world_model: any ``SessionWorldModel`` (subclass mode); None builds the ``EmbeddedWorldModel`` with the
             DataModule's camera and history window, ``chunk_frames`` and ``unfaithful_prob``.
         unfaithful_prob: action-following error probability of the default embedded world model.
@@ -49,7 +57,8 @@ class ClosedLoopEvalModule(L.LightningModule):
 
     def __init__(self, planner: str = "runs/pretrain/checkpoints/last.ckpt",
                  preset: Literal["embedded", "nuscenes", "inhouse"] = "embedded", steps: int | None = None,
-                 chunk_frames: int | None = None, scorer: Literal["nuscenes", "inhouse"] = "nuscenes",
+                 chunk_frames: int | None = None, scorer_preset: Literal["nuscenes", "inhouse"] | None = None,
+                 scorer_overrides: dict[str, Any] | None = None,
                  world_model: SessionWorldModel | None = None, unfaithful_prob: float = 0.0, group_size: int = 1,
                  select: Literal["argmax", "sample"] = "argmax", temperature: float = 1.0, bev_images: int = 4,
                  name: str | None = None, seed: int = 0):
@@ -57,8 +66,13 @@ class ClosedLoopEvalModule(L.LightningModule):
         problems = []
         if preset not in PRESETS:
             problems.append(f"preset={preset!r}: choose one of {sorted(PRESETS)}")
-        if scorer not in ("nuscenes", "inhouse"):
-            problems.append(f"scorer={scorer!r}: choose 'nuscenes' or 'inhouse'")
+        if scorer_preset is None:
+            scorer_preset = "inhouse" if preset == "inhouse" else "nuscenes"
+        if scorer_preset not in ("nuscenes", "inhouse"):
+            problems.append(f"scorer_preset={scorer_preset!r}: choose 'nuscenes' or 'inhouse'")
+        unknown = sorted(set(scorer_overrides or {}) - {f.name for f in fields(ScorerConfig)})
+        if unknown:
+            problems.append(f"scorer_overrides: unknown ScorerConfig fields {unknown}")
         default_steps, default_chunk = PRESETS.get(preset, (1, 1))
         self.steps = steps if steps is not None else default_steps
         self.chunk_frames = chunk_frames if chunk_frames is not None else default_chunk
@@ -73,8 +87,8 @@ class ClosedLoopEvalModule(L.LightningModule):
         if problems:
             raise ValueError("ClosedLoopEvalModule:\n  " + "\n  ".join(problems))
         self.planner_source = planner
-        self.planner = self._load_planner(planner)
-        self.scorer_config = ScorerConfig.nuscenes() if scorer == "nuscenes" else ScorerConfig.inhouse()
+        self.planner = load_eval_planner(planner, max(36, self.chunk_frames))
+        self.scorer_config = getattr(ScorerConfig, scorer_preset)(**(scorer_overrides or {}))
         self.world_model = world_model
         self.unfaithful_prob, self.group_size = unfaithful_prob, group_size
         self.select, self.temperature, self.seed = select, temperature, seed
@@ -82,13 +96,6 @@ class ClosedLoopEvalModule(L.LightningModule):
         self.row_name = name if name is not None else planner
         self.evaluator: ClosedLoopEvaluator | None = None
         self._pictures: list = []
-
-    def _load_planner(self, planner: str) -> Planner:
-        if planner == CONSTANT_VELOCITY:
-            return ConstantVelocityPlanner(horizon=max(36, self.chunk_frames))
-        from roxdrive.stages.pretrain import load_planner
-
-        return load_planner(planner)
 
     def setup(self, stage: str) -> None:
         dm = self.trainer.datamodule
@@ -113,8 +120,8 @@ class ClosedLoopEvalModule(L.LightningModule):
     def test_step(self, batch: ClosedLoopBatch, batch_idx: int) -> None:
         record = self.evaluator(self.planner, batch.scenes, batch.start_frame.cpu())
         if len(self._pictures) < self.bev_images:
-            size = (self.scorer_config.ego_length or 4.084, self.scorer_config.ego_width or 1.85)
-            self._pictures += rollout_pictures(record, batch.scenes, self.bev_images - len(self._pictures), size)
+            self._pictures += rollout_pictures(record, batch.scenes, self.bev_images - len(self._pictures),
+                                               self.scorer_config)
 
     def on_test_epoch_end(self) -> None:
         values = {k: v.float() for k, v in self.metrics.compute().items()}

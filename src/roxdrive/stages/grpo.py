@@ -3,11 +3,14 @@
 "More Implementation Details").
 
 ``python train.py fit --config configs/grpo.yaml`` trains a copy pi_theta of the pretrained planner against a
-frozen world model: every ``training_step`` is one RL update (Algorithm 1): rollout -> score -> AVFE filter ->
-returns -> group advantages -> hard-scene admission -> loss -> update -> log, and every ``every_n_updates``
-updates the hard-scene queue is revised with L_hard. The AVFE filter and the queue are callbacks
-(``callbacks.AVFEFilter``, ``callbacks.HardSceneQueue``) found in ``trainer.callbacks`` by type; without the
-filter every rollout is kept ("RL w. All Rollouts"), without the queue there is no revision.
+frozen world model. Every ``training_step`` is one iteration of Algorithm 1 and ONE optimizer step: rollout ->
+score -> AVFE filter -> returns -> group advantages -> hard-scene admission -> losses -> update -> log. Every
+``HardSceneQueue.every_n_updates`` updates the update also minimises alpha L_hard on the queued scenes: the
+RL gradient is clipped to ``gradient_clip`` (10) and the revision gradient to the queue's (30) before they
+are summed into the one AdamW step of Eq. total_loss (Algorithm 1 lines 18-19), so ``trainer.global_step``,
+``trainer.max_steps`` and the learning-rate schedule all count RL updates. The AVFE filter and the queue are
+callbacks (``callbacks.AVFEFilter``, ``callbacks.HardSceneQueue``) found in ``trainer.callbacks`` by type;
+without the filter every rollout is kept ("RL w. All Rollouts"), without the queue there is no revision.
 
 Group modes (``group_mode``):
 
@@ -19,6 +22,9 @@ Group modes (``group_mode``):
   that ends early is ONE member of the group (its duplicate leaves are masked by ``is_absent``). Branching
   forks world-model sessions, so the world model's session state must live in ``Sessions`` (true of every
   ``SessionWorldModel``).
+
+All G sessions of a scene are opened, rolled out and scored on the rank that drew the scene, so a group's
+statistics never cross ranks; under DDP only gradients are averaged.
 """
 
 from __future__ import annotations
@@ -36,11 +42,12 @@ import lightning as L
 import numpy as np
 import torch
 from lightning.pytorch.loggers import WandbLogger
+from lightning.pytorch.utilities import rank_zero_info
 from torch import Tensor, nn
 
-from callbacks.avfe_filter import AVFEFilter
-from callbacks.hard_scene_queue import HardSceneQueue, is_hard_scene
-from datamodules.batches import ClosedLoopBatch
+from callbacks.avfe_filter import AVFEFilter, FilterResult
+from callbacks.hard_scene_queue import HardSceneQueue, is_hard_scene, rollout_progress
+from datamodules.batches import ClosedLoopBatch, Observation
 from roxdrive import grpo
 from roxdrive.checkpoints import CheckpointError, load_stage_checkpoint, stamp
 from roxdrive.evaluation import ClosedLoopEvaluator, RolloutRecord, rollout, rollout_pictures
@@ -48,9 +55,17 @@ from roxdrive.losses import imitation_loss
 from roxdrive.planner import Planner, PlannerOutput, parameter_groups
 from roxdrive.scoring import ScorerConfig
 from roxdrive.stages.pretrain import load_planner
+from roxdrive.vocabulary import VocabularyError
 from roxdrive.world_model import EmbeddedWorldModel, Sessions, SessionWorldModel
 
-FROZEN_PREFIXES = ("reference.",)
+#: state_dict prefixes that are never saved: pi_ref is rebuilt from ``planner_checkpoint``, a world model that is an
+#: ``nn.Module`` from its own config.
+FROZEN_PREFIXES = ("reference.", "world_model.", "val_world_model.")
+#: Timer sections, in the order the closing summary prints them: ``rollout`` is the sum of the first three,
+#: ``update`` (all of ``training_step``) the sum of ``rollout`` to ``backward``; ``framework`` is the rest of a
+#: training iteration (Lightning hooks, logging, checkpointing), ``data`` the loader's time between iterations.
+TIME_SECTIONS = ("world_model", "rollout_policy", "rollout_scoring_and_glue", "rollout", "avfe", "policy",
+                 "revision", "backward", "update", "framework", "data", "validation")
 
 
 # ------------------------------------------------------------------------------------------ timing
@@ -107,6 +122,13 @@ class _TimedWorldModel:
         return result
 
 
+def observation_rows(obs: Observation, rows: Tensor) -> Observation:
+    """The observations of ``rows [N]`` (long indices) of ``obs``."""
+    index = rows.to(obs.frames.device)
+    return Observation(frames=obs.frames[index], speed=obs.speed[index], acceleration=obs.acceleration[index],
+                       command=obs.command[index], scene_id=[obs.scene_id[i] for i in rows.tolist()])
+
+
 # ------------------------------------------------------------------------------------- tree rollout
 def fork_sessions(sessions: Sessions, repeats: int) -> Sessions:
     """Each session copied ``repeats`` times, copies adjacent (session s -> rows s * repeats ... ), so a scene's
@@ -127,22 +149,23 @@ def fork_sessions(sessions: Sessions, repeats: int) -> Sessions:
 
 
 class _EnumeratingPlanner(nn.Module):
-    """Tree mode: rows come in blocks of ``branches`` copies of one state; row j of a block is forced (one-hot
-    logits, taken by ``argmax``) onto the j-th of ``branches`` distinct candidates drawn without replacement
-    from softmax(z / temperature) of that state (Gumbel top-k)."""
+    """Tree mode: rows come in blocks of ``branches`` copies of one state; the planner runs once per block and
+    row j of a block is forced (one-hot logits, taken by ``argmax``) onto the j-th of ``branches`` distinct
+    candidates drawn without replacement from softmax(z / temperature) of that state (Gumbel top-k)."""
 
     def __init__(self, planner: nn.Module, branches: int, temperature: float, generator: torch.Generator):
         super().__init__()
         self.planner, self.branches, self.temperature, self.generator = planner, branches, temperature, generator
 
-    def forward(self, obs: Any) -> PlannerOutput:
-        out = self.planner(obs)
-        logits = out.logits.detach().float().cpu()  # (S, K)
-        parents = logits[:: self.branches] / self.temperature  # (P, K)
-        gumbel = -torch.log(-torch.log(torch.rand(parents.shape, generator=self.generator).clamp_min(1e-20)))
-        chosen = (parents + gumbel).topk(self.branches, dim=-1).indices.flatten()  # (S,) row p*b+j -> j-th draw
-        forced = torch.full_like(logits, -1e9).scatter_(1, chosen[:, None], 0.0)
-        return PlannerOutput(trajectories=out.trajectories, logits=forced.to(out.logits.device))
+    def forward(self, obs: Observation) -> PlannerOutput:
+        parents = torch.arange(0, len(obs.speed), self.branches)  # (P,) the first row of each block
+        out = self.planner(observation_rows(obs, parents))
+        logits = out.logits.detach().float().cpu() / self.temperature  # (P, K)
+        gumbel = -torch.log(-torch.log(torch.rand(logits.shape, generator=self.generator).clamp_min(1e-20)))
+        chosen = (logits + gumbel).topk(self.branches, dim=-1).indices.flatten()  # (S,) row p*b+j -> j-th draw
+        forced = torch.full((len(chosen), logits.shape[1]), -1e9).scatter_(1, chosen[:, None], 0.0)
+        trajectories = out.trajectories.repeat_interleave(self.branches, dim=0)  # (S, K, n, 3)
+        return PlannerOutput(trajectories=trajectories, logits=forced.to(out.logits.device))
 
 
 def tree_rollout(planner: nn.Module, world_model: Any, scenes: list, start_frames: Tensor, branches: int,
@@ -188,50 +211,75 @@ def tree_rollout(planner: nn.Module, world_model: Any, scenes: list, start_frame
     return record, is_absent, state_of
 
 
+def _numpy_state() -> list:
+    """NumPy's global RNG state in plain Python types (checkpoints load with ``weights_only=True``)."""
+    kind, keys, pos, has_gauss, cached = np.random.get_state()
+    return [kind, keys.tolist(), int(pos), int(has_gauss), float(cached)]
+
+
+def _fraction(flag: Tensor, mask: Tensor) -> Tensor:
+    """Share of ``flag`` among the entries in ``mask`` (NaN when the mask is empty)."""
+    count = mask.sum()
+    return (flag & mask).sum() / count if count > 0 else torch.tensor(float("nan"))
+
+
 # ------------------------------------------------------------------------------------------- module
 class GRPOModule(L.LightningModule):
     """Scene-level closed-loop GRPO (manual optimisation; one ``training_step`` = one RL update).
 
     Args:
         planner_checkpoint: the pretrain stage's checkpoint (``python train.py fit --config configs/pretrain.yaml``)
-            or a GRPO checkpoint to continue from; pi_theta is built from it and pi_ref is a frozen copy.
-        vocabulary: optional vocabulary file the checkpoint must have been trained on (mismatch: an error).
-        world_model: the frozen world model (subclass mode, e.g. ``roxdrive.world_model.EmbeddedWorldModel``);
-            None builds the embedded one with the DataModule's camera, ``chunk_frames`` 12 and
+            or a GRPO checkpoint to start from; pi_theta is built from it and pi_ref is a frozen copy of it (the
+            paper's reference is the pretrained planner). Another stage's checkpoint is a ``CheckpointError``.
+        vocabulary: optional vocabulary file the checkpoint must have been trained on (mismatch:
+            ``VocabularyError``).
+        world_model: the frozen training world model (subclass mode, e.g. ``roxdrive.world_model.EmbeddedWorldModel``);
+            None builds the embedded one with the DataModule's camera and history, ``chunk_frames`` 12 and
             ``unfaithful_prob`` 0.2 (so that AVFE filtering has unfaithful sessions to catch).
+        val_world_model: the world model of the closed-loop validation; None builds the embedded one exactly as
+            ``configs/eval.yaml`` does (faithful, the training model's ``chunk_frames``), so validation numbers
+            and ``python train.py test --config configs/eval.yaml`` numbers are the same measurement.
         group_mode: ``sample`` (G independent sessions) or ``tree`` (enumerate and expand; module docstring).
         group_size: G sessions per scene (sample) or the branching factor b (tree; logical group b^L).
             Paper: in-house 4 (sample), nuScenes 6 (tree, 6 x 6). Needs G >= 2 (and K >= b in tree mode).
         steps: decision steps L of a rollout; with the world model's ``chunk_frames`` the horizon is
             ``steps * chunk_frames`` frames (nuScenes 2 x 24, in-house 10 x 8, embedded 4 x 12), at most the
             DataModule's ``rollout_frames``.
-        temperature: sampling temperature of softmax(z / temperature) (paper 1.0); the loss uses the same.
-        scorer_preset, scorer_overrides: ``ScorerConfig.nuscenes`` or ``.inhouse`` and field overrides.
+        temperature: sampling temperature of softmax(z / temperature) (paper 1.0); the losses use the same.
+        scorer_preset, scorer_overrides: ``ScorerConfig.nuscenes`` or ``.inhouse`` and field overrides (the
+            reward-term ablations: ``use_collision``, ``use_lane``, ``use_quality``).
         gamma: discount per decision step (paper 0.99).
         a_max: advantage clipping A_max (3.0); eps: Eq. advantage's epsilon (1e-12); zero_std_tol: a kept
-            group whose return std is at or below this counts as all-equal (zero advantages).
+            group whose return std is at or below this counts as all-equal (zero advantages, not round-off
+            noise divided by eps).
         beta: KL weight (nuScenes 0.4, in-house 0.01); lam: entropy weight lambda (1e-3).
         lr: AdamW base learning rate of the heads (1e-4); backbone_lr_scale: the rest at this fraction (0.1);
             weight_decay: AdamW weight decay (0.01).
         lr_milestones, lr_values: the base learning rate becomes ``lr_values[i]`` after ``lr_milestones[i]`` RL
             updates (paper 3e-5 after 50, 1e-5 after 100); the backbone keeps its ``backbone_lr_scale``.
-        gradient_clip: gradient-norm clipping of the RL step (10.0); the revision step's (30.0) is the queue's.
-        picture_every_n_updates: BEV pictures of the rollouts to wandb every this many updates (0: never).
+        gradient_clip: gradient-norm clipping of the RL gradient (10.0; in-house 1.0); the revision gradient's
+            (30.0), alpha and cadence are the ``HardSceneQueue``'s.
+        val_episodes_per_scene, val_episode_stride: closed-loop validation episodes per validation scene, started
+            ``val_episode_stride`` frames apart from the DataModule's start frame (those whose horizon fits the
+            scene); 1 (the default) is ``configs/eval.yaml``'s protocol, more gives a larger table from few scenes.
+        picture_every_n_updates: BEV pictures of the rollouts to wandb every this many updates (0: never), and
+            of the first validation batch.
         seed: seed of the rollout sampler (per rank: seed + global rank).
 
-    Validation (``trainer.val_check_interval`` = every N updates) runs ``ClosedLoopEvaluator`` (greedy, one
-    session per scene) on the closed-loop validation split and logs ``closed_loop/*``.
+    Validation (``trainer.val_check_interval`` = every N updates, with ``check_val_every_n_epoch: null``)
+    runs ``ClosedLoopEvaluator`` (greedy, one session per scene) on the closed-loop validation split and logs
+    ``closed_loop/*``: collisions, lane violations, progress, comfort, clearance, driving score.
     """
 
     def __init__(self, planner_checkpoint: str = "runs/pretrain/checkpoints/last.ckpt", vocabulary: str | None = None,
-                 world_model: SessionWorldModel | None = None, group_mode: Literal["sample", "tree"] = "sample",
-                 group_size: int = 4, steps: int = 4, temperature: float = 1.0,
-                 scorer_preset: Literal["nuscenes", "inhouse"] = "nuscenes", scorer_overrides: dict | None = None,
-                 gamma: float = 0.99, a_max: float = 3.0, eps: float = 1e-12, zero_std_tol: float = 1e-6,
-                 beta: float = 0.4, lam: float = 1e-3, lr: float = 1e-4, backbone_lr_scale: float = 0.1,
-                 weight_decay: float = 0.01, lr_milestones: list[int] | None = None,
-                 lr_values: list[float] | None = None, gradient_clip: float = 10.0,
-                 picture_every_n_updates: int = 25, seed: int = 0):
+                 world_model: SessionWorldModel | None = None, val_world_model: SessionWorldModel | None = None,
+                 group_mode: Literal["sample", "tree"] = "sample", group_size: int = 4, steps: int = 4,
+                 temperature: float = 1.0, scorer_preset: Literal["nuscenes", "inhouse"] = "nuscenes",
+                 scorer_overrides: dict | None = None, gamma: float = 0.99, a_max: float = 3.0, eps: float = 1e-12,
+                 zero_std_tol: float = 1e-6, beta: float = 0.4, lam: float = 1e-3, lr: float = 1e-4,
+                 backbone_lr_scale: float = 0.1, weight_decay: float = 0.01, lr_milestones: list[int] | None = None,
+                 lr_values: list[float] | None = None, gradient_clip: float = 10.0, val_episodes_per_scene: int = 1,
+                 val_episode_stride: int = 48, picture_every_n_updates: int = 25, seed: int = 0):
         super().__init__()
         self.automatic_optimization = False
         lr_milestones = [50, 100] if lr_milestones is None else list(lr_milestones)
@@ -241,8 +289,10 @@ class GRPOModule(L.LightningModule):
             problems.append(f"group_mode={group_mode!r}: choose sample or tree")
         if group_size < 2:
             problems.append(f"group_size={group_size}: GRPO needs G >= 2 rollouts per scene")
-        if steps < 1:
-            problems.append(f"steps={steps}: must be >= 1")
+        for name, value in (("steps", steps), ("val_episodes_per_scene", val_episodes_per_scene),
+                            ("val_episode_stride", val_episode_stride)):
+            if value < 1:
+                problems.append(f"{name}={value}: must be >= 1")
         for name, value in (("temperature", temperature), ("a_max", a_max), ("lr", lr),
                             ("backbone_lr_scale", backbone_lr_scale), ("gradient_clip", gradient_clip)):
             if not value > 0:
@@ -253,41 +303,57 @@ class GRPOModule(L.LightningModule):
                 problems.append(f"{name}={value}: must be >= 0")
         if not 0 < gamma <= 1:
             problems.append(f"gamma={gamma}: must lie in (0, 1]")
-        if len(lr_milestones) != len(lr_values) or lr_milestones != sorted(lr_milestones):
-            problems.append(f"lr_milestones={lr_milestones} and lr_values={lr_values}: need equal lengths and "
-                            "increasing milestones")
+        if (len(lr_milestones) != len(lr_values) or lr_milestones != sorted(lr_milestones)
+                or any(v <= 0 for v in lr_values)):
+            problems.append(f"lr_milestones={lr_milestones} and lr_values={lr_values}: need equal lengths, "
+                            "increasing milestones and positive values")
         if scorer_preset not in ("nuscenes", "inhouse"):
             problems.append(f"scorer_preset={scorer_preset!r}: choose nuscenes or inhouse")
         if problems:
             raise ValueError("GRPOModule: " + "; ".join(problems))
-        self.save_hyperparameters(ignore=["world_model"])
+        self.save_hyperparameters(ignore=["world_model", "val_world_model"])
         self.policy: Planner = load_planner(planner_checkpoint, vocabulary=vocabulary)
         self.planner_meta = load_stage_checkpoint(planner_checkpoint, ("pretrain", "grpo"))["roxdrive_meta"]
         self.reference = copy.deepcopy(self.policy).eval().requires_grad_(False)  # pi_ref, frozen
-        self.world_model = world_model
+        self.world_model, self.val_world_model = world_model, val_world_model
         self.scorer_config = getattr(ScorerConfig, scorer_preset)(**(scorer_overrides or {}))
         self.lr_milestones, self.lr_values = lr_milestones, lr_values
         self.updates = 0  # RL updates done (the schedule's clock; saved in checkpoints)
         self.timer = Timer()
+        self.time_totals: dict[str, float] = defaultdict(float)  # whole-run sums of the Timer sections
+        self.rollouts_done = 0
+        self._clock: dict[str, float] = {}  # perf_counter marks of the loop's hooks (framework / data / validation)
         self.generator = torch.Generator().manual_seed(seed)
         self.evaluator: ClosedLoopEvaluator | None = None
         self.avfe_filter: AVFEFilter | None = None
         self.hard_queue: HardSceneQueue | None = None
+        self._resume_state: dict[str, Any] | None = None
 
     # ---------------------------------------------------------------------------------------- setup
     def setup(self, stage: str) -> None:
-        """Check the DataModule against the policy and build the world model and the evaluator."""
+        """Check the DataModule against the policy and build the world models and the evaluator."""
         dm = self.trainer.datamodule
         hp = self.hparams
+        context = (dm.history_frames - 1) * dm.history_stride + 1
         if self.world_model is None:
-            self.world_model = EmbeddedWorldModel(camera=dm.camera_config(), unfaithful_prob=0.2, seed=hp.seed)
+            self.world_model = EmbeddedWorldModel(camera=dm.camera_config(), unfaithful_prob=0.2,
+                                                  frame_rate=dm.frame_rate, context_frames=context, seed=hp.seed)
+        chunk = self.world_model.chunk_frames
+        if self.val_world_model is None:
+            self.val_world_model = EmbeddedWorldModel(camera=dm.camera_config(), chunk_frames=chunk,
+                                                      frame_rate=dm.frame_rate, context_frames=context, seed=hp.seed)
+        for model in (self.world_model, self.val_world_model):
+            if isinstance(model, nn.Module):  # frozen: no gradients, no optimizer group, no DDP reduction
+                model.eval().requires_grad_(False)
         problems = []
         if getattr(dm, "task", None) != "closed_loop":
             problems.append(f"data.init_args.task is {getattr(dm, 'task', None)!r}; set it to closed_loop")
-        chunk = self.world_model.chunk_frames
         if hp.steps * chunk > dm.rollout_frames:
             problems.append(f"steps x chunk_frames = {hp.steps} x {chunk} exceeds data.init_args.rollout_frames="
                             f"{dm.rollout_frames}; raise rollout_frames or take fewer steps")
+        if self.val_world_model.chunk_frames != chunk:
+            problems.append(f"val_world_model generates {self.val_world_model.chunk_frames} frames per step, the "
+                            f"training world model {chunk}; make them equal")
         if chunk > self.policy.horizon:
             problems.append(f"the world model's chunk_frames={chunk} exceeds the planner's horizon "
                             f"{self.policy.horizon}")
@@ -297,11 +363,15 @@ class GRPOModule(L.LightningModule):
         history = getattr(self.policy, "history_frames", dm.history_frames)
         if history != dm.history_frames:
             problems.append(f"data.init_args.history_frames={dm.history_frames} but the planner reads {history}")
-        camera = getattr(self.world_model, "camera", None)
-        if camera is not None and camera != dm.camera_config():
-            problems.append(f"the world model's camera {camera} differs from the data's {dm.camera_config()}")
-        if abs(self.world_model.frame_rate - dm.frame_rate) > 1e-6:
-            problems.append(f"world model at {self.world_model.frame_rate} Hz, data at {dm.frame_rate} Hz")
+        for name, model in (("world_model", self.world_model), ("val_world_model", self.val_world_model)):
+            camera = getattr(model, "camera", None)
+            if camera is not None and camera != dm.camera_config():
+                problems.append(f"the {name}'s camera {camera} differs from the data's {dm.camera_config()}")
+            if abs(model.frame_rate - dm.frame_rate) > 1e-6:
+                problems.append(f"{name} at {model.frame_rate} Hz, data at {dm.frame_rate} Hz")
+        vocab_rate = self.planner_meta["vocabulary"]["frame_rate"]
+        if abs(vocab_rate - dm.frame_rate) > 1e-6:
+            problems.append(f"the planner's vocabulary is at {vocab_rate} Hz but the data runs at {dm.frame_rate} Hz")
         if hp.group_mode == "tree" and self.policy.num_anchors < hp.group_size:
             problems.append(f"tree mode enumerates group_size={hp.group_size} distinct candidates of K="
                             f"{self.policy.num_anchors}")
@@ -309,25 +379,26 @@ class GRPOModule(L.LightningModule):
             raise ValueError("GRPOModule: " + "; ".join(problems))
         self.history = dict(history_frames=dm.history_frames, history_stride=dm.history_stride)
         self.generator = torch.Generator().manual_seed(hp.seed + self.trainer.global_rank)
-        evaluation_model = copy.deepcopy(self.world_model)
-        self.evaluator = ClosedLoopEvaluator(evaluation_model, hp.steps, self.scorer_config, **self.history)
-        self.evaluator_generator_state = getattr(evaluation_model, "generator", torch.Generator()).get_state()
+        self.evaluator = ClosedLoopEvaluator(self.val_world_model, hp.steps, self.scorer_config, **self.history)
+        self.evaluator_generator_state = getattr(self.val_world_model, "generator", torch.Generator()).get_state()
         self.avfe_filter = next((c for c in self.trainer.callbacks if isinstance(c, AVFEFilter)), None)
         self.hard_queue = next((c for c in self.trainer.callbacks if isinstance(c, HardSceneQueue)), None)
 
     # -------------------------------------------------------------------------------------- training
     def training_step(self, batch: ClosedLoopBatch, batch_idx: int) -> None:
-        """One RL update (Algorithm 1 lines 5-22)."""
-        record, is_absent, state_of = self.rollout(batch)                 # lines 5-12: rollout and dense scoring
-        is_faithful, filtered = self.filter_rollouts(record)             # line 13: AVFE filter (Algorithm 2)
-        keep = is_faithful & ~record.is_session_failed & ~is_absent       # the group G* of every scene
-        returns = grpo.discounted_returns(record.reward, record.is_valid, self.hparams.gamma)  # (B, G)
-        adv = grpo.group_advantages(returns, keep, self.hparams.a_max, self.hparams.eps, self.hparams.zero_std_tol)
-        is_hard = self.admit_hard_scenes(batch, record, keep)             # lines 15-17: the hard-scene queue
-        terms = self.rl_losses(record, state_of, adv.advantage, keep)     # line 18: Eqs. 11, 13
-        grad_norm = self.optimise(terms["loss/total"], self.hparams.gradient_clip, step_schedule=True)  # line 19
-        revision = self.revise_hard_scenes()                              # alpha L_hard every N updates
-        self.log_update(batch, record, returns, adv, keep, is_absent, filtered, is_hard, terms, grad_norm, revision)
+        """One RL update (Algorithm 1 lines 5-19)."""
+        hp = self.hparams
+        with self.timer.section("update"):
+            record, is_absent, state_of = self.rollout(batch)               # lines 5-12: rollout, dense scoring
+            is_faithful, filtered = self.filter_rollouts(record)           # line 13: AVFE filter (Algorithm 2)
+            keep = is_faithful & ~record.is_session_failed & ~is_absent     # (B, G) the group G* of each scene
+            returns = grpo.discounted_returns(record.reward, record.is_valid, hp.gamma)  # line 14: R_g (B, G)
+            adv = grpo.group_advantages(returns, keep, hp.a_max, hp.eps, hp.zero_std_tol)  # line 14: Eq. 9
+            is_hard = self.admit_hard_scenes(batch, record, keep)           # lines 15-17: D_hard
+            terms = self.rl_losses(record, state_of, adv.advantage, keep)   # line 18: Eqs. 10-11, 13
+            revision = self.revision_loss()                                 # line 18: Eq. 12 when due
+            grad_norms = self.update(terms["loss/total"], revision)         # line 19: Eq. total_loss
+        self.log_update(batch, record, returns, adv, keep, is_absent, filtered, is_hard, terms, revision, grad_norms)
 
     @torch.no_grad()
     def rollout(self, batch: ClosedLoopBatch) -> tuple[RolloutRecord, Tensor, Tensor]:
@@ -346,7 +417,7 @@ class GRPOModule(L.LightningModule):
         B, G, Lh = record.index.shape
         return record, torch.zeros(B, G, dtype=torch.bool), torch.arange(B * G * Lh).view(B, G, Lh)
 
-    def filter_rollouts(self, record: RolloutRecord) -> tuple[Tensor, Any]:
+    def filter_rollouts(self, record: RolloutRecord) -> tuple[Tensor, FilterResult | None]:
         """``is_faithful [B, G]`` from the AVFE filter (all True without the callback) and its full result."""
         if self.avfe_filter is None:
             return torch.ones_like(record.is_session_failed), None
@@ -355,11 +426,13 @@ class GRPOModule(L.LightningModule):
         return result.is_faithful, result
 
     def admit_hard_scenes(self, batch: ClosedLoopBatch, record: RolloutRecord, keep: Tensor) -> Tensor:
-        """``is_hard [B]`` on raw outcomes (terminal events, mean raw q_prog), queued when the queue exists."""
+        """``is_hard [B]`` on raw outcomes (terminal events, progress relative to the log), queued when the queue
+        exists (``callbacks.hard_scene_queue``)."""
         is_terminal = (record.is_terminal & record.is_valid).any(-1)  # (B, G)
-        progress = grpo.masked_step_mean(record.q_prog, record.is_valid)  # (B, G)
-        min_progress = self.hard_queue.min_progress if self.hard_queue is not None else 0.5
-        is_hard = is_hard_scene(is_terminal, progress, keep, min_progress)
+        achieved, expert = rollout_progress(batch.scenes, record.executed, record.start_xyyaw, record.start_frame,
+                                            record.is_valid, self.scorer_config.e_max)
+        ratio = self.hard_queue.min_progress_ratio if self.hard_queue is not None else 0.5
+        is_hard = is_hard_scene(is_terminal, achieved, expert, keep, ratio)
         if self.hard_queue is not None:
             self.hard_queue.admit(batch.scene_id, batch.start_frame.cpu(), is_hard)
         return is_hard
@@ -369,147 +442,221 @@ class GRPOModule(L.LightningModule):
         (flat B*G*L indices), each distinct state run once."""
         ids, inverse = torch.unique(state_of.flatten()[rows], return_inverse=True)
         first = torch.zeros(len(ids), dtype=torch.long).scatter_(0, inverse, rows)  # a row per distinct state
-        obs = record.observations()
-        obs = replace(obs, frames=obs.frames[first], speed=obs.speed[first], acceleration=obs.acceleration[first],
-                      command=obs.command[first], scene_id=[obs.scene_id[i] for i in first.tolist()]).to(self.device)
+        obs = observation_rows(record.observations(), first).to(self.device)
         with self.timer.section("policy"):
             logits = self.policy(obs).logits / self.hparams.temperature  # (U, K)
             with torch.no_grad():
                 ref_logits = self.reference(obs).logits / self.hparams.temperature
-        return logits[inverse.to(self.device)], ref_logits[inverse.to(self.device)]
+        inverse = inverse.to(self.device)
+        return logits[inverse], ref_logits[inverse]
 
     def rl_losses(self, record: RolloutRecord, state_of: Tensor, advantage: Tensor, keep: Tensor) -> dict[str, Tensor]:
-        """L_cl-grpo (Eq. cl_grpo_loss), L_kl and L_ae (Eq. regularization) and their total (Eq. total_loss)."""
-        valid = record.is_valid & keep[..., None]  # (B, G, L) steps that enter a loss
-        rows = torch.nonzero(valid.flatten()).flatten()
-        shape = valid.shape
+        """L_cl-grpo (Eqs. 10-11), L_kl and L_ae (Eq. 13) over the kept group, and the RL total of Eq. total_loss.
+
+        ``is_step_used [B, G, L]``: the valid steps of kept rollouts, the only ones whose log-probabilities,
+        KL and entropy reach the gradient; everything else contributes an exact zero.
+        """
+        is_step_used = record.is_valid & keep[..., None]  # (B, G, L)
+        rows = torch.nonzero(is_step_used.flatten()).flatten()
+        shape = is_step_used.shape
         logp = torch.zeros(shape.numel(), device=self.device)
         kl, entropy = torch.zeros_like(logp), torch.zeros_like(logp)
         if len(rows):
             logits, ref_logits = self.policy_logits(record, state_of, rows)
             index = record.index.flatten()[rows].to(self.device)
-            logp = logp.index_put((rows.to(self.device),), grpo.selected_logprob(logits, index))
-            kl = kl.index_put((rows.to(self.device),), grpo.categorical_kl(logits, ref_logits))
-            entropy = entropy.index_put((rows.to(self.device),), grpo.categorical_entropy(logits))
-        else:  # nothing kept on this rank: a zero that still reaches every parameter (DDP needs all grads)
-            logp = logp + self.zero_through_parameters()
-        valid, keep, advantage = valid.to(self.device), keep.to(self.device), advantage.to(self.device)
-        l_grpo = grpo.cl_grpo_loss(advantage.float(), grpo.rollout_logprob(logp.view(shape), valid), keep)
-        l_kl = grpo.regularization(kl.view(shape), valid, keep)
-        l_ae = grpo.regularization(entropy.view(shape), valid, keep)
+            at = (rows.to(self.device),)
+            logp = logp.index_put(at, grpo.selected_logprob(logits, index))
+            kl = kl.index_put(at, grpo.categorical_kl(logits, ref_logits))
+            entropy = entropy.index_put(at, grpo.categorical_entropy(logits))
+        is_step_used, keep, advantage = is_step_used.to(self.device), keep.to(self.device), advantage.to(self.device)
+        l_grpo = grpo.cl_grpo_loss(advantage.float(), grpo.rollout_logprob(logp.view(shape), is_step_used), keep)
+        l_kl = grpo.regularization(kl.view(shape), is_step_used, keep)
+        l_ae = grpo.regularization(entropy.view(shape), is_step_used, keep)
         total = grpo.total_loss(l_grpo, l_kl, l_ae, self.hparams.beta, self.hparams.lam)
-        return {"loss/cl_grpo": l_grpo, "loss/kl": l_kl, "loss/entropy": l_ae, "loss/total": total}
+        # + an exact zero through every parameter: DDP (find_unused_parameters=False) needs a gradient for all
+        return {"loss/cl_grpo": l_grpo, "loss/kl": l_kl, "loss/entropy": l_ae,
+                "loss/total": total + self.zero_through_parameters()}
 
     def zero_through_parameters(self) -> Tensor:
         """An exact 0 connected to every trainable parameter (keeps DDP's gradient all-reduce in step)."""
         return sum(p.sum() for p in self.policy.parameters() if p.requires_grad) * 0.0
 
-    def optimise(self, loss: Tensor, clip: float, step_schedule: bool) -> Tensor:
-        """Backward, clip the gradient norm to ``clip``, step AdamW; advance the schedule after an RL update."""
-        optimizer = self.optimizers()
-        with self.timer.section("backward"):
-            optimizer.zero_grad()
-            self.manual_backward(loss)
-            grad_norm = torch.nn.utils.clip_grad_norm_([p for p in self.policy.parameters() if p.requires_grad], clip)
-            optimizer.step()
-        if step_schedule:
-            self.updates += 1
-            self.lr_schedulers().step()
-        return grad_norm
+    def revision_loss(self) -> dict[str, Tensor] | None:
+        """L_hard (Eq. 12) on the queued scenes when this update is a revision update, else None.
 
-    def revise_hard_scenes(self) -> dict[str, Tensor] | None:
-        """Expert-guided revision alpha L_hard (Eq. hard_revision_loss) on the queued scenes when it is due.
-
-        Every rank takes part (DDP): when any rank has hard scenes, a rank with an empty queue backs up an
-        exact zero (``is_queue_empty_on_rank``), so the gradient is the average over ranks.
+        Every rank takes part (DDP): when any rank has hard scenes, a rank whose queue is empty
+        (``is_queue_empty_on_rank``) contributes an exact zero, so the gradient is the average over ranks.
         """
         queue = self.hard_queue
-        if queue is None or not queue.is_due(self.updates):
+        if queue is None or not queue.is_due(self.updates + 1):
             return None
-        has_scenes = self.trainer.strategy.reduce_boolean_decision(len(queue) > 0, all=False)
-        if not has_scenes:
+        if not self.trainer.strategy.reduce_boolean_decision(len(queue) > 0, all=False):
             return None
         with self.timer.section("revision"):
             batch = queue.pop_batch(self.trainer.datamodule, self.world_model.chunk_frames)
             is_queue_empty_on_rank = batch is None
             if is_queue_empty_on_rank:
-                loss, parts = self.zero_through_parameters(), {}
+                loss, parts, samples = self.zero_through_parameters(), {}, 0
             else:
                 out = self.policy(batch.to(self.device))
                 loss, parts = imitation_loss(out.logits, out.trajectories, batch.future, anchors=self.policy.vocabulary)
-            grad_norm = self.optimise(queue.alpha * loss, queue.gradient_clip, step_schedule=False)
-        return {"revision/loss": loss.detach(), "revision/grad_norm": grad_norm, "revision/samples":
-                torch.tensor(0.0 if is_queue_empty_on_rank else float(len(batch))),
+                loss, samples = loss + self.zero_through_parameters(), len(batch)
+        return {"revision/loss": loss, "revision/samples": torch.tensor(float(samples)),
                 **{f"revision/{k}": v for k, v in parts.items() if k != "matched_index"}}
+
+    def update(self, rl_loss: Tensor, revision: dict[str, Tensor] | None) -> dict[str, Tensor]:
+        """One AdamW step on Eq. total_loss: the RL gradient clipped to ``gradient_clip``, plus (when due) the
+        gradient of ``alpha L_hard`` clipped to the queue's ``gradient_clip``; then the schedule advances."""
+        optimizer = self.optimizers()
+        params = [p for p in self.policy.parameters() if p.requires_grad]
+        with self.timer.section("backward"):
+            optimizer.zero_grad()
+            self.manual_backward(rl_loss)
+            norms = {"train/grad_norm": torch.nn.utils.clip_grad_norm_(params, self.hparams.gradient_clip)}
+            if revision is not None:
+                rl_grads = [p.grad.clone() for p in params]
+                optimizer.zero_grad()
+                self.manual_backward(self.hard_queue.alpha * revision["revision/loss"])
+                norms["revision/grad_norm"] = torch.nn.utils.clip_grad_norm_(params, self.hard_queue.gradient_clip)
+                for p, g in zip(params, rl_grads, strict=True):
+                    p.grad.add_(g)
+            optimizer.step()
+        self.updates += 1
+        self.lr_schedulers().step()
+        return norms
 
     # --------------------------------------------------------------------------------------- logging
     def log_update(self, batch: ClosedLoopBatch, record: RolloutRecord, returns: Tensor, adv: grpo.GroupAdvantages,
-                   keep: Tensor, is_absent: Tensor, filtered: Any, is_hard: Tensor, terms: dict[str, Tensor],
-                   grad_norm: Tensor, revision: dict[str, Tensor] | None) -> None:
+                   keep: Tensor, is_absent: Tensor, filtered: FilterResult | None, is_hard: Tensor,
+                   terms: dict[str, Tensor], revision: dict[str, Tensor] | None, grad_norms: dict[str, Tensor]) -> None:
         """Per-update diagnostics: returns, advantages, masks, losses, KL, entropy, learning rates, timings."""
         present = ~is_absent  # (B, G) distinct group members
+        judged = present & ~record.is_session_failed  # (B, G) sessions the filter saw
         is_terminal = (record.is_terminal & record.is_valid).any(-1)  # (B, G)
         kept_adv = adv.advantage[keep]
+        none = torch.tensor(float("nan"))
         stats = {
             "train/return_mean": returns[present].mean(), "train/return_std": returns[present].std(correction=0),
-            "train/advantage_mean": kept_adv.mean() if len(kept_adv) else torch.tensor(0.0),
-            "train/advantage_abs": kept_adv.abs().mean() if len(kept_adv) else torch.tensor(0.0),
-            "train/advantage_clipped": (kept_adv.abs() >= self.hparams.a_max).float().mean()
-            if len(kept_adv) else torch.tensor(0.0),
-            "train/kept_fraction": keep[present].float().mean(),
-            "train/faithful_fraction": (filtered.is_faithful[present & ~record.is_session_failed].float().mean()
-                                        if filtered is not None else torch.tensor(1.0)),
-            "train/avfe_eligible_fraction": (filtered.is_eligible[present].float().mean()
-                                             if filtered is not None else torch.tensor(0.0)),
-            "train/session_failed_fraction": record.is_session_failed[present].float().mean(),
-            "train/terminal_rate": is_terminal[present].float().mean(),
-            "train/collision_rate": (record.is_collision & record.is_terminal & record.is_valid).any(-1)[present]
-            .float().mean(),
+            "train/return_kept_mean": returns[keep].mean() if keep.any() else none,
+            "train/advantage_mean": kept_adv.mean() if len(kept_adv) else none,
+            "train/advantage_std": kept_adv.std(correction=0) if len(kept_adv) else none,
+            "train/advantage_abs": kept_adv.abs().mean() if len(kept_adv) else none,
+            "train/advantage_clipped": (kept_adv.abs() >= self.hparams.a_max).float().mean() if len(kept_adv) else none,
+            "train/kept_fraction": _fraction(keep, present),
+            "train/session_failed_fraction": _fraction(record.is_session_failed, present),
+            "train/terminal_rate": _fraction(is_terminal, present),
+            "train/collision_rate": _fraction((record.is_collision & record.is_terminal & record.is_valid).any(-1),
+                                              present),
+            "train/lane_violation_rate": _fraction(
+                (record.is_lane_violation & record.is_terminal & record.is_valid).any(-1), present),
             "train/zero_std_group_fraction": adv.is_zero_std_group.float().mean(),
             "train/skipped_group_fraction": adv.is_skipped_group.float().mean(),
             "train/group_members": present.sum(-1).float().mean(),
             "train/hard_scene_fraction": is_hard.float().mean(),
             "train/queue_size": torch.tensor(float(len(self.hard_queue) if self.hard_queue is not None else 0)),
-            "train/grad_norm": grad_norm, "train/updates": torch.tensor(float(self.updates)),
+            "train/updates": torch.tensor(float(self.updates)),
             "train/reward_step_mean": record.reward[record.is_valid].mean(),
-            "train/q_prog": record.q_prog[record.is_valid].mean(), "train/q_comf": record.q_comf[record.is_valid].mean(),
-            "train/q_obj": record.q_obj[record.is_valid].mean(), "train/q_lane": record.q_lane[record.is_valid].mean(),
-            **{f"train/{k}": v for k, v in terms.items()}, **(revision or {}),
+            **{f"train/{name}": getattr(record, name)[record.is_valid].mean()
+               for name in ("q_prog", "q_comf", "q_obj", "q_lane")},
+            **terms, **grad_norms,
+            **{k: v for k, v in (revision or {}).items()},
         }
-        for i, group in enumerate(self.optimizers().param_groups):
-            stats[f"lr/group{i}"] = torch.tensor(group["lr"])
+        if filtered is not None:
+            eligible = judged & filtered.is_eligible
+            truth = record.is_faithful  # the world model's own error draw (all True when it reports none)
+            stats |= {"train/faithful_fraction": _fraction(filtered.is_faithful, judged),
+                      "train/avfe_eligible_fraction": _fraction(filtered.is_eligible, judged),
+                      "train/avfe_rejected_fraction": _fraction(~filtered.is_faithful, eligible),
+                      "train/avfe_caught_unfaithful": _fraction(~filtered.is_faithful, eligible & ~truth),
+                      "train/avfe_rejected_faithful": _fraction(~filtered.is_faithful, eligible & truth)}
+        else:
+            stats["train/faithful_fraction"] = torch.tensor(1.0)
+        groups = self.optimizers().param_groups
+        names = ("heads", "backbone") if len(groups) == 2 else tuple(f"group{i}" for i in range(len(groups)))
+        stats |= {f"lr/{name}": torch.tensor(group["lr"]) for name, group in zip(names, groups, strict=True)}
         seconds = self.timer.pop()
+        seconds["rollout_scoring_and_glue"] = (seconds.get("rollout", 0.0) - seconds.get("world_model", 0.0)
+                                               - seconds.get("rollout_policy", 0.0))
+        for k, v in seconds.items():
+            self.time_totals[k] += v
+        self._clock["update"] = seconds.get("update", 0.0)
+        sessions = int(present.sum())
+        self.rollouts_done += sessions
         stats |= {f"time/{k}": torch.tensor(v) for k, v in seconds.items()}
-        stats["time/rollout_scoring_and_glue"] = torch.tensor(seconds.get("rollout", 0.0) - seconds.get("world_model", 0.0)
-                                                      - seconds.get("rollout_policy", 0.0))
+        stats["time/rollouts_per_s"] = torch.tensor(sessions / max(seconds.get("update", 0.0), 1e-9))
         self.log_dict({k: torch.as_tensor(v, dtype=torch.float32).detach().cpu() for k, v in stats.items()},
-                      batch_size=len(batch), prog_bar=False)
+                      batch_size=len(batch))
         self.log("train/return", returns[present].mean().float(), prog_bar=True, batch_size=len(batch))
         every = self.hparams.picture_every_n_updates
         if every and self.updates % every == 0:
-            self.log_pictures("train/rollouts", record, batch)
+            self.log_pictures("train/rollouts", record, batch.scenes)
 
-    def log_pictures(self, key: str, record: RolloutRecord, batch: ClosedLoopBatch) -> None:
-        pictures = rollout_pictures(record, batch.scenes)
+    def log_pictures(self, key: str, record: RolloutRecord, scenes: list) -> None:
+        """BEV pictures of the first session of up to four scenes, to every wandb logger."""
+        pictures = rollout_pictures(record, scenes)
         for logger in self.loggers:
             if isinstance(logger, WandbLogger) and pictures:
                 logger.log_image(key, [img for _, img in pictures], caption=[c for c, _ in pictures])
 
+    def on_train_batch_start(self, batch: Any, batch_idx: int) -> None:
+        now = time.perf_counter()
+        if "batch_end" in self._clock:  # loader time (validation runs in between too; it is timed on its own)
+            self.time_totals["data"] += now - self._clock.pop("batch_end") - self._clock.pop("validation", 0.0)
+        self._clock["batch_start"] = now
+
+    def on_train_batch_end(self, outputs: Any, batch: Any, batch_idx: int) -> None:
+        now = time.perf_counter()
+        self.time_totals["framework"] += now - self._clock["batch_start"] - self._clock.pop("update", 0.0)
+        self._clock["batch_end"] = now
+
+    def on_validation_start(self) -> None:
+        self._clock["validation_start"] = time.perf_counter()
+
+    def on_validation_end(self) -> None:
+        seconds = time.perf_counter() - self._clock.pop("validation_start")
+        self.time_totals["validation"] += seconds
+        self._clock["validation"] = self._clock.get("validation", 0.0) + seconds
+
+    def on_train_end(self) -> None:
+        """Print where the time went over the whole run (the Timer's sections) and the rollout throughput."""
+        update = self.time_totals.get("update", 0.0)
+        if not update:
+            return
+        total = sum(self.time_totals.get(k, 0.0) for k in ("update", "framework", "data", "validation"))
+        lines = [f"GRPO timing over {self.updates} updates on rank {self.global_rank}: {self.rollouts_done} scene "
+                 f"rollouts, {self.rollouts_done / update:.2f} rollouts/s inside training_step, "
+                 f"{self.rollouts_done / total:.2f} rollouts/s overall ({total:.1f} s)"]
+        lines += [f"  {name:<26}{self.time_totals[name]:9.1f} s  {100 * self.time_totals[name] / total:5.1f} %"
+                  for name in TIME_SECTIONS if name in self.time_totals]
+        rank_zero_info("\n".join(lines))
+
     # ------------------------------------------------------------------------------------ validation
     def on_validation_epoch_start(self) -> None:
-        """Every validation sees the same world-model error draws (comparable across updates)."""
+        """Every validation sees the same world-model random draws (comparable across updates)."""
         generator = getattr(self.evaluator.world_model, "generator", None)
         if generator is not None:
             generator.set_state(self.evaluator_generator_state)
         self.evaluator.metrics.reset()
+        self.evaluator.metrics.to(self.device)
+
+    def validation_episodes(self, batch: ClosedLoopBatch) -> tuple[list, Tensor]:
+        """Scenes and start frames ``[E]`` of the validation episodes of a batch (``val_episodes_per_scene``)."""
+        hp = self.hparams
+        span = hp.steps * self.evaluator.world_model.chunk_frames
+        episodes = [(scene, start + k * hp.val_episode_stride)
+                    for scene, start in zip(batch.scenes, batch.start_frame.tolist(), strict=True)
+                    for k in range(hp.val_episodes_per_scene)
+                    if start + k * hp.val_episode_stride + span <= scene.num_frames - 1]
+        return [scene for scene, _ in episodes], torch.tensor([start for _, start in episodes], dtype=torch.long)
 
     def validation_step(self, batch: ClosedLoopBatch, batch_idx: int) -> None:
-        record = self.evaluator(self.policy, batch.scenes, batch.start_frame.cpu())
-        every = self.hparams.picture_every_n_updates
-        if batch_idx == 0 and every:
-            self.log_pictures("val/rollouts", record, batch)
+        scenes, starts = self.validation_episodes(batch)
+        record = self.evaluator(self.policy, scenes, starts)
+        if batch_idx == 0 and self.hparams.picture_every_n_updates:
+            self.log_pictures("val/rollouts", record, scenes)
 
     def on_validation_epoch_end(self) -> None:
+        """Log the closed-loop table (already summed over ranks by ``ClosedLoopMetrics``)."""
         self.log_dict({k: v.float() for k, v in self.evaluator.metrics.compute().items()}, sync_dist=False)
 
     # ---------------------------------------------------------------------------------- optimisation
@@ -522,6 +669,7 @@ class GRPOModule(L.LightningModule):
         return value / self.hparams.lr
 
     def configure_optimizers(self):
+        """AdamW over pi_theta only: the heads at ``lr``, the rest at ``backbone_lr_scale * lr``."""
         hp = self.hparams
         optimizer = torch.optim.AdamW(parameter_groups(self.policy, hp.lr, hp.backbone_lr_scale, hp.weight_decay))
         schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, self.lr_multiplier)
@@ -529,14 +677,15 @@ class GRPOModule(L.LightningModule):
 
     # ----------------------------------------------------------------------------------- checkpoints
     def state_dict(self, *args, **kwargs) -> dict[str, Any]:
-        """The trainable policy only: pi_ref is rebuilt from ``planner_checkpoint``, the world model from its config."""
+        """The trainable policy only: pi_ref is rebuilt from ``planner_checkpoint``, the world models from their
+        configs."""
         state = super().state_dict(*args, **kwargs)
         for key in [k for k in state if k.startswith(FROZEN_PREFIXES)]:
             del state[key]
         return state
 
     def load_state_dict(self, state_dict: dict[str, Any], strict: bool = True, assign: bool = False):
-        """Load the policy; the frozen reference's keys may be absent (they are never saved)."""
+        """Load the policy; the frozen parts' keys may be absent (they are never saved)."""
         result = super().load_state_dict(state_dict, strict=False, assign=assign)
         missing = [k for k in result.missing_keys if not k.startswith(FROZEN_PREFIXES)]
         if strict and (missing or result.unexpected_keys):
@@ -545,30 +694,40 @@ class GRPOModule(L.LightningModule):
         return result
 
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """Stamp the checkpoint as ``grpo`` (``load_planner`` reads the policy from ``policy.*``) and keep the
+        training state: update counter and every random stream."""
         planner = dict(self.planner_meta["planner"], state_prefix="policy.")
         stamp(checkpoint, "grpo", planner=planner, vocabulary=self.planner_meta["vocabulary"])
         checkpoint["roxdrive_grpo"] = {
             "updates": self.updates, "generator": self.generator.get_state(),
             "world_model_generator": getattr(self.world_model, "generator", torch.Generator()).get_state(),
-            "torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
+            "torch": torch.get_rng_state(), "numpy": _numpy_state(), "python": random.getstate()}
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        """Resume: the update counter and every random stream (rollout sampler, world-model draws, global RNGs)."""
+        """Resume (``--ckpt_path``): refuse another stage's checkpoint or another vocabulary, restore the counter."""
         state = checkpoint.get("roxdrive_grpo")
         if state is None:
-            raise CheckpointError("this checkpoint has no GRPO training state (roxdrive_grpo); resume only from a "
-                                  "checkpoint written by `python train.py fit --config configs/grpo.yaml`")
+            raise CheckpointError(f"this checkpoint was written by stage {checkpoint.get('roxdrive_stage')!r} and has "
+                                  "no GRPO training state (roxdrive_grpo); --ckpt_path resumes only from a checkpoint "
+                                  "written by `python train.py fit --config configs/grpo.yaml`")
+        saved = checkpoint.get("roxdrive_meta", {}).get("vocabulary", {}).get("anchors")
+        current = self.policy.vocabulary.detach().cpu()
+        if saved is None or saved.shape != current.shape or not torch.allclose(saved.float(), current.float(), atol=1e-6):
+            raise VocabularyError("the GRPO checkpoint was trained on another vocabulary than the policy built from "
+                                  f"{self.hparams.planner_checkpoint}; resume with the planner_checkpoint it started from")
         self.updates = int(state["updates"])
         self._resume_state = state
 
     def on_train_start(self) -> None:
-        state = getattr(self, "_resume_state", None)
+        """After a resume, restore the random streams (rollout sampler, world-model draws, global RNGs)."""
+        state = self._resume_state
         if state is None:
             return
         self.generator.set_state(state["generator"])
         if hasattr(self.world_model, "generator"):
             self.world_model.generator.set_state(state["world_model_generator"])
         torch.set_rng_state(state["torch"])
-        np.random.set_state(state["numpy"])
+        kind, keys, pos, has_gauss, cached = state["numpy"]
+        np.random.set_state((kind, np.asarray(keys, dtype=np.uint32), pos, has_gauss, cached))
         random.setstate(state["python"])
         self._resume_state = None

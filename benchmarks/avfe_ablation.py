@@ -1,0 +1,121 @@
+"""AVFE ablation in the shape of the paper's Table 1: plain RF fine-tuning (lambda_geo = 0) against
+RF + geometry-aware supervision (lambda_geo = 1e-3), same seed, data order and budget.
+
+    python benchmarks/avfe_ablation.py [--root data/synthetic] [--max-steps 400] [--window-frames 73]
+
+Both runs use the model and data settings of ``configs/avfe.yaml`` (read from it), except the window:
+73 frames = 72 action tokens = 6 s, so the 3 s / 6 s ADE and 6 s FDE of Table 1 are all covered. Each run
+seeds everything with ``--seed``, trains ``--max-steps`` optimizer steps with the stage's own
+``AVFEModule`` / ``DrivingDataModule`` / Lightning ``Trainer`` (no validation during training), then
+validates once on the validation split with the seeded Euler sampler. Prints one row per method (SE(3)
+composition, strict SE(2), rotation errors) plus the dataset-mean token baseline, and the training
+throughput: windows/s of the optimizer steps alone, and of the whole fit including data loading and
+first-time rendering.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import lightning as L
+import yaml
+
+from datamodules import DrivingDataModule
+from roxdrive.stages.avfe import AVFEModule
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+class StepTimer(L.Callback):
+    """Wall seconds and windows of the training steps (forward, backward, optimizer; no data wait)."""
+
+    def __init__(self) -> None:
+        self.seconds, self.windows, self._start = 0.0, 0, 0.0
+
+    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
+        self._start = time.perf_counter()
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+        self.seconds += time.perf_counter() - self._start
+        self.windows += len(batch)
+
+
+def stage_settings(config: Path) -> tuple[dict, dict]:
+    """``(model init_args, data init_args)`` of a stage YAML."""
+    cfg = yaml.safe_load(config.read_text())
+    return dict(cfg["model"].get("init_args", {})), dict(cfg["data"].get("init_args", {}))
+
+
+def run(lambda_geo: float, args: argparse.Namespace) -> dict:
+    """Train one variant and validate it; returns the ``val/*`` metrics and the throughput."""
+    model_kw, data_kw = stage_settings(args.config)
+    data_kw.update(root=args.root, window_frames=args.window_frames, batch_size=args.batch_size,
+                   num_workers=args.num_workers)
+    model_kw.update(lambda_geo=lambda_geo, plot_windows=0)
+    L.seed_everything(args.seed, verbose=False)
+    data = DrivingDataModule(**data_kw)
+    module = AVFEModule(**model_kw)
+    timer = StepTimer()
+    trainer = L.Trainer(accelerator="cpu", devices=1, max_steps=args.max_steps, max_epochs=-1, logger=False,
+                        enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
+                        limit_val_batches=0, num_sanity_val_steps=0, callbacks=[timer])
+    start = time.perf_counter()
+    trainer.fit(module, data)
+    fit_seconds = time.perf_counter() - start
+    L.seed_everything(args.seed, verbose=False)
+    evaluator = L.Trainer(accelerator="cpu", devices=1, logger=False, enable_progress_bar=False,
+                          enable_model_summary=False, limit_val_batches=args.limit_val_batches)
+    (metrics,) = evaluator.validate(module, data, verbose=False)
+    return {**metrics, "step_windows_per_s": timer.windows / timer.seconds,
+            "fit_windows_per_s": timer.windows / fit_seconds, "fit_seconds": fit_seconds}
+
+
+def table(results: dict[str, dict]) -> str:
+    cols = [("ade_3s", "3s ADE"), ("ade_6s", "6s ADE"), ("fde_6s", "6s FDE")]
+
+    def cell(m: dict, key: str) -> str:
+        return f"{m[key]:7.3f}" if key in m else "      -"
+
+    head = (f"{'method':<24}| {'SE(3)':^23} | {'strict SE(2)':^23} | {'rotation (deg)':^15} | windows/s\n"
+            f"{'':<24}|" + "".join(f" {n:>7}" for _, n in cols) + " |" + "".join(f" {n:>7}" for _, n in cols)
+            + f" | {'mean':>7}{'final':>8} | steps / fit\n")
+    first = next(iter(results.values()))
+    rows = [f"{'mean-token baseline':<24}|" + "".join(f" {cell(first, f'val/mean_token_{k}')}" for k, _ in cols)
+            + " |" + "        " * 3 + " |" + " " * 16 + " |"]
+    for name, m in results.items():
+        rows.append(f"{name:<24}|" + "".join(f" {cell(m, f'val/{k}')}" for k, _ in cols) + " |"
+                    + "".join(f" {cell(m, f'val/se2_{k}')}" for k, _ in cols)
+                    + f" | {cell(m, 'val/rot_mean_deg')}{cell(m, 'val/rot_final_deg')} |"
+                    + f" {m['step_windows_per_s']:5.1f} / {m['fit_windows_per_s']:4.1f}")
+    return head + "\n".join(rows)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--config", type=Path, default=REPO / "configs/avfe.yaml")
+    parser.add_argument("--root", default="data/synthetic")
+    parser.add_argument("--window-frames", type=int, default=73)
+    parser.add_argument("--max-steps", type=int, default=400)
+    parser.add_argument("--batch-size", type=int, default=8)
+    parser.add_argument("--num-workers", type=int, default=1)
+    parser.add_argument("--limit-val-batches", type=float, default=1.0)
+    parser.add_argument("--lambda-geo", type=float, default=1e-3, help="L_geo weight of the second run (paper 1e-3)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--json", type=Path, default=None, help="also write every metric to this file")
+    args = parser.parse_args()
+    results = {
+        "RF only (lambda_geo=0)": run(0.0, args),
+        f"RF + L_geo ({args.lambda_geo:g})": run(args.lambda_geo, args),
+    }
+    print(f"AVFE ablation on {args.root}: {args.max_steps} steps x batch {args.batch_size}, "
+          f"{args.window_frames}-frame windows, seed {args.seed}, settings of {args.config.name}")
+    print(table(results))
+    if args.json is not None:
+        args.json.write_text(json.dumps(results, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,43 @@
+# Stage 1: the Action-Vision Faithfulness Evaluator (paper Sec. "Action-Vision Faithfulness Evaluation", Eq. 3-6,
+# Algorithm 2): an inverse-dynamics Rectified-Flow velocity field over front-view windows, trained with
+#   L_AVFE = L_RF + lambda_geo * m(sigma) * L_geo   (paper defaults: lambda_geo 1e-3, gate [0.2, 0.7], shift 10)
+# on the embedded synthetic world (generated into data/synthetic on first use; no download).
+#   python train.py fit --config configs/avfe.yaml        # ~10 min on 2 CPU cores
+#   python train.py validate --config configs/avfe.yaml --ckpt_path runs/avfe/checkpoints/last.ckpt
+# Plain RF fine-tuning (the paper's baseline): add --model.init_args.lambda_geo 0
+# Writes runs/avfe/checkpoints/last.ckpt (read by configs/grpo.yaml's AVFEFilter and the evaluation stage), the
+# wandb offline run under runs/avfe/wandb/ (metrics val/ade_3s, val/se2_ade_3s, val/rot_mean_deg, ... and the
+# val/trajectories images), see docs/avfe.md. The paper's cluster settings are in configs/nuscenes/avfe.yaml.
+model:
+  class_path: roxdrive.stages.avfe.AVFEModule
+  init_args:
+    lr: 1.0e-3
+    warmup_steps: 50
+data:
+  class_path: datamodules.DrivingDataModule
+  init_args:
+    source: synthetic
+    root: data/synthetic
+    task: inverse_dynamics
+    window_frames: 49          # 48 action tokens = 4 s at 12 Hz: L_geo horizons 0.5-4 s, metrics at 3 s
+    image_height: 32           # small frames: rendering and the CNNs fit the CPU budget; the AVFE resizes
+    image_width: 64            # larger frames (e.g. the world model's) to this size at inference
+    batch_size: 8
+    num_workers: 2
+    scene_cache: 64            # every scene stays cached per worker ...
+    cache_frames: true         # ... with its rendered frames: each frame is rendered once, not once per window
+trainer:
+  accelerator: cpu
+  devices: 1
+  max_epochs: 3
+  limit_train_batches: 120
+  max_time: "00:00:12:00"      # safety stop
+  log_every_n_steps: 10
+  logger:
+    class_path: lightning.pytorch.loggers.WandbLogger
+    init_args: {project: roxdrive, name: avfe, save_dir: runs/avfe, offline: true}
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args: {dirpath: runs/avfe/checkpoints, save_last: true, save_top_k: 1, monitor: val/ade_3s, mode: min}
+    - class_path: lightning.pytorch.callbacks.LearningRateMonitor
+      init_args: {logging_interval: step}

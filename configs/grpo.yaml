@@ -1,0 +1,56 @@
+# Stage 2: scene-level closed-loop GRPO with AVFE filtering and the hard-scene queue (paper Sec. "Scene-Level
+# Closed-Loop GRPO", Eqs. 7-13, Algorithms 1-2) on the embedded synthetic world. After the pretrain and AVFE stages:
+#   python train.py fit --config configs/grpo.yaml                       # ~15 min on 2 CPU cores
+#   python train.py fit --config configs/grpo.yaml --ckpt_path runs/grpo/checkpoints/last.ckpt    # resume
+#   python train.py validate --config configs/grpo.yaml                  # closed-loop val of the pretrained planner
+#   python train.py test --config configs/eval.yaml --model.init_args.planner runs/grpo/checkpoints/last.ckpt
+# Every knob not set here has the paper's default (docs/grpo.md). The embedded world model renders each session's
+# frames with an action-following error in 30 % of the sessions, so the AVFEFilter has unfaithful rollouts to
+# drop; drop the AVFEFilter entry for the paper's "RL w. All Rollouts" ablation. The paper's cluster settings are
+# configs/nuscenes/grpo.yaml and configs/inhouse/grpo.yaml.
+model:
+  class_path: roxdrive.stages.grpo.GRPOModule
+  init_args:
+    planner_checkpoint: runs/pretrain/checkpoints/last.ckpt
+    world_model:
+      class_path: roxdrive.world_model.EmbeddedWorldModel
+      init_args:
+        chunk_frames: 12        # 4 decision steps x 12 frames = 4 s (the embedded preset of configs/eval.yaml)
+        unfaithful_prob: 0.3    # camera: the default 64 x 128 (= the data's; setup checks they agree)
+    group_mode: sample
+    group_size: 4
+    steps: 4
+    lr: 3.0e-4                 # a 15-minute run has ~50 updates, so the schedule is compressed (paper: 1e-4,
+    lr_milestones: [30, 45]    # 3e-5 after 50 updates, 1e-5 after 100)
+    lr_values: [1.0e-4, 3.0e-5]
+    val_episodes_per_scene: 2  # 2 x 6 validation scenes = 12 closed-loop episodes per validation
+    picture_every_n_updates: 10
+data:
+  class_path: datamodules.DrivingDataModule
+  init_args:
+    source: synthetic
+    root: data/synthetic
+    task: closed_loop
+    batch_size: 2              # scenes per update (paper: 4 nuScenes, 10 in-house)
+    num_workers: 0             # the rollout, not the loader, is the cost
+    rollout_frames: 48
+    scene_cache: 64
+trainer:
+  accelerator: cpu
+  devices: 1
+  max_steps: 50                # RL updates (one optimizer step each, revision updates included)
+  max_time: "00:00:20:00"      # safety stop
+  val_check_interval: 10       # closed-loop validation every 10 updates
+  check_val_every_n_epoch: null
+  num_sanity_val_steps: 0
+  log_every_n_steps: 1
+  logger:
+    class_path: lightning.pytorch.loggers.WandbLogger
+    init_args: {project: roxdrive, name: grpo, save_dir: runs/grpo, offline: true}
+  callbacks:
+    - class_path: callbacks.AVFEFilter
+      init_args: {checkpoint: runs/avfe/checkpoints/last.ckpt, eta: 0.75}
+    - class_path: callbacks.HardSceneQueue
+      init_args: {size: 4, every_n_updates: 4, max_steps_per_scene: 10, alpha: 1.0, gradient_clip: 30.0}
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args: {dirpath: runs/grpo/checkpoints, save_last: true, every_n_train_steps: 10}

@@ -1,0 +1,358 @@
+"""Stage 1, the AVFE: its objective, sampler and stage against independent computations, end to end.
+
+The pure math is tested in test_flow.py (RF target and loss by hand, the Eq. rf_action_error identity, a
+gradcheck of L_geo through the clean estimate, the gate, the schedule's CDF, the Euler sampler with the true
+straight-line velocity) and test_faithfulness.py (Eq. sr on straight, turning and stopped trajectories). Here
+the same quantities are checked where the stage composes them: in token units after the normaliser, through
+``AVFEModule.avfe_loss`` and ``AVFE.estimate``, in a short training run, a CLI fit with the offline wandb logger,
+``validate --ckpt_path`` and the checkpoint checks.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import struct
+import subprocess
+import sys
+from pathlib import Path
+
+import lightning as L
+import pytest
+import torch
+from factories import arc_scene
+from torch import nn
+
+from datamodules import DrivingDataModule
+from roxdrive.avfe import AVFE, InverseDynamicsVelocityField, TokenNormalizer
+from roxdrive.checkpoints import STAGE_KEY, CheckpointError
+from roxdrive.flow import geo_gate, sample_sigma
+from roxdrive.geometry import compose_tokens, xyyaw_to_tokens
+from roxdrive.scenes import write_index, write_scene
+from roxdrive.stages.avfe import AVFEModule
+
+REPO = Path(__file__).resolve().parents[1]
+F64 = torch.float64
+IDENTITY_TOKEN = [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0]
+
+
+class OracleField(nn.Module):
+    """Velocity field that knows the clean (normalised) tokens: ``v = (a_sigma - target) / sigma + offset``.
+
+    With ``offset = 0`` this is the true straight-line velocity ``v* = eps - a`` for any ``eps``."""
+
+    def __init__(self, target: torch.Tensor, offset: torch.Tensor | None = None):
+        super().__init__()
+        self.target = target
+        self.offset = torch.zeros_like(target) if offset is None else offset
+
+    def encode(self, frames: torch.Tensor) -> torch.Tensor:
+        return frames.new_zeros(frames.shape[0], frames.shape[1] - 1, 1)
+
+    def velocity(self, context: torch.Tensor, a_sigma: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
+        return (a_sigma - self.target) / sigma[:, None, None] + self.offset
+
+    def forward(self, frames: torch.Tensor, a_sigma: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
+        return self.velocity(self.encode(frames), a_sigma, sigma)
+
+
+class FixedVelocity(nn.Module):
+    """Velocity field whose output is a free parameter (for finite differences of the loss in v_phi)."""
+
+    def __init__(self, v: torch.Tensor):
+        super().__init__()
+        self.v = nn.Parameter(v)
+
+    def forward(self, frames: torch.Tensor, a_sigma: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
+        return self.v
+
+
+def straight_tokens(batch: int, num_tokens: int, step: float) -> torch.Tensor:
+    """``[batch, num_tokens, 9]`` tokens of driving straight ahead ``step`` metres per frame."""
+    token = torch.tensor([step, *IDENTITY_TOKEN[1:]])
+    return token.expand(batch, num_tokens, 9).clone()
+
+
+def dummy_frames(batch: int, num_tokens: int, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    return torch.zeros(batch, num_tokens + 1, 3, 4, 8, dtype=dtype)
+
+
+# ------------------------------------------------------------------------------------------- normaliser
+def test_token_normalizer_guards_near_constant_dimensions():
+    norm = TokenNormalizer(std_floor=1e-3)
+    mean = torch.tensor([0.5, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0])
+    std = torch.tensor([0.3, 0.002, 0.0, 1e-5, 0.006, 0.0, 0.006, 1e-5, 0.0])  # z, roll, pitch ~ 0
+    norm.set_statistics(mean, std)
+    assert norm.floored.tolist() == [False, False, True, True, False, True, False, True, True]
+    tokens = torch.tensor([[0.8, 0.001, 0.0005, 1.0, 0.003, 0.0, -0.003, 1.0, 0.0]])
+    z = norm.normalize(tokens)
+    assert torch.isfinite(z).all()
+    assert z[0, 0].item() == pytest.approx((0.8 - 0.5) / 0.3)
+    assert z[0, 2].item() == pytest.approx(0.0005 / 1e-3)  # floored std, not a division by 0
+    torch.testing.assert_close(norm.denormalize(z), tokens)
+    with pytest.raises(ValueError, match="std must be >= 0"):
+        norm.set_statistics(mean, -std)
+    with pytest.raises(ValueError, match="mean must have shape"):
+        norm.set_statistics(mean[:3], std)
+    with pytest.raises(ValueError, match="NaN"):
+        norm.set_statistics(mean, torch.full((9,), math.nan))
+
+
+# -------------------------------------------------------------------------------------------- objective
+def test_avfe_loss_on_hand_numbers():
+    """L_AVFE with a velocity of known error, in metres after undoing the normalisation (worked by hand)."""
+    module = AVFEModule(lambda_geo=0.5)
+    module.avfe.normalizer.set_statistics(torch.tensor([0.5, *IDENTITY_TOKEN[1:]]), torch.tensor([0.2, *[0.0] * 8]))
+    tokens = straight_tokens(2, 12, 0.5)  # 1 s at 12 Hz: horizons 0.5 s (6 tokens) and 1 s (12) are inside
+    a = module.avfe.normalizer.normalize(tokens)
+    offset = torch.zeros_like(a)
+    offset[..., 0] = 1.0  # velocity error +1 (normalised) on forward translation only
+    module.avfe.model = OracleField(a, offset)
+    sigma = torch.tensor([0.5, 0.9])  # first inside the gate [0.2, 0.7], second outside
+    eps = torch.randn(a.shape, generator=torch.Generator().manual_seed(0))
+    with pytest.warns(UserWarning, match="not supervised"):
+        terms = module.avfe_loss(dummy_frames(2, 12), tokens, eps, sigma)
+    # L_RF: squared error 1 on one of 9 dims -> 1/9
+    assert terms["loss_rf"].item() == pytest.approx(1 / 9)
+    # a_hat - a = -sigma * offset -> forward step 0.5 - 0.5 * 1 * 0.2 = 0.4 m: position error 0.1 h after h tokens
+    # h = 6: 0.6 m -> SmoothL1_1 = 0.5 * 0.36 = 0.18; h = 12: 1.2 m -> 1.2 - 0.5 = 0.7; no heading error
+    # sequence 2 is gated out: L_geo = (0.88 + 0) / 2
+    assert terms["loss_geo"].item() == pytest.approx(0.44, abs=1e-5)
+    assert terms["gate_fraction"].item() == 0.5
+    assert terms["loss"].item() == pytest.approx(1 / 9 + 0.5 * 0.44, abs=1e-5)
+
+
+def test_geo_loss_gradient_reaches_velocity_through_phi_by_finite_differences():
+    module = AVFEModule(horizons_s=[0.25, 0.5])  # 3 and 6 tokens
+    module.avfe.normalizer.set_statistics(torch.tensor([0.5, *IDENTITY_TOKEN[1:]]),
+                                          torch.tensor([0.3, 0.05, 0.01, 0.01, 0.05, 0.01, 0.05, 0.01, 0.01]))
+    gen = torch.Generator().manual_seed(2)
+    traj = torch.cumsum(torch.tensor([0.5, 0.0, 0.0]) + 0.1 * torch.randn(2, 7, 3, generator=gen), dim=-2)
+    tokens = xyyaw_to_tokens(traj.double())  # (2, 6, 9) turning, varying speed
+    a = module.avfe.normalizer.normalize(tokens)
+    eps = torch.randn(a.shape, generator=gen, dtype=F64)
+    sigma = torch.tensor([0.45, 0.05], dtype=F64)  # second sequence outside the gate
+    field = FixedVelocity(eps - a + 0.5 * torch.randn(a.shape, generator=gen, dtype=F64))
+    module.avfe.model = field
+
+    def loss_geo() -> torch.Tensor:
+        return module.avfe_loss(dummy_frames(2, 6, F64), tokens, eps, sigma)["loss_geo"]
+
+    (grad,) = torch.autograd.grad(loss_geo(), field.v)
+    assert torch.count_nonzero(grad[1]) == 0, "a gated-out sequence must get no L_geo gradient"
+    h = 1e-6
+    # forward translation, lateral translation and the rotation's 6D entries: Phi_h composes all of them
+    for token, dim in [(0, 0), (2, 1), (4, 0), (1, 4), (3, 6), (5, 3), (0, 2)]:
+        with torch.no_grad():
+            field.v[0, token, dim] += h
+            up = loss_geo().item()
+            field.v[0, token, dim] -= 2 * h
+            down = loss_geo().item()
+            field.v[0, token, dim] += h
+        assert grad[0, token, dim].item() == pytest.approx((up - down) / (2 * h), rel=1e-5, abs=1e-9)
+    assert torch.count_nonzero(grad[0, :, 3:]) > 0, "the rotation entries must get gradient through Phi_h"
+
+
+def test_geo_term_reaches_the_network_parameters():
+    torch.manual_seed(0)
+    module = AVFEModule(d_model=16, num_heads=2, num_layers=1, channels=[8, 8], horizons_s=[0.25])
+    module.avfe.normalizer.set_statistics(torch.tensor([0.5, *IDENTITY_TOKEN[1:]]), torch.full((9,), 0.1))
+    frames = torch.rand(2, 4, 3, 8, 16)
+    tokens = straight_tokens(2, 3, 0.5)
+    eps = torch.randn(2, 3, 9)
+    head = module.avfe.model.head[-1].weight
+    inside = module.avfe_loss(frames, tokens, eps, torch.tensor([0.3, 0.6]))["loss_geo"]
+    (grad,) = torch.autograd.grad(inside, head)
+    assert torch.isfinite(grad).all() and grad.abs().sum() > 0
+    outside = module.avfe_loss(frames, tokens, eps, torch.tensor([0.1, 0.9]))["loss_geo"]
+    (grad,) = torch.autograd.grad(outside, head, allow_unused=True)
+    assert grad is None or torch.count_nonzero(grad) == 0
+
+
+def test_gate_fraction_under_the_shifted_schedule():
+    """P(0.2 <= sigma <= 0.7) for shift 10 (the share of sequences that get L_geo), against the CDF."""
+    n = 40_000
+    sigma = sample_sigma(n, shift=10.0, generator=torch.Generator().manual_seed(3), dtype=F64)
+
+    def cdf(x: float) -> float:  # P(sigma <= x) = Phi(logit(x / (shift - (shift - 1) x)))
+        s = x / (10.0 - 9.0 * x)
+        return 0.5 * (1 + math.erf(math.log(s / (1 - s)) / math.sqrt(2)))
+
+    p = cdf(0.7) - cdf(0.2)
+    assert p == pytest.approx(0.0728, abs=5e-4)
+    fraction = geo_gate(sigma).mean().item()
+    assert abs(fraction - p) < 4 * math.sqrt(p * (1 - p) / n)
+
+
+# -------------------------------------------------------------------------------------------- inference
+def fitted_avfe(tokens: torch.Tensor, **kwargs) -> AVFE:
+    norm = TokenNormalizer()
+    norm.set_statistics(tokens.flatten(0, 1).mean(0), tokens.flatten(0, 1).std(0))
+    return AVFE(OracleField(norm.normalize(tokens)), norm, **kwargs)
+
+
+def test_estimate_recovers_the_tokens_with_the_true_straight_line_velocity():
+    gen = torch.Generator().manual_seed(4)
+    traj = torch.cumsum(torch.tensor([0.6, 0.0, 0.01]) + 0.05 * torch.randn(3, 9, 3, generator=gen), dim=-2)
+    tokens = xyyaw_to_tokens(traj)  # (3, 8, 9)
+    avfe = fitted_avfe(tokens)
+    for steps in (1, 10):
+        out = avfe.estimate(dummy_frames(3, 8), steps=steps, generator=torch.Generator().manual_seed(0))
+        torch.testing.assert_close(out, tokens, atol=1e-5, rtol=0)
+    positions, headings = compose_tokens(tokens)
+    expected = torch.cat([positions, headings[..., None]], dim=-1)
+    torch.testing.assert_close(avfe.estimate_trajectory(dummy_frames(3, 8)), expected, atol=1e-5, rtol=0)
+
+
+def test_estimate_trajectory_suppresses_low_speed_jitter():
+    # 0.04 m per frame at 12 Hz = 0.48 m/s <= 0.6 m/s: held at the origin; 0.1 m per frame = 1.2 m/s moves
+    tokens = torch.cat([straight_tokens(1, 4, 0.04), straight_tokens(1, 4, 0.1)], dim=1)
+    avfe = fitted_avfe(tokens)
+    traj = avfe.estimate_trajectory(dummy_frames(1, 8))[0]
+    torch.testing.assert_close(traj[:4], torch.zeros(4, 3), atol=1e-5, rtol=0)
+    torch.testing.assert_close(traj[4:, 0], torch.tensor([0.1, 0.2, 0.3, 0.4]), atol=1e-5, rtol=0)
+    raw = avfe.estimate_trajectory(dummy_frames(1, 8), suppress=False)[0]
+    assert raw[3, 0].item() == pytest.approx(0.16, abs=1e-5)
+
+
+def test_estimate_is_seeded_and_resizes_frames_to_the_training_size():
+    torch.manual_seed(0)
+    field = InverseDynamicsVelocityField(d_model=16, num_heads=2, num_layers=1, channels=[8, 8])
+    avfe = AVFE(field, image_size=(8, 16)).freeze()
+    large = torch.rand(2, 5, 3, 16, 32)
+    small = torch.nn.functional.avg_pool2d(large.flatten(0, 1), 2).view(2, 5, 3, 8, 16)
+    first = avfe.estimate(large, generator=torch.Generator().manual_seed(7))
+    torch.testing.assert_close(first, avfe.estimate(small, generator=torch.Generator().manual_seed(7)))
+    assert not torch.equal(first, avfe.estimate(small, generator=torch.Generator().manual_seed(8)))
+
+
+# ------------------------------------------------------------------------------------- stage, end to end
+@pytest.fixture(scope="module")
+def arc_dataset(tmp_path_factory):
+    """Constant-speed arcs: train at 3, 6, 9, 12 m/s; validation at 4.5 and 10.5 m/s (read from the frames)."""
+    root = tmp_path_factory.mktemp("arcs")
+    speeds = [("train", 3.0), ("train", 6.0), ("train", 9.0), ("train", 12.0), ("val", 4.5), ("val", 10.5),
+              ("test", 7.5)]
+    for i, (split, speed) in enumerate(speeds):
+        write_scene(arc_scene(f"arc{i}", split, T=60, speed=speed, yaw_rate=0.05 * (-1) ** i),
+                    root / f"arc{i}.npz")
+    write_index(root)
+    return root
+
+
+def arc_data(root: Path, **kw) -> DrivingDataModule:
+    kw = {"source": "scenes", "root": str(root), "task": "inverse_dynamics", "window_frames": 37, "image_height": 16,
+          "image_width": 32, "batch_size": 8, "num_workers": 0, "window_stride": 2, "cache_frames": True, **kw}
+    return DrivingDataModule(**kw)
+
+
+def test_short_training_beats_the_constant_velocity_baseline(arc_dataset):
+    """3 s ADE on held-out speeds, against the constant-velocity baseline: the training set's mean token
+    (its mean speed and yaw rate) repeated, the best guess that does not look at the frames."""
+    L.seed_everything(0)
+    module = AVFEModule(d_model=32, num_heads=2, num_layers=1, channels=[8, 16, 16], lr=3e-3, warmup_steps=10,
+                        horizons_s=[0.5, 1.0, 2.0], plot_windows=0)
+    trainer = L.Trainer(max_steps=120, accelerator="cpu", logger=False, enable_checkpointing=False,
+                        enable_progress_bar=False, enable_model_summary=False, num_sanity_val_steps=0,
+                        check_val_every_n_epoch=1000)
+    data = arc_data(arc_dataset)
+    trainer.fit(module, data)
+    (metrics,) = trainer.validate(module, data, verbose=False)
+    baseline = metrics["val/mean_token_ade_3s"]
+    assert baseline > 1.5  # 3 m/s off the mean speed over 3 s
+    assert metrics["val/ade_3s"] < 0.4 * baseline, metrics
+    assert {"val/se2_ade_3s", "val/rot_mean_deg", "val/rot_final_deg"} <= metrics.keys()
+
+
+def read_wandb_records(path: Path) -> list:
+    """Records of an offline ``run-*.wandb`` file, parsed with wandb's own protobuf schema.
+
+    The file is a 7-byte header (``:W&B``, magic, version) and 32 KiB blocks of chunks, each with a 7-byte
+    header (crc32, length, type: 1 full, 2 first, 3 middle, 4 last), as in the LevelDB log format."""
+    from wandb.proto import wandb_internal_pb2 as pb
+
+    data, block = path.read_bytes(), 32768
+    assert data[:4] == b":W&B"
+    pos, pending, records = 7, b"", []
+    while pos + 7 <= len(data):
+        if block - pos % block < 7:
+            pos += block - pos % block
+            continue
+        _, length, kind = struct.unpack("<IHB", data[pos : pos + 7])
+        chunk, pos = data[pos + 7 : pos + 7 + length], pos + 7 + length
+        if kind == 0 and length == 0:
+            break
+        pending = chunk if kind in (1, 2) else pending + chunk
+        if kind in (1, 4):
+            record = pb.Record()
+            record.ParseFromString(pending)
+            records.append(record)
+    return records
+
+
+def run_cli(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
+    env = {**os.environ, "WANDB_MODE": "offline", "WANDB_SILENT": "true"}
+    res = subprocess.run([sys.executable, str(REPO / "train.py"), *args], cwd=cwd, env=env, capture_output=True,
+                         text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-4000:]
+    return res
+
+
+def test_cli_fit_with_offline_wandb_then_validate_from_the_checkpoint(arc_dataset, tmp_path):
+    """The shipped config end to end: fit writes the stable checkpoint and an offline wandb run holding the
+    resolved config and the metrics; ``validate --ckpt_path`` prints the metrics; the AVFE rebuilds from it."""
+    tiny = ["--config", str(REPO / "configs/avfe.yaml"), "--data.init_args.source", "scenes",
+            "--data.init_args.root", str(arc_dataset), "--data.init_args.image_height", "16",
+            "--data.init_args.image_width", "32", "--data.init_args.num_workers", "0",
+            "--data.init_args.window_frames", "37", "--model.init_args.d_model", "16",
+            "--model.init_args.num_heads", "2", "--model.init_args.channels", "[8, 8]",
+            "--model.init_args.lambda_geo", "0.002", "--trainer.limit_val_batches", "2",
+            "--trainer.log_every_n_steps", "1"]
+    run_cli(["fit", *tiny, "--trainer.max_steps", "3", "--trainer.limit_train_batches", "3",
+             "--trainer.num_sanity_val_steps", "0"], tmp_path)
+    ckpt = tmp_path / "runs/avfe/checkpoints/last.ckpt"
+    assert ckpt.is_file()
+    (run_file,) = tmp_path.glob("runs/avfe/wandb/offline-run-*/run-*.wandb")
+    records = read_wandb_records(run_file)
+    config = {u.key: json.loads(u.value_json) for r in records if r.HasField("config") for u in r.config.update}
+    assert config["cli"]["model"]["class_path"] == "roxdrive.stages.avfe.AVFEModule"
+    assert config["cli"]["model"]["init_args"]["lambda_geo"] == 0.002
+    assert config["cli"]["data"]["init_args"]["task"] == "inverse_dynamics"
+    assert config["lambda_geo"] == 0.002 and config["gate"] == [0.2, 0.7]  # the module's saved hyperparameters
+    logged = {}
+    for r in records:
+        if r.HasField("history"):
+            for item in r.history.item:
+                logged.setdefault(item.key or "/".join(item.nested_key), []).append(item.value_json)
+    for key in ("train/loss", "train/loss_rf", "train/loss_geo", "val/ade_3s", "val/se2_ade_3s",
+                "val/rot_mean_deg", "val/rot_final_deg", "val/mean_token_ade_3s"):
+        assert key in logged, f"{key} missing from the wandb run; logged: {sorted(logged)}"
+        assert math.isfinite(float(json.loads(logged[key][-1])))
+    assert any(k.startswith("val/trajectories") for k in logged)
+
+    out = run_cli(["validate", *tiny, "--ckpt_path", str(ckpt)], tmp_path).stdout
+    for key in ("val/ade_3s", "val/se2_ade_3s", "val/rot_mean_deg", "val/rot_final_deg"):
+        assert key in out, out
+
+    avfe = AVFE.from_checkpoint(ckpt)
+    assert avfe.image_size == (16, 32) and bool(avfe.normalizer.fitted)
+    assert not any(p.requires_grad for p in avfe.parameters())
+    traj = avfe.estimate_trajectory(torch.rand(2, 13, 3, 32, 64), generator=torch.Generator().manual_seed(0))
+    assert traj.shape == (2, 12, 3) and torch.isfinite(traj).all()
+
+
+def test_wrong_stage_checkpoint_is_a_clear_error(tmp_path):
+    module = AVFEModule(d_model=16, num_heads=2, num_layers=1, channels=[8])
+    planner = tmp_path / "planner.ckpt"
+    torch.save({STAGE_KEY: "pretrain", "state_dict": {}}, planner)
+    with pytest.raises(CheckpointError, match=r"stage 'pretrain'.*python train.py fit --config configs/avfe.yaml"):
+        AVFE.from_checkpoint(planner)
+    with pytest.raises(CheckpointError, match="does not exist.*configs/avfe.yaml"):
+        AVFE.from_checkpoint(tmp_path / "missing.ckpt")
+    with pytest.raises(CheckpointError, match="stage 'pretrain'"):
+        module.on_load_checkpoint(torch.load(planner, weights_only=False))
+    unstamped = tmp_path / "plain.ckpt"
+    torch.save({"state_dict": {}}, unstamped)
+    with pytest.raises(CheckpointError, match="stage None"):
+        AVFE.from_checkpoint(unstamped)

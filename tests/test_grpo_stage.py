@@ -1,0 +1,222 @@
+"""The GRPO stage on a tiny world: checkpoint errors, the optimizer's reach and schedule, tree rollouts, a fit
+with filtering / revision / validation / checkpointing, and kill-and-resume (the 2-process DDP run is in
+test_grpo_ddp.py)."""
+
+import lightning as L
+import numpy as np
+import pytest
+import torch
+from closed_loop_scenes import TINY_CAMERA, straight_scene
+from grpo_world import CHUNK, STEPS, N, anchors, datamodule, make_world
+from lightning.pytorch.callbacks import Callback, ModelCheckpoint
+
+from callbacks import AVFEFilter, HardScene, HardSceneQueue
+from roxdrive.checkpoints import CheckpointError
+from roxdrive.planner import CameraPlanner
+from roxdrive.scoring import ScorerConfig
+from roxdrive.stages.grpo import GRPOModule, Timer, tree_rollout
+from roxdrive.stages.pretrain import load_planner
+from roxdrive.vocabulary import VocabularyError, save_vocabulary
+from roxdrive.world_model import EmbeddedWorldModel
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    return make_world(tmp_path_factory.mktemp("grpo_world"))
+
+
+def grpo_module(world, **kwargs) -> GRPOModule:
+    wm = EmbeddedWorldModel(TINY_CAMERA, chunk_frames=CHUNK, unfaithful_prob=0.5, seed=0)
+    defaults = dict(planner_checkpoint=world["planner"], world_model=wm, group_size=3, steps=STEPS,
+                    picture_every_n_updates=0)
+    return GRPOModule(**{**defaults, **kwargs})
+
+
+def trainer(tmp_path, max_steps: int, callbacks=(), **kwargs) -> L.Trainer:
+    options = dict(accelerator="cpu", devices=1, max_steps=max_steps, logger=False, enable_progress_bar=False,
+                   enable_model_summary=False, num_sanity_val_steps=0, limit_val_batches=0, default_root_dir=tmp_path)
+    return L.Trainer(callbacks=list(callbacks), **{**options, **kwargs})
+
+
+def policy_vector(module: GRPOModule, name: str = "policy") -> torch.Tensor:
+    return torch.cat([p.detach().flatten() for p in getattr(module, name).parameters()])
+
+
+# ------------------------------------------------------------------------------------------ checkpoints
+def test_wrong_stage_and_mismatched_vocabulary_checkpoints_are_clear_errors(world, tmp_path):
+    with pytest.raises(CheckpointError, match="written by stage 'avfe'.*configs/pretrain.yaml"):
+        grpo_module(world, planner_checkpoint=world["avfe"])
+    with pytest.raises(CheckpointError, match="does not exist"):
+        grpo_module(world, planner_checkpoint=str(tmp_path / "missing.ckpt"))
+    other = save_vocabulary(tmp_path / "other.npz", anchors((0.0, 2.0, 4.0, 8.0)).numpy(), 12.0, "test", 0, 1)
+    with pytest.raises(VocabularyError, match="another vocabulary"):
+        grpo_module(world, vocabulary=str(other))
+    module = grpo_module(world)
+    with pytest.raises(CheckpointError, match="stage 'pretrain'.*configs/grpo.yaml"):  # --ckpt_path <pretrain>
+        module.on_load_checkpoint(torch.load(world["planner"], weights_only=False))
+    avfe_filter = AVFEFilter(checkpoint=world["planner"])
+    with pytest.raises(CheckpointError, match="configs/avfe.yaml"):
+        avfe_filter.setup(L.Trainer(logger=False), module, "fit")
+
+
+# ------------------------------------------------------------------------------------------------- fit
+class Recorder(Callback):
+    """Keeps the metrics of every update and of every validation, and the parameter ids the optimizer holds."""
+
+    def __init__(self):
+        self.updates, self.validations, self.optimized = [], [], set()
+
+    def on_train_start(self, trainer, pl_module):
+        self.optimized = {id(p) for g in trainer.optimizers[0].param_groups for p in g["params"]}
+        self.lrs = [g["lr"] for g in trainer.optimizers[0].param_groups]
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
+        self.updates.append({k: float(v) for k, v in trainer.callback_metrics.items()})
+
+    def on_validation_end(self, trainer, pl_module):
+        self.validations.append({k: float(v) for k, v in trainer.callback_metrics.items()
+                                 if k.startswith("closed_loop/")})
+
+
+UPDATE_KEYS = ("train/return_mean", "train/advantage_mean", "train/advantage_std", "train/faithful_fraction",
+               "train/terminal_rate", "train/zero_std_group_fraction", "loss/cl_grpo", "loss/kl", "loss/entropy",
+               "loss/total", "lr/heads", "lr/backbone", "train/queue_size", "time/world_model", "time/policy",
+               "time/rollout_scoring_and_glue", "time/rollouts_per_s")
+
+
+def test_fit_trains_only_the_policy_revises_validates_and_checkpoints(world, tmp_path):
+    module = grpo_module(world, val_episodes_per_scene=3, val_episode_stride=30)
+    reference_before, policy_before = policy_vector(module, "reference"), policy_vector(module)
+    queue = HardSceneQueue(every_n_updates=2, max_steps_per_scene=2)
+    queue.admit(["t_car"], torch.tensor([8]), torch.tensor([True]))  # a hard scene waiting for update 2
+    recorder = Recorder()
+    ckpt = ModelCheckpoint(dirpath=tmp_path / "ckpt", save_last=True, every_n_train_steps=2)
+    fit = trainer(tmp_path, 2, [AVFEFilter(checkpoint=world["avfe"]), queue, recorder, ckpt],
+                  limit_val_batches=1.0, val_check_interval=2, check_val_every_n_epoch=None)
+    fit.fit(module, datamodule(world))
+
+    trainable = {id(p) for p in module.policy.parameters()}
+    assert recorder.optimized == trainable  # pi_ref and the world model are in no optimizer group
+    assert recorder.lrs == pytest.approx([1e-4, 1e-5])  # heads at the base lr, the rest at 0.1x
+    head = {id(p) for p in module.policy.head_parameters()}
+    assert {id(p) for p in fit.optimizers[0].param_groups[0]["params"]} == head
+    assert torch.equal(policy_vector(module, "reference"), reference_before)  # frozen
+    assert not torch.equal(policy_vector(module), policy_before)
+    assert module.updates == 2 and fit.global_step == 2  # one optimizer step per update, revision included
+
+    first, second = recorder.updates
+    assert not [k for k in (*UPDATE_KEYS, "train/avfe_eligible_fraction") if k not in first]
+    # update 2 revised t_car (queued above) and whatever updates 1-2 admitted: 2 logged states per scene
+    assert "revision/loss" not in first and second["revision/samples"] in (2.0, 4.0, 6.0, 8.0)
+    assert second["revision/grad_norm"] > 0 and len(queue) == 0 and queue.revisions == 1  # queue consumed
+    assert 0.0 <= first["train/faithful_fraction"] <= 1.0
+    (validation,) = recorder.validations
+    assert {"closed_loop/obj_collisions", "closed_loop/lane_violations", "closed_loop/driving_score"} <= validation.keys()
+    assert validation["closed_loop/episodes"] == 2  # v_car from frames 8 and 38; 68 + 12 runs past its 80 frames
+
+    saved = torch.load(tmp_path / "ckpt" / "last.ckpt", weights_only=False)
+    assert saved["roxdrive_stage"] == "grpo" and saved["roxdrive_grpo"]["updates"] == 2
+    assert not [k for k in saved["state_dict"] if not k.startswith("policy.")]  # no pi_ref, no world model
+    reloaded = load_planner(tmp_path / "ckpt" / "last.ckpt")  # what configs/eval.yaml does
+    assert torch.equal(torch.cat([p.flatten() for p in reloaded.parameters()]), policy_vector(module))
+
+
+def test_learning_rate_schedule_by_update():
+    """Paper: 1e-4, then 3e-5 after 50 updates and 1e-5 after 100; the backbone stays at 0.1x throughout."""
+    module = GRPOModule.__new__(GRPOModule)  # only the schedule's knobs are needed
+    L.LightningModule.__init__(module)
+    module.save_hyperparameters({"lr": 1e-4, "backbone_lr_scale": 0.1, "weight_decay": 0.01})
+    module.lr_milestones, module.lr_values = [50, 100], [3e-5, 1e-5]
+    module.policy = CameraPlanner(num_anchors=2, horizon=N, channels=(4,), hidden_dim=8)
+    config = module.configure_optimizers()
+    optimizer, schedule = config["optimizer"], config["lr_scheduler"]["scheduler"]
+    assert optimizer.defaults["weight_decay"] == 0.01 and type(optimizer).__name__ == "AdamW"
+    used = []
+    for _ in range(120):  # update u uses the lr set after u - 1 scheduler steps
+        used.append([g["lr"] for g in optimizer.param_groups])
+        optimizer.step()
+        schedule.step()
+    assert used[0] == pytest.approx([1e-4, 1e-5]) and used[49] == pytest.approx([1e-4, 1e-5])
+    assert used[50] == pytest.approx([3e-5, 3e-6]) and used[99] == pytest.approx([3e-5, 3e-6])
+    assert used[100] == pytest.approx([1e-5, 1e-6]) and used[119] == pytest.approx([1e-5, 1e-6])
+
+
+# ------------------------------------------------------------------------------------------ tree mode
+def test_tree_rollout_enumerates_distinct_branches_and_masks_ended_ones(world):
+    """b = K = 4 branches per stage, 2 stages: 16 leaves. A parked car 8 m ahead: the 9 m/s branch hits it in
+    stage 0 (by hand: front = 4 + 4.5 + 0.5 + 2.04 = 11.04 m > rear 9.75 m), so 3 of its 4 leaves are copies."""
+    scene = straight_scene("near_car", car_x=12.0)
+    planner = load_planner(world["planner"])
+    wm = EmbeddedWorldModel(TINY_CAMERA, chunk_frames=CHUNK, seed=0)
+    record, is_absent, state_of = tree_rollout(planner, wm, [scene], torch.tensor([8]), 4, 2, ScorerConfig.nuscenes(),
+                                               1.0, torch.Generator().manual_seed(0), 3, 4, Timer())
+    index = record.index[0]  # (16, 2)
+    assert sorted(index[::4, 0].tolist()) == [0, 1, 2, 3]  # stage 0 enumerates every candidate once
+    assert all(len(set(index[4 * j: 4 * j + 4, 0].tolist())) == 1 for j in range(4))  # leaves share ancestors
+    crashed = int(torch.nonzero(index[::4, 0] == 3).flatten()) * 4  # first leaf of the 9 m/s branch
+    assert record.is_terminal[0, crashed, 0] and not record.is_valid[0, crashed: crashed + 4, 1].any()
+    assert is_absent[0].tolist() == [crashed < g < crashed + 4 for g in range(16)]
+    for j in range(4):  # every other branch is expanded into 4 distinct second-stage candidates
+        if 4 * j != crashed and not record.is_terminal[0, 4 * j, 0]:
+            assert sorted(index[4 * j: 4 * j + 4, 1].tolist()) == [0, 1, 2, 3]
+            # the second stage starts where the branch's first chunk ended
+            torch.testing.assert_close(record.start_xyyaw[0, 4 * j, 1], record.executed[0, 4 * j, 0, -1])
+    assert len(state_of[0, :, 0].unique()) == 1 and len(state_of[0, :, 1].unique()) == 4
+    assert record.video.shape[:3] == (1, 16, 1 + 2 * CHUNK)
+
+
+def test_fit_in_tree_mode(world, tmp_path):
+    recorder = Recorder()
+    module = grpo_module(world, group_mode="tree", group_size=2)
+    trainer(tmp_path, 1, [recorder]).fit(module, datamodule(world, batch_size=1))
+    (metrics,) = recorder.updates
+    assert 1.0 <= metrics["train/group_members"] <= 4.0 and np.isfinite(metrics["loss/total"])
+    assert metrics["train/faithful_fraction"] == 1.0  # no AVFEFilter: "RL w. All Rollouts" keeps everything
+
+
+# ------------------------------------------------------------------------------------ kill and resume
+class Crash(Callback):
+    """Kills the run at the start of the update after ``after`` updates (a crash, not a clean stop)."""
+
+    def __init__(self, after: int):
+        self.after = after
+
+    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):
+        if trainer.global_step == self.after:
+            raise RuntimeError("killed")
+
+
+class ResumeProbe(Callback):
+    """What the resumed run holds when its first update starts."""
+
+    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):
+        if not hasattr(self, "updates"):
+            optimizer = trainer.optimizers[0]
+            self.updates, self.global_step = pl_module.updates, trainer.global_step
+            self.adam_steps = {float(s["step"]) for s in optimizer.state.values()}
+            self.schedule_steps = trainer.lr_scheduler_configs[0].scheduler.last_epoch
+            self.generator = pl_module.generator.get_state()
+            self.policy = policy_vector(pl_module)
+
+
+def test_kill_and_resume_restores_queue_counter_optimizer_and_rng(world, tmp_path):
+    queue = HardSceneQueue(every_n_updates=100)
+    queue.admit(["t_free"], torch.tensor([38]), torch.tensor([True]))
+    ckpt = ModelCheckpoint(dirpath=tmp_path / "ckpt", save_last=True, every_n_train_steps=1)
+    with pytest.raises(RuntimeError, match="killed"):
+        trainer(tmp_path, 5, [queue, ckpt, Crash(after=3)]).fit(grpo_module(world), datamodule(world))
+    last = tmp_path / "ckpt" / "last.ckpt"
+    saved = torch.load(last, weights_only=False)
+    assert saved["roxdrive_grpo"]["updates"] == 3
+    saved_queue = [HardScene(sid, start) for sid, start in saved["callbacks"]["HardSceneQueue"]["queues"][0]]
+    assert HardScene("t_free", 38) in saved_queue and saved_queue == list(queue.queue)
+
+    resumed_queue, probe = HardSceneQueue(every_n_updates=100), ResumeProbe()
+    module = grpo_module(world)
+    trainer(tmp_path, 4, [resumed_queue, probe]).fit(module, datamodule(world), ckpt_path=str(last))
+    assert (probe.updates, probe.global_step, probe.schedule_steps) == (3, 3, 3)
+    assert probe.adam_steps == {3.0}
+    assert torch.equal(probe.generator, saved["roxdrive_grpo"]["generator"])
+    assert torch.equal(probe.policy, torch.cat([v.flatten() for k, v in saved["state_dict"].items()
+                                                if k.startswith("policy.") and "vocabulary" not in k]))
+    assert list(resumed_queue.queue)[: len(saved_queue)] == saved_queue and module.updates == 4
