@@ -1,6 +1,6 @@
 """DataLoader throughput of the shared DrivingDataModule for each task at the default config.
 
-    python benchmarks/bench_dataloader.py [--root data/synthetic] [--batches 20] [--num-workers 2 0]
+    python benchmarks/bench_dataloader.py [--root data/synthetic] [--batches 20] [--num-workers 2 0] [--threads 1]
 
 Generates the embedded synthetic dataset into ``--root`` if it is empty, then, for each task and each
 ``--num-workers`` value, times ``--batches`` shuffled training batches after one warm-up batch (worker
@@ -37,12 +37,16 @@ def main() -> None:
     parser.add_argument("--batches", type=int, default=20)
     parser.add_argument("--num-workers", type=int, nargs="+", default=[2, 0])
     parser.add_argument("--tasks", nargs="+", default=["imitation", "inverse_dynamics", "closed_loop"])
+    parser.add_argument("--threads", type=int, default=None, help="torch threads of the main process, which "
+                        "renders when --num-workers is 0 (default: torch's; workers always use 1)")
     args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
     for workers in args.num_workers:
         for task in args.tasks:
             rate, batch = bench(task, args.root, args.batches, workers)
-            print(f"{task:>17}: {rate:8.1f} samples/s  (batch {batch}, {workers} workers, {args.batches} batches)",
-                  flush=True)
+            print(f"{task:>17}: {rate:8.1f} samples/s  (batch {batch}, {workers} workers, {args.batches} batches, "
+                  f"main process {torch.get_num_threads()} threads)", flush=True)
 
 
 if __name__ == "__main__":

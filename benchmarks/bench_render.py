@@ -4,7 +4,7 @@ Builds a gently curving two-lane road (drivable ring, boundaries, divider) with 
 right lane at 12 m/s, 24 vehicles and 6 pedestrians/cyclists moving along it, then times the
 construction of a ``SceneRenderer`` and ``front()`` / ``bev()`` at the default configs in batches of
 48 frames over the whole scene. ``--root DIR`` times the first ``--scenes`` train scenes of a dataset
-instead. Run: ``python benchmarks/bench_render.py [--threads 2] [--root data/synthetic --scenes 4]``.
+instead. Run: ``python benchmarks/bench_render.py [--threads 1] [--root data/synthetic --scenes 4]``.
 """
 
 from __future__ import annotations
@@ -89,7 +89,8 @@ def time_renderer(scene: Scene, batch: int) -> dict[str, float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--threads", type=int, default=2, help="torch intra-op threads (default 2)")
+    parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1, as in a DataLoader "
+                        "worker; on a shared machine 2 threads can be many times slower)")
     parser.add_argument("--batch", type=int, default=48, help="frames per render call (default 48)")
     parser.add_argument("--root", default=None, help="time the first --scenes train scenes of this dataset "
                         "(e.g. data/synthetic) instead of the built-in 30-agent curved-road scene")

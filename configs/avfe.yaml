@@ -10,9 +10,12 @@
 # val/trajectories images), see docs/avfe.md. The paper's cluster settings are in configs/nuscenes/avfe.yaml.
 model:
   class_path: roxdrive.stages.avfe.AVFEModule
-  init_args:
-    lr: 1.0e-3
+  init_args:                   # the objective keeps every paper default (lambda_geo 1e-3, gate, horizons, shift 10)
+    d_model: 64                # a small velocity field: ~1,000 steps fit the CPU budget
+    channels: [8, 16, 32, 64]
+    lr: 2.0e-3
     warmup_steps: 50
+    cpu_threads: 1             # one core trains, the other renders in the DataLoader worker
 data:
   class_path: datamodules.DrivingDataModule
   init_args:
@@ -23,14 +26,13 @@ data:
     image_height: 32           # small frames: rendering and the CNNs fit the CPU budget; the AVFE resizes
     image_width: 64            # larger frames (e.g. the world model's) to this size at inference
     batch_size: 8
-    num_workers: 2
-    scene_cache: 64            # every scene stays cached per worker ...
+    num_workers: 1
+    scene_cache: 64            # every scene stays cached in the worker ...
     cache_frames: true         # ... with its rendered frames: each frame is rendered once, not once per window
 trainer:
   accelerator: cpu
   devices: 1
-  max_epochs: 3
-  limit_train_batches: 120
+  max_epochs: 5                # 5 x 204 batches = the 1,632 training windows 5 times, 1,020 steps
   max_time: "00:00:12:00"      # safety stop
   log_every_n_steps: 10
   logger:

@@ -20,11 +20,11 @@ model:
     group_mode: sample
     group_size: 4
     steps: 4
-    lr: 3.0e-4                 # a 15-minute run has ~50 updates, so the schedule is compressed (paper: 1e-4,
-    lr_milestones: [30, 45]    # 3e-5 after 50 updates, 1e-5 after 100)
+    lr: 3.0e-4                 # a 15-minute run has 100 updates of 2 scenes, so the schedule is compressed and
+    lr_milestones: [60, 90]    # 3x higher (paper: 1e-4, 3e-5 after 50 updates, 1e-5 after 100)
     lr_values: [1.0e-4, 3.0e-5]
-    val_episodes_per_scene: 2  # 2 x 6 validation scenes = 12 closed-loop episodes per validation
-    picture_every_n_updates: 10
+    val_episodes_per_scene: 4  # 4 x 6 validation scenes = 24 greedy closed-loop episodes per validation
+    picture_every_n_updates: 25
 data:
   class_path: datamodules.DrivingDataModule
   init_args:
@@ -38,9 +38,9 @@ data:
 trainer:
   accelerator: cpu
   devices: 1
-  max_steps: 50                # RL updates (one optimizer step each, revision updates included)
-  max_time: "00:00:20:00"      # safety stop
-  val_check_interval: 10       # closed-loop validation every 10 updates
+  max_steps: 100               # RL updates (one optimizer step each, revision updates included)
+  max_time: "00:01:00:00"      # safety stop
+  val_check_interval: 25       # closed-loop validation every 25 updates
   check_val_every_n_epoch: null
   num_sanity_val_steps: 0
   log_every_n_steps: 1
@@ -53,4 +53,4 @@ trainer:
     - class_path: callbacks.HardSceneQueue
       init_args: {size: 4, every_n_updates: 4, max_steps_per_scene: 10, alpha: 1.0, gradient_clip: 30.0}
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
-      init_args: {dirpath: runs/grpo/checkpoints, save_last: true, every_n_train_steps: 10}
+      init_args: {dirpath: runs/grpo/checkpoints, save_last: true, every_n_train_steps: 25}

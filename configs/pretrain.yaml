@@ -22,7 +22,7 @@ data:
     source: synthetic
     root: data/synthetic
     task: imitation
-    batch_size: 32
+    batch_size: 16
     num_workers: 2
     scene_cache: 64            # keep every scene's renderer per worker (building one takes ~2 s)
 trainer:

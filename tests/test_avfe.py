@@ -252,13 +252,18 @@ def test_short_training_beats_the_constant_velocity_baseline(arc_dataset):
     (its mean speed and yaw rate) repeated, the best guess that does not look at the frames."""
     L.seed_everything(0)
     module = AVFEModule(d_model=32, num_heads=2, num_layers=1, channels=[8, 16, 16], lr=3e-3, warmup_steps=10,
-                        horizons_s=[0.5, 1.0, 2.0], plot_windows=0)
-    trainer = L.Trainer(max_steps=120, accelerator="cpu", logger=False, enable_checkpointing=False,
+                        horizons_s=[0.5, 1.0, 2.0], plot_windows=0, cpu_threads=1)
+    trainer = L.Trainer(max_steps=200, accelerator="cpu", logger=False, enable_checkpointing=False,
                         enable_progress_bar=False, enable_model_summary=False, num_sanity_val_steps=0,
                         check_val_every_n_epoch=1000)
     data = arc_data(arc_dataset)
-    trainer.fit(module, data)
-    (metrics,) = trainer.validate(module, data, verbose=False)
+    threads = torch.get_num_threads()
+    try:
+        trainer.fit(module, data)
+        assert torch.get_num_threads() == 1  # the cpu_threads knob
+        (metrics,) = trainer.validate(module, data, verbose=False)
+    finally:
+        torch.set_num_threads(threads)
     baseline = metrics["val/mean_token_ade_3s"]
     assert baseline > 1.5  # 3 m/s off the mean speed over 3 s
     assert metrics["val/ade_3s"] < 0.4 * baseline, metrics

@@ -12,11 +12,13 @@ from lightning.pytorch.loggers import CSVLogger
 from torch import nn
 
 from datamodules import DrivingDataModule
+from roxdrive.avfe import AVFE, InverseDynamicsVelocityField
 from roxdrive.checkpoints import CheckpointError, stamp
 from roxdrive.evaluation import (
     ClosedLoopEvaluator,
     ClosedLoopMetrics,
     RolloutRecord,
+    action_following,
     action_following_row,
     draw_bev,
     episode_summary,
@@ -269,3 +271,33 @@ def test_closed_loop_command_compares_planners(tmp_path, scenes, capsys):
     assert f"| {paths['grpo']} |" in out and "| constant_velocity | 1 | 0 |" in out
     rows = list(csv.reader(open(tmp_path / "closed_loop.csv")))
     assert [r[0] for r in rows] == ["planner", str(paths["grpo"]), "constant_velocity"]
+
+
+def test_faithful_world_model_row_equals_the_logged_video_row(scenes):
+    """At unfaithful_prob 0 the world model's videos are the logged renders, so with one session per scene and
+    the same AVFE noise the Table 2 rows agree exactly (any AVFE, trained or not)."""
+    torch.manual_seed(0)
+    avfe = AVFE(InverseDynamicsVelocityField(d_model=16, num_layers=1, num_heads=2, channels=(8, 8))).eval()
+    rows = action_following(avfe, scenes, torch.tensor([10, 10]), TINY_CAMERA, unfaithful_probs=(0.0,), frames=24,
+                            group_size=1)
+    assert list(rows) == ["GT video", "embedded p=0"]
+    assert rows["GT video"] == rows["embedded p=0"] and rows["GT video"]["videos"] == 2
+
+
+class SecondStepFails(EmbeddedWorldModel):
+    """Session 1 raises at its second step; the embedded model otherwise."""
+
+    def generate(self, sessions, index, commanded, frames):
+        if 1 in index.tolist() and int(sessions.steps_taken[1]) == 1:
+            raise RuntimeError("out of memory")
+        return super().generate(sessions, index, commanded, frames)
+
+
+def test_failed_session_leaves_the_rollout_and_the_table(scenes):
+    evaluator = ClosedLoopEvaluator(SecondStepFails(TINY_CAMERA, chunk_frames=CHUNK), steps=3, group_size=2)
+    rec = evaluator(ConstantVelocityPlanner(), scenes[1:], torch.tensor([10]))
+    assert rec.is_session_failed.tolist() == [[False, True]] and "out of memory" in rec.failure_reason[0][1]
+    assert rec.is_valid.tolist() == [[[True, True, True], [True, False, False]]]  # the batch went on
+    assert not torch.isnan(rec.reward[0, 0]).any()  # the healthy session was scored at every step
+    out = evaluator.metrics.compute()
+    assert out["closed_loop/episodes"].item() == 1 and out["closed_loop/failed_sessions"].item() == 1

@@ -116,11 +116,12 @@ def test_action_following_command_prints_table_2(tmp_path, trained_avfe, capsys)
     write_index(tmp_path / "data")
     main(["action-following", "--avfe", str(tmp_path / "avfe.ckpt"), "--source", "scenes",
           "--root", str(tmp_path / "data"), "--unfaithful-prob", "0", "1", "--frames", "24", "--chunk-frames", "12",
-          "--image-height", "16", "--image-width", "32", "--out", str(tmp_path / "out")])
-    out = capsys.readouterr().out
-    assert "| video | ade | fde | rot_mean | rot_final |" in out
-    for name in ("GT video", "embedded p=0", "embedded p=1"):
-        assert f"| {name} |" in out
+          "--image-height", "16", "--image-width", "32", "--group-size", "2", "--out", str(tmp_path / "out")])
+    lines = capsys.readouterr().out.splitlines()
+    assert "| video | ade | fde | rot_mean | rot_final | videos |" in lines
+    rows = {line.split(" | ")[0][2:]: line for line in lines if line.startswith("| ") and " | " in line}
+    assert rows["GT video"].endswith("| 3 |")  # one logged video per scene, G world-model sessions per scene
+    assert rows["embedded p=0"].endswith("| 6 |") and rows["embedded p=1"].endswith("| 6 |")
     assert (tmp_path / "out" / "action_following.csv").is_file()
     with pytest.raises(ValueError, match="avfe"):  # a planner checkpoint is refused with the command to run
         torch.save({"roxdrive_stage": "pretrain"}, tmp_path / "planner.ckpt")

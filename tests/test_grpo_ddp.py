@@ -39,7 +39,8 @@ class DumpPolicy(Callback):
 
 def test_two_process_cpu_ddp_ends_with_identical_policies(world, tmp_path):
     """``python train.py fit ... --trainer.strategy=ddp --trainer.devices=2`` (gloo): each rank rolls out its own
-    scenes, the gradients are averaged, so every rank ends with the same weights."""
+    scenes, the gradients are averaged, so every rank ends with the same weights; the checkpoint holds both
+    ranks' hard-scene queues."""
     (tmp_path / "dump_policy.py").write_text(DUMP_CALLBACK)
     config = tmp_path / "grpo_ddp.yaml"
     config.write_text(f"""
@@ -63,7 +64,6 @@ trainer:
   accelerator: cpu
   max_steps: 2
   logger: false
-  enable_checkpointing: false
   enable_progress_bar: false
   limit_val_batches: 0
   num_sanity_val_steps: 0
@@ -74,6 +74,8 @@ trainer:
       init_args: {{every_n_updates: 2}}
     - class_path: dump_policy.DumpPolicy
       init_args: {{folder: {tmp_path}}}
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args: {{dirpath: {tmp_path / "ckpt"}, save_last: true, every_n_train_steps: 2}}
 """)
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tmp_path), str(REPO), os.environ.get("PYTHONPATH", "")]),
                WANDB_MODE="offline", OMP_NUM_THREADS="1")
@@ -88,3 +90,5 @@ trainer:
     for key, value in rank0["policy"].items():
         torch.testing.assert_close(value, rank1["policy"][key], rtol=0, atol=0)
     assert any(not torch.equal(v, initial[k]) for k, v in rank0["policy"].items())  # and they did train
+    saved = torch.load(tmp_path / "ckpt" / "last.ckpt", weights_only=False)
+    assert len(saved["callbacks"]["HardSceneQueue"]["queues"]) == 2  # both ranks' hard-scene queues are kept

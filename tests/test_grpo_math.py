@@ -119,3 +119,26 @@ def test_total_loss_and_bad_arguments():
         grpo.group_advantages(torch.zeros(2, 3), torch.ones(2, 4, dtype=torch.bool))
     with pytest.raises(ValueError, match="valid"):
         grpo.rollout_logprob(torch.zeros(2, 3), torch.ones(2, 3))
+
+
+def test_total_loss_gradient_matches_finite_differences_in_float64():
+    """Eq. total_loss through every term (GRPO, exact KL to a fixed reference, exact entropy) by gradcheck."""
+    gen = torch.Generator().manual_seed(0)
+    ref_logits = torch.randn(2, 3, 2, 4, dtype=torch.float64, generator=gen)  # (B, G, L, K)
+    actions = torch.randint(0, 4, (2, 3, 2), generator=gen)
+    valid = torch.tensor([[[True, True], [True, False], [True, True]], [[True, True]] * 3])
+    keep = torch.tensor([[True, True, False], [True, True, True]])
+    adv = torch.randn(2, 3, dtype=torch.float64, generator=gen)
+
+    def objective(logits):
+        mean_logp = grpo.rollout_logprob(grpo.selected_logprob(logits, actions), valid)
+        kl = grpo.regularization(grpo.categorical_kl(logits, ref_logits), valid, keep)
+        ent = grpo.regularization(grpo.categorical_entropy(logits), valid, keep)
+        return grpo.total_loss(grpo.cl_grpo_loss(adv, mean_logp, keep), kl, ent, beta=0.4, lam=1e-3)
+
+    logits = torch.randn(2, 3, 2, 4, dtype=torch.float64, generator=gen, requires_grad=True)
+    assert torch.autograd.gradcheck(objective, (logits,))
+    # at pi_theta = pi_ref the KL term has zero gradient: only GRPO and entropy remain
+    at_ref = ref_logits.clone().requires_grad_(True)
+    (g_kl,) = torch.autograd.grad(grpo.regularization(grpo.categorical_kl(at_ref, ref_logits), valid, keep), at_ref)
+    assert g_kl.abs().max().item() < 1e-12

@@ -107,7 +107,8 @@ def test_fit_trains_only_the_policy_revises_validates_and_checkpoints(world, tmp
     first, second = recorder.updates
     assert not [k for k in (*UPDATE_KEYS, "train/avfe_eligible_fraction") if k not in first]
     # update 2 revised t_car (queued above) and whatever updates 1-2 admitted: 2 logged states per scene
-    assert "revision/loss" not in first and second["revision/samples"] in (2.0, 4.0, 6.0, 8.0)
+    assert first["revision/samples"] == 0.0 and np.isnan(first["revision/loss"])  # no revision at update 1
+    assert second["revision/samples"] in (2.0, 4.0, 6.0, 8.0)
     assert second["revision/grad_norm"] > 0 and len(queue) == 0 and queue.revisions == 1  # queue consumed
     assert 0.0 <= first["train/faithful_fraction"] <= 1.0
     (validation,) = recorder.validations

@@ -313,3 +313,27 @@ def test_load_planner_round_trip_and_mismatched_vocabularies(tmp_path):
     module_path = fake_checkpoint(tmp_path, ModulePlanner(TinyModule(), K, N, head_modules=["score"]), None)
     with pytest.raises(CheckpointError, match="pass planner="):
         load_planner(module_path)
+
+
+def test_wrong_stage_or_missing_checkpoint_is_a_clear_error(tmp_path):
+    planner = CameraPlanner(num_anchors=K, horizon=N, history_frames=2, channels=(8, 8), hidden_dim=16)
+    planner.set_vocabulary(random_anchors())
+    ckpt = {"state_dict": {f"planner.{k}": v for k, v in planner.state_dict().items()}}
+    stamp(ckpt, "avfe")
+    path = tmp_path / "avfe.ckpt"
+    torch.save(ckpt, path)
+    with pytest.raises(CheckpointError, match=r"written by stage 'avfe'.*python train.py fit --config configs/pretrain"):
+        load_planner(path)
+    with pytest.raises(CheckpointError, match=r"does not exist; produce it with `python train.py fit --config "
+                                              r"configs/pretrain.yaml`"):
+        load_planner(tmp_path / "missing.ckpt")
+    unstamped = tmp_path / "plain.ckpt"
+    torch.save({"state_dict": ckpt["state_dict"]}, unstamped)
+    with pytest.raises(CheckpointError, match="written by stage None"):
+        load_planner(unstamped)
+    # a pretrain stamp without the planner metadata (not written by PlannerPretrainModule) is refused too
+    bare = {"state_dict": ckpt["state_dict"]}
+    stamp(bare, "pretrain")
+    torch.save(bare, tmp_path / "bare.ckpt")
+    with pytest.raises(CheckpointError, match="no planner metadata"):
+        load_planner(tmp_path / "bare.ckpt")

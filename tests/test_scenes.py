@@ -6,10 +6,19 @@ import sys
 
 import numpy as np
 import pytest
-
 from factories import arc_scene
-from roxdrive.scenes import (Polylines, SceneError, SceneIndex, driving_commands, read_scene, validate_dir,
-                             validate_file, write_index, write_scene)
+
+from roxdrive.scenes import (
+    Polylines,
+    SceneError,
+    SceneIndex,
+    driving_commands,
+    read_scene,
+    validate_dir,
+    validate_file,
+    write_index,
+    write_scene,
+)
 
 
 def test_round_trip_is_exact(tmp_path):
@@ -116,3 +125,22 @@ def test_driving_commands_by_lateral_displacement():
     assert driving_commands(drift, 12.0)[0] == 1
     drift[:, 1] = np.where(t >= 3, 2.1, 0.0)
     assert driving_commands(drift, 12.0)[0] == 0
+
+
+def test_cli_validate_names_truncated_file_and_nan_pose(tmp_path):
+    for name in ("good", "cut", "nan"):
+        write_scene(arc_scene(name, "train"), tmp_path / f"{name}.npz")
+    write_index(tmp_path)
+    cut = tmp_path / "cut.npz"
+    cut.write_bytes(cut.read_bytes()[: cut.stat().st_size // 2])
+    arrays = arc_scene("nan", "train").to_arrays()
+    arrays["ego_pose"][10, 1, 3] = np.nan
+    np.savez(tmp_path / "nan.npz", **arrays)
+    res = subprocess.run([sys.executable, "-m", "roxdrive.scenes", "validate", str(tmp_path)],
+                         capture_output=True, text=True)
+    assert res.returncode == 1
+    assert f"{cut}: file: unreadable scene file" in res.stdout
+    assert f"{tmp_path / 'nan.npz'}: ego_pose: NaN or inf pose at frame 10" in res.stdout
+    assert "good.npz:" not in res.stdout
+    with pytest.raises(SceneError, match="ego_pose"):
+        read_scene(tmp_path / "nan.npz")

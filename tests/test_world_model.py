@@ -151,35 +151,38 @@ def test_error_draws_seeded_and_at_the_configured_rate(scene):
 
 
 class FlakyWorldModel(EmbeddedWorldModel):
-    """Session 1 raises, session 2 returns NaN frames; everything else is the embedded model."""
+    """Session 1 raises, session 2 returns NaN frames, session 4 one frame too few; the rest is the embedded
+    model."""
 
     def generate(self, sessions, index, commanded, frames):
         if 1 in index.tolist():
             raise RuntimeError("simulated CUDA error")
         out = super().generate(sessions, index, commanded, frames)
         out[index == 2] = math.nan
-        return out
+        return out[:, :-1] if 4 in index.tolist() else out
 
 
 def test_failing_session_is_isolated(scene, caplog):
     flaky = FlakyWorldModel(TINY_CAMERA, chunk_frames=CHUNK)
-    s = flaky.reset([scene], torch.tensor([10]), group_size=4)
-    actions = straight_action(4)
+    s = flaky.reset([scene], torch.tensor([10]), group_size=5)
+    actions = straight_action(5)
     with caplog.at_level(logging.WARNING, logger="roxdrive.world_model"):
         result = flaky.step(s, actions)
-    assert result.is_valid.tolist() == [True, False, False, True]
-    assert result.sessions.is_session_failed.tolist() == [False, True, True, False]
+    assert result.is_valid.tolist() == [True, False, False, True, False]
+    assert result.sessions.is_session_failed.tolist() == [False, True, True, False, True]
     assert "simulated CUDA error" in result.sessions.failure_reason[1]
     assert "NaN" in result.sessions.failure_reason[2]
+    assert "shape" in result.sessions.failure_reason[4] and f"{CHUNK - 1}" in result.sessions.failure_reason[4]
     assert "straight" in caplog.text and "simulated CUDA error" in caplog.text
     # the healthy sessions are exactly what the plain model renders; the failed ones do not advance
-    plain = model().step(model().reset([scene], torch.tensor([10]), 4), actions)
+    plain = model().step(model().reset([scene], torch.tensor([10]), 5), actions)
     assert torch.equal(result.frames[[0, 3]], plain.frames[[0, 3]])
-    assert result.sessions.frame.tolist() == [16, 10, 10, 16]
-    assert torch.isnan(result.executed[[1, 2]]).all()
+    assert (result.frames[[1, 2, 4]] == 0).all()
+    assert result.sessions.frame.tolist() == [16, 10, 10, 16, 10]
+    assert torch.isnan(result.executed[[1, 2, 4]]).all()
     again = flaky.step(result.sessions, actions)  # failed sessions stay failed; the others go on
-    assert again.is_valid.tolist() == [True, False, False, True]
-    assert again.sessions.frame.tolist() == [22, 10, 10, 22]
+    assert again.is_valid.tolist() == [True, False, False, True, False]
+    assert again.sessions.frame.tolist() == [22, 10, 10, 22, 10]
 
 
 def test_bad_inputs_are_clear_errors(scene):

@@ -601,25 +601,26 @@ def action_following(avfe, scenes: list[Scene], start_frames: Tensor, camera: Ca
     """
     start_frames = torch.as_tensor(start_frames, dtype=torch.long)
     batches = [range(i, min(i + batch_size, len(scenes))) for i in range(0, len(scenes), batch_size)]
-    gen = torch.Generator().manual_seed(seed)
 
-    def estimate(video: Tensor) -> Tensor:
+    def estimate(video: Tensor, gen: torch.Generator) -> Tensor:
         return avfe.estimate_trajectory(video.to(_device(avfe)), generator=gen).cpu()
 
     rows = {}
     est, cmd = [], []
+    gen = torch.Generator().manual_seed(seed)  # every row starts from the same AVFE noise stream
     for idx in batches:
         video, traj = logged_video([scenes[i] for i in idx], start_frames[list(idx)], frames, camera)
-        est.append(estimate(video))
+        est.append(estimate(video, gen))
         cmd.append(traj)
     rows["GT video"] = action_following_row(torch.cat(est), torch.cat(cmd))
     for p in unfaithful_probs:
         model = EmbeddedWorldModel(camera, chunk_frames=chunk_frames, unfaithful_prob=p, seed=seed)
         est, cmd, faithful = [], [], []
+        gen = torch.Generator().manual_seed(seed)
         for idx in batches:
             video, traj, ok = world_model_video(model, [scenes[i] for i in idx], start_frames[list(idx)], frames,
                                                 group_size)
-            est.append(estimate(video))
+            est.append(estimate(video, gen))
             cmd.append(traj)
             faithful.append(ok)
         rows[f"embedded p={p:g}"] = action_following_row(torch.cat(est), torch.cat(cmd), torch.cat(faithful))

@@ -38,6 +38,7 @@ If the wrapped planner runs at another rate or horizon, resample its output to t
 from __future__ import annotations
 
 import json
+import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from typing import Any
@@ -153,15 +154,22 @@ class Planner(HyperparametersMixin, nn.Module, ABC):
 
 
 class CameraPlanner(Planner):
-    """A small camera planner, TransFuser-like in spirit: frames + ego status -> feature -> per-anchor heads.
+    """A small camera planner, TransFuser-like in spirit: frames + ego status -> feature -> the two heads.
 
     The history frames of every camera are stacked on channels (early fusion) and encoded by a CNN (a
     4 x 4 stride-4 patchify stem, then stride-2 3 x 3 stages) pooled to a 4 x 8 grid (so it keeps where
-    things are); the ego status (speed, acceleration,
-    one-hot driving command) joins through an MLP. Each anchor is embedded from its own (x, y, yaw)
-    sequence; a per-anchor query ``GELU(LN(scene + anchor))`` feeds the two heads: the anchor-selection
-    head (one logit per anchor) and the offset regression head (n x 3 offsets added to the anchor,
-    zero-initialized so training starts from the vocabulary).
+    things are). The ego status (speed, acceleration, one-hot driving command) joins through an MLP; speed and
+    acceleration also enter as sinusoidal features ``sin / cos(2^j pi x / 2)``, j < ``status_frequencies``,
+    so that the fine speed differences that separate neighbouring anchors are one layer away.
+
+    * Anchor-selection head (one logit per anchor): ``z_k = w_k . f - ADE(p, anchor_k) / tau``, a free linear
+      score of the scene feature ``f`` plus a soft nearest-anchor prior: ``p [n, 2]`` is a coarse path
+      regressed from ``f``, ``ADE`` the mean (x, y) distance and ``tau`` (m) a learned temperature. Both are
+      trained by the cross-entropy alone.
+    * Offset regression head: each anchor is embedded from its (x, y, yaw) sequence relative to the coarse path
+      (``anchor - (p, 0)``, so the embedding says how the anchor departs from what the scene suggests), and a
+      per-anchor query ``MLP(GELU(LN(f + anchor embedding)))`` regresses n x 3 offsets added to the anchor
+      (zero-initialized, so training starts from the vocabulary).
 
     Args:
         num_anchors: K (the vocabulary file must hold K anchors).
@@ -171,16 +179,21 @@ class CameraPlanner(Planner):
         channels: output channels of the stem, then of each stride-2 stage.
         hidden_dim: width d of the scene feature, the anchor embedding and the per-anchor query.
         speed_scale: m/s that maps to 1 in the status input; accel_scale: m/s^2 likewise.
+        status_frequencies: sinusoidal frequencies per status scalar (0: the raw scalars only).
+        temperature: initial tau (m) of the nearest-anchor prior.
     """
 
     def __init__(self, num_anchors: int = 128, horizon: int = 36, history_frames: int = 3, cameras: int = 1,
                  channels: tuple[int, ...] = (32, 64, 64), hidden_dim: int = 128, speed_scale: float = 10.0,
-                 accel_scale: float = 3.0):
+                 accel_scale: float = 3.0, status_frequencies: int = 8, temperature: float = 1.0):
         super().__init__(num_anchors, horizon)
         self.save_hyperparameters()
         if not channels or min(channels) < 1 or hidden_dim < 1 or history_frames < 1 or cameras < 1:
             raise ValueError("CameraPlanner: channels must be non-empty and positive; hidden_dim, history_frames and "
                              "cameras must be >= 1")
+        if status_frequencies < 0 or not temperature > 0:
+            raise ValueError(f"CameraPlanner: status_frequencies={status_frequencies} must be >= 0 and "
+                             f"temperature={temperature} > 0")
         self.history_frames, self.cameras = history_frames, cameras
         self.speed_scale, self.accel_scale = speed_scale, accel_scale
         c_in = history_frames * cameras * 3
@@ -192,13 +205,16 @@ class CameraPlanner(Planner):
             c_in = c_out
         layers += [nn.AdaptiveAvgPool2d((4, 8)), nn.Flatten(), nn.Linear(c_in * 32, hidden_dim), nn.GELU()]
         self.image_encoder = nn.Sequential(*layers)
-        self.status_encoder = nn.Sequential(nn.Linear(2 + NUM_COMMANDS, hidden_dim), nn.GELU())
+        self.register_buffer("status_freqs", 2.0 ** torch.arange(status_frequencies) * math.pi / 2, persistent=False)
+        self.status_encoder = nn.Sequential(nn.Linear(2 + NUM_COMMANDS + 4 * status_frequencies, hidden_dim), nn.GELU())
         self.fusion = nn.Sequential(nn.Linear(2 * hidden_dim, hidden_dim), nn.GELU(), nn.Linear(hidden_dim, hidden_dim))
-        self.anchor_encoder = nn.Sequential(nn.Linear(horizon * 3, hidden_dim), nn.LayerNorm(hidden_dim), nn.GELU(),
-                                            nn.Linear(hidden_dim, hidden_dim))
+        self.classification_head = nn.Linear(hidden_dim, num_anchors)
+        self.path_head = nn.Linear(hidden_dim, horizon * 2)
+        self.log_temperature = nn.Parameter(torch.tensor(math.log(temperature)))
+        self.anchor_input = nn.Linear(horizon * 3, hidden_dim)
+        self.anchor_encoder = nn.Sequential(nn.LayerNorm(hidden_dim), nn.GELU(), nn.Linear(hidden_dim, hidden_dim))
         self.query_norm = nn.LayerNorm(hidden_dim)
         self.query = nn.Sequential(nn.Linear(hidden_dim, hidden_dim), nn.GELU())
-        self.classification_head = nn.Linear(hidden_dim, 1)
         self.regression_head = nn.Linear(hidden_dim, horizon * 3)
         nn.init.zeros_(self.regression_head.weight)
         nn.init.zeros_(self.regression_head.bias)
@@ -210,17 +226,25 @@ class CameraPlanner(Planner):
                              f"got {tuple(frames.shape)}")
         b = frames.shape[0]
         image = self.image_encoder(frames.flatten(1, 3) - 0.5)  # (B, d)
-        status = self.status_encoder(_status_features(obs, self.speed_scale, self.accel_scale))  # (B, d)
-        scene = self.fusion(torch.cat([image, status], dim=-1))  # (B, d)
-        anchors = self.anchors()
-        anchor = self.anchor_encoder(anchors.flatten(1))  # (K, d)
-        query = self.query(F.gelu(self.query_norm(scene[:, None] + anchor[None])))  # (B, K, d)
-        logits = self.classification_head(query).squeeze(-1)  # (B, K)
+        status = _status_features(obs, self.speed_scale, self.accel_scale)  # (B, 5)
+        phase = status[:, :2, None] * self.status_freqs  # (B, 2, F)
+        status = torch.cat([status, phase.sin().flatten(1), phase.cos().flatten(1)], dim=-1)  # (B, 5 + 4F)
+        scene = self.fusion(torch.cat([image, self.status_encoder(status)], dim=-1))  # (B, d)
+        anchors = self.anchors()  # (K, n, 3)
+        path = self.path_head(scene).view(b, 1, self.horizon, 2)  # (B, 1, n, 2)
+        prior = torch.linalg.vector_norm(anchors[None, ..., :2] - path, dim=-1).mean(-1)  # (B, K) ADE in m
+        logits = self.classification_head(scene) - prior / self.log_temperature.exp()  # (B, K)
+        # anchor_input(anchor - (p, 0)), computed as anchor_input(anchor) - W (p, 0): O((B + K) n d), not O(B K n d)
+        relative_path = F.pad(path[:, 0], (0, 1)).flatten(1)  # (B, n*3), yaw channel 0
+        embedded = self.anchor_input(anchors.flatten(1))[None] - F.linear(relative_path, self.anchor_input.weight)[:, None]
+        anchor = self.anchor_encoder(embedded)  # (B, K, d)
+        query = self.query(F.gelu(self.query_norm(scene[:, None] + anchor)))  # (B, K, d)
         offsets = self.regression_head(query).view(b, self.num_anchors, self.horizon, 3)  # (B, K, n, 3)
         return PlannerOutput(trajectories=self.refine(offsets), logits=logits)
 
     def head_parameters(self) -> list[nn.Parameter]:
-        return [*self.classification_head.parameters(), *self.regression_head.parameters()]
+        return [*self.classification_head.parameters(), *self.path_head.parameters(), self.log_temperature,
+                *self.regression_head.parameters()]
 
 
 class ConstantVelocityPlanner(Planner):

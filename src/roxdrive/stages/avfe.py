@@ -19,6 +19,7 @@ from typing import Any
 import lightning as L
 import numpy as np
 import torch
+from lightning.pytorch.accelerators import CPUAccelerator
 from lightning.pytorch.loggers import WandbLogger
 from lightning.pytorch.utilities import rank_zero_warn
 from PIL import Image, ImageDraw
@@ -132,6 +133,9 @@ class AVFEModule(L.LightningModule):
         min_lr_ratio: final learning rate as a fraction of ``lr`` (default 0.1).
         val_seed: seed of the validation sampler's noise (batch ``i`` uses ``val_seed + i``).
         plot_windows: validation windows drawn in the ``val/trajectories`` image (0 = no plot).
+        cpu_threads: torch intra-op threads while the module runs on CPU (``None`` = torch's default). Small
+            convolutions gain little from a second thread, and on a 2-core machine 1 leaves the other core to
+            the DataLoader worker that renders frames; oversubscribed cores spin-wait and run several times slower.
     """
 
     def __init__(
@@ -161,6 +165,7 @@ class AVFEModule(L.LightningModule):
         min_lr_ratio: float = 0.1,
         val_seed: int = 0,
         plot_windows: int = 4,
+        cpu_threads: int | None = None,
     ):
         super().__init__()
         problems = []
@@ -176,6 +181,8 @@ class AVFEModule(L.LightningModule):
             problems.append(f"gate={list(gate)}: must be [low, high] with 0 <= low <= high <= 1")
         if euler_steps < 1:
             problems.append(f"euler_steps={euler_steps}: must be >= 1")
+        if cpu_threads is not None and cpu_threads < 1:
+            problems.append(f"cpu_threads={cpu_threads}: must be None or >= 1")
         if not 0.0 <= min_lr_ratio <= 1.0:
             problems.append(f"min_lr_ratio={min_lr_ratio}: must be in [0, 1]")
         if not horizons_s or any(h <= 0 for h in horizons_s):
@@ -204,6 +211,9 @@ class AVFEModule(L.LightningModule):
     def setup(self, stage: str) -> None:
         """Check the data rate and window, record the frame size, and install the training token statistics."""
         dm = self.trainer.datamodule if self._trainer is not None else None
+        on_cpu = self._trainer is not None and isinstance(self.trainer.accelerator, CPUAccelerator)
+        if self.hparams.cpu_threads is not None and on_cpu:
+            torch.set_num_threads(self.hparams.cpu_threads)
         if dm is not None and abs(getattr(dm, "frame_rate", self.hparams.frame_rate) - self.hparams.frame_rate) > 1e-6:
             raise ValueError(f"AVFEModule: frame_rate={self.hparams.frame_rate} Hz but the data module runs at "
                              f"{dm.frame_rate} Hz; set model.init_args.frame_rate to match")

@@ -7,7 +7,7 @@ frozen world model. Every ``training_step`` is one iteration of Algorithm 1 and 
 score -> AVFE filter -> returns -> group advantages -> hard-scene admission -> losses -> update -> log. Every
 ``HardSceneQueue.every_n_updates`` updates the update also minimises alpha L_hard on the queued scenes: the
 RL gradient is clipped to ``gradient_clip`` (10) and the revision gradient to the queue's (30) before they
-are summed into the one AdamW step of Eq. total_loss (Algorithm 1 lines 18-19), so ``trainer.global_step``,
+are summed into the one AdamW step of Eq. total_loss (Algorithm 1 lines 19-20), so ``trainer.global_step``,
 ``trainer.max_steps`` and the learning-rate schedule all count RL updates. The AVFE filter and the queue are
 callbacks (``callbacks.AVFEFilter``, ``callbacks.HardSceneQueue``) found in ``trainer.callbacks`` by type;
 without the filter every rollout is kept ("RL w. All Rollouts"), without the queue there is no revision.
@@ -262,6 +262,9 @@ class GRPOModule(L.LightningModule):
         val_episodes_per_scene, val_episode_stride: closed-loop validation episodes per validation scene, started
             ``val_episode_stride`` frames apart from the DataModule's start frame (those whose horizon fits the
             scene); 1 (the default) is ``configs/eval.yaml``'s protocol, more gives a larger table from few scenes.
+        val_select, val_group_size: greedy ``argmax`` with one session per episode (the default, as
+            ``configs/eval.yaml``), or ``sample`` at ``temperature`` with ``val_group_size`` sessions per episode
+            (the stochastic policy that RL optimises; every session counts in the table).
         picture_every_n_updates: BEV pictures of the rollouts to wandb every this many updates (0: never), and
             of the first validation batch.
         seed: seed of the rollout sampler (per rank: seed + global rank).
@@ -279,7 +282,8 @@ class GRPOModule(L.LightningModule):
                  zero_std_tol: float = 1e-6, beta: float = 0.4, lam: float = 1e-3, lr: float = 1e-4,
                  backbone_lr_scale: float = 0.1, weight_decay: float = 0.01, lr_milestones: list[int] | None = None,
                  lr_values: list[float] | None = None, gradient_clip: float = 10.0, val_episodes_per_scene: int = 1,
-                 val_episode_stride: int = 48, picture_every_n_updates: int = 25, seed: int = 0):
+                 val_episode_stride: int = 48, val_select: Literal["argmax", "sample"] = "argmax",
+                 val_group_size: int = 1, picture_every_n_updates: int = 25, seed: int = 0):
         super().__init__()
         self.automatic_optimization = False
         lr_milestones = [50, 100] if lr_milestones is None else list(lr_milestones)
@@ -290,7 +294,7 @@ class GRPOModule(L.LightningModule):
         if group_size < 2:
             problems.append(f"group_size={group_size}: GRPO needs G >= 2 rollouts per scene")
         for name, value in (("steps", steps), ("val_episodes_per_scene", val_episodes_per_scene),
-                            ("val_episode_stride", val_episode_stride)):
+                            ("val_episode_stride", val_episode_stride), ("val_group_size", val_group_size)):
             if value < 1:
                 problems.append(f"{name}={value}: must be >= 1")
         for name, value in (("temperature", temperature), ("a_max", a_max), ("lr", lr),
@@ -307,6 +311,8 @@ class GRPOModule(L.LightningModule):
                 or any(v <= 0 for v in lr_values)):
             problems.append(f"lr_milestones={lr_milestones} and lr_values={lr_values}: need equal lengths, "
                             "increasing milestones and positive values")
+        if val_select not in ("argmax", "sample"):
+            problems.append(f"val_select={val_select!r}: choose argmax or sample")
         if scorer_preset not in ("nuscenes", "inhouse"):
             problems.append(f"scorer_preset={scorer_preset!r}: choose nuscenes or inhouse")
         if problems:
@@ -379,25 +385,26 @@ class GRPOModule(L.LightningModule):
             raise ValueError("GRPOModule: " + "; ".join(problems))
         self.history = dict(history_frames=dm.history_frames, history_stride=dm.history_stride)
         self.generator = torch.Generator().manual_seed(hp.seed + self.trainer.global_rank)
-        self.evaluator = ClosedLoopEvaluator(self.val_world_model, hp.steps, self.scorer_config, **self.history)
+        self.evaluator = ClosedLoopEvaluator(self.val_world_model, hp.steps, self.scorer_config, hp.val_group_size,
+                                             hp.val_select, hp.temperature, seed=hp.seed, **self.history)
         self.evaluator_generator_state = getattr(self.val_world_model, "generator", torch.Generator()).get_state()
         self.avfe_filter = next((c for c in self.trainer.callbacks if isinstance(c, AVFEFilter)), None)
         self.hard_queue = next((c for c in self.trainer.callbacks if isinstance(c, HardSceneQueue)), None)
 
     # -------------------------------------------------------------------------------------- training
     def training_step(self, batch: ClosedLoopBatch, batch_idx: int) -> None:
-        """One RL update (Algorithm 1 lines 5-19)."""
+        """One RL update (Algorithm 1 lines 5-20)."""
         hp = self.hparams
         with self.timer.section("update"):
-            record, is_absent, state_of = self.rollout(batch)               # lines 5-12: rollout, dense scoring
-            is_faithful, filtered = self.filter_rollouts(record)           # line 13: AVFE filter (Algorithm 2)
+            record, is_absent, state_of = self.rollout(batch)               # lines 5-13: rollout, dense scoring
+            is_faithful, filtered = self.filter_rollouts(record)           # line 14: AVFE filter (Algorithm 2)
             keep = is_faithful & ~record.is_session_failed & ~is_absent     # (B, G) the group G* of each scene
-            returns = grpo.discounted_returns(record.reward, record.is_valid, hp.gamma)  # line 14: R_g (B, G)
-            adv = grpo.group_advantages(returns, keep, hp.a_max, hp.eps, hp.zero_std_tol)  # line 14: Eq. 9
-            is_hard = self.admit_hard_scenes(batch, record, keep)           # lines 15-17: D_hard
-            terms = self.rl_losses(record, state_of, adv.advantage, keep)   # line 18: Eqs. 10-11, 13
-            revision = self.revision_loss()                                 # line 18: Eq. 12 when due
-            grad_norms = self.update(terms["loss/total"], revision)         # line 19: Eq. total_loss
+            returns = grpo.discounted_returns(record.reward, record.is_valid, hp.gamma)  # line 15: R_g (B, G)
+            adv = grpo.group_advantages(returns, keep, hp.a_max, hp.eps, hp.zero_std_tol)  # line 15: Eq. 9
+            is_hard = self.admit_hard_scenes(batch, record, keep)           # lines 16-18: D_hard
+            terms = self.rl_losses(record, state_of, adv.advantage, keep)   # line 19: Eqs. 10-11, 13
+            revision = self.revision_loss()                                 # line 19: Eq. 12 when due
+            grad_norms = self.update(terms["loss/total"], revision)         # line 20: Eq. 4 (total_loss)
         self.log_update(batch, record, returns, adv, keep, is_absent, filtered, is_hard, terms, revision, grad_norms)
 
     @torch.no_grad()
@@ -558,8 +565,11 @@ class GRPOModule(L.LightningModule):
             "train/reward_step_mean": record.reward[record.is_valid].mean(),
             **{f"train/{name}": getattr(record, name)[record.is_valid].mean()
                for name in ("q_prog", "q_comf", "q_obj", "q_lane")},
-            **terms, **grad_norms,
-            **{k: v for k, v in (revision or {}).items()},
+            # every revision key at every update (NaN, 0 samples between revisions): a logger would otherwise
+            # repeat the last revision's values until the next one
+            "revision/loss": none, "revision/classification": none, "revision/regression": none,
+            "revision/grad_norm": none, "revision/samples": torch.tensor(0.0),
+            **terms, **grad_norms, **(revision or {}),
         }
         if filtered is not None:
             eligible = judged & filtered.is_eligible
@@ -632,10 +642,12 @@ class GRPOModule(L.LightningModule):
 
     # ------------------------------------------------------------------------------------ validation
     def on_validation_epoch_start(self) -> None:
-        """Every validation sees the same world-model random draws (comparable across updates)."""
+        """Every validation sees the same random draws of the world model and the sampler (comparable across
+        updates)."""
         generator = getattr(self.evaluator.world_model, "generator", None)
         if generator is not None:
             generator.set_state(self.evaluator_generator_state)
+        self.evaluator.generator.manual_seed(self.hparams.seed + self.global_rank)  # the same draws every time
         self.evaluator.metrics.reset()
         self.evaluator.metrics.to(self.device)
 
