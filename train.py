@@ -9,9 +9,11 @@ the wandb run's config).
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
+import torch
 from lightning.pytorch import LightningDataModule, LightningModule, Trainer
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI, SaveConfigCallback
 from lightning.pytorch.loggers import WandbLogger
@@ -77,8 +79,16 @@ class RoXDriveCLI(LightningCLI):
             super().parse_arguments(parser, args)
 
 
+def default_threads(cpu_count: int | None) -> int:
+    """Intra-op threads for the main process: all cores but two, which the data-loading workers use (with
+    both 2 threads and 2 workers on a 2-core machine the threads spin-wait and a step runs ~10x slower)."""
+    return max(1, (cpu_count or 1) - 2)
+
+
 def main(argv: list[str] | None = None) -> RoXDriveCLI:
-    """Run the CLI on ``argv`` (the command line when None)."""
+    """Run the CLI on ``argv`` (the command line when None); ``OMP_NUM_THREADS`` overrides the thread count."""
+    if "OMP_NUM_THREADS" not in os.environ:
+        torch.set_num_threads(default_threads(os.cpu_count()))
     return RoXDriveCLI(
         LightningModule,
         LightningDataModule,

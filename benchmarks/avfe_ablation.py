@@ -1,7 +1,7 @@
 """AVFE ablation in the shape of the paper's Table 1: plain RF fine-tuning (lambda_geo = 0) against
 RF + geometry-aware supervision (lambda_geo = 1e-3), same seed, data order and budget.
 
-    python benchmarks/avfe_ablation.py [--root data/synthetic] [--max-steps 400] [--window-frames 73]
+    python benchmarks/avfe_ablation.py [--root data/synthetic] [--max-steps 1000] [--window-frames 73]
 
 Both runs use the model and data settings of ``configs/avfe.yaml`` (read from it), except the window:
 73 frames = 72 action tokens = 6 s, so the 3 s / 6 s ADE and 6 s FDE of Table 1 are all covered. Each run
@@ -98,7 +98,7 @@ def main() -> None:
     parser.add_argument("--config", type=Path, default=REPO / "configs/avfe.yaml")
     parser.add_argument("--root", default="data/synthetic")
     parser.add_argument("--window-frames", type=int, default=73)
-    parser.add_argument("--max-steps", type=int, default=400)
+    parser.add_argument("--max-steps", type=int, default=1000)
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--num-workers", type=int, default=1)
     parser.add_argument("--limit-val-batches", type=float, default=1.0)

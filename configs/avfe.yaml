@@ -32,7 +32,7 @@ data:
 trainer:
   accelerator: cpu
   devices: 1
-  max_epochs: 5                # 5 x 204 batches = the 1,632 training windows 5 times, 1,020 steps
+  max_epochs: 8                # 8 x 204 batches: the 1,632 training windows 8 times, 1,632 steps
   max_time: "00:00:12:00"      # safety stop
   log_every_n_steps: 10
   logger:
@@ -40,6 +40,6 @@ trainer:
     init_args: {project: roxdrive, name: avfe, save_dir: runs/avfe, offline: true}
   callbacks:
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
-      init_args: {dirpath: runs/avfe/checkpoints, save_last: true, save_top_k: 1, monitor: val/ade_3s, mode: min}
+      init_args: {dirpath: runs/avfe/checkpoints, save_last: true, enable_version_counter: false, save_top_k: 1, monitor: val/ade_3s, mode: min}
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor
       init_args: {logging_interval: step}

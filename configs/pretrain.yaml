@@ -1,6 +1,7 @@
 # Stage 0: imitation pre-training of the built-in camera planner on the embedded synthetic world
 # (paper Alg. 1 line 1; App. "More Implementation Details": anchor-selection + offset regression heads).
-#   python train.py fit --config configs/pretrain.yaml        # ~10 min on 2 CPU cores
+#   OMP_NUM_THREADS=1 python train.py fit --config configs/pretrain.yaml   # 4.6 min on 2 shared CPU cores
+#   (without OMP_NUM_THREADS=1 the main process's 2 intra-op threads fight the 2 loader workers: 12.8 min)
 #   python train.py validate --config configs/pretrain.yaml --ckpt_path runs/pretrain/checkpoints/last.ckpt
 # The vocabulary (K = num_anchors) is k-means-built from the training split into runs/pretrain/vocabulary.npz on
 # first use; the checkpoint is runs/pretrain/checkpoints/last.ckpt (read by configs/grpo.yaml and configs/eval.yaml).
@@ -35,6 +36,7 @@ trainer:
     init_args: {project: roxdrive, name: pretrain, save_dir: runs/pretrain, offline: true}
   callbacks:
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
-      init_args: {dirpath: runs/pretrain/checkpoints, save_last: true, save_top_k: 1, monitor: val/l2_2s, mode: min}
+      # no monitor: every epoch overwrites last.ckpt, so it always holds the final weights
+      init_args: {dirpath: runs/pretrain/checkpoints, save_last: true, enable_version_counter: false}
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor
       init_args: {logging_interval: step}

@@ -53,3 +53,9 @@ def test_every_fragment_composes_with_a_stage_config(fragment, capsys):
         train.main(["fit", "--config", "avfe.yaml", "--config", str(fragment), "--print_config"])
     assert exit_info.value.code in (0, None)
     assert "DrivingDataModule" in capsys.readouterr().out
+
+
+def test_default_threads_leave_two_cores_to_the_data_workers():
+    from train import default_threads
+
+    assert [default_threads(n) for n in (None, 1, 2, 3, 16)] == [1, 1, 1, 1, 14]

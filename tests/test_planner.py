@@ -3,6 +3,7 @@
 import math
 from types import SimpleNamespace
 
+import lightning as L
 import numpy as np
 import pytest
 import torch
@@ -10,6 +11,7 @@ from factories import arc_scene
 from jsonargparse import ArgumentParser
 from torch import nn
 
+from datamodules import DrivingDataModule
 from roxdrive.checkpoints import CheckpointError, stamp
 from roxdrive.losses import expert_matched_index, imitation_loss, trajectory_l1
 from roxdrive.planner import (
@@ -21,6 +23,7 @@ from roxdrive.planner import (
     parameter_groups,
 )
 from roxdrive.scenes import write_index, write_scene
+from roxdrive.scenes.synthetic import generate_dataset
 from roxdrive.stages.pretrain import PlannerPretrainModule, load_planner, planner_meta
 from roxdrive.vocabulary import (
     Vocabulary,
@@ -191,13 +194,46 @@ def test_camera_planner_contract_and_zero_initial_offsets():
         planner(observation(t_h=3))
 
 
+def test_camera_planner_heads_match_a_direct_computation():
+    """Logits = linear score - ADE(path, anchor) / tau; offsets from anchor_input(anchor - (path, 0)) per pair."""
+    planner = CameraPlanner(num_anchors=K, horizon=N, history_frames=2, channels=(8, 8), hidden_dim=16,
+                            temperature=0.5).double()
+    anchors = random_anchors().double()
+    planner.set_vocabulary(anchors)
+    with torch.no_grad():
+        for p in planner.parameters():
+            p.copy_(torch.randn_like(p) * 0.3)  # non-zero offsets and a non-trivial prior
+    obs = observation()
+    obs.frames, obs.speed, obs.acceleration = obs.frames.double(), obs.speed.double(), obs.acceleration.double()
+    scenes = []
+    planner.fusion.register_forward_hook(lambda module, args, out: scenes.append(out))
+    with torch.no_grad():
+        out = planner(obs)
+        scene = scenes[0]
+        for b in range(3):
+            path = planner.path_head(scene[b]).view(N, 2)
+            tau = planner.log_temperature.exp()
+            for k in range(K):
+                ade = sum(math.dist(anchors[k, i, :2].tolist(), path[i].tolist()) for i in range(N)) / N
+                logit = planner.classification_head(scene[b])[k] - ade / tau
+                assert out.logits[b, k].item() == pytest.approx(logit.item(), rel=1e-9, abs=1e-9)
+                relative = anchors[k].clone()
+                relative[:, :2] -= path
+                query = planner.query(torch.nn.functional.gelu(planner.query_norm(
+                    scene[b] + planner.anchor_encoder(planner.anchor_input(relative.flatten())))))
+                want = anchors[k] + planner.regression_head(query).view(N, 3)
+                want[:, 2] = torch.remainder(want[:, 2] + math.pi, 2 * math.pi) - math.pi
+                torch.testing.assert_close(out.trajectories[b, k], want, rtol=1e-9, atol=1e-9)
+
+
 def test_head_and_backbone_groups_partition_and_both_train():
     planner = CameraPlanner(num_anchors=K, horizon=N, history_frames=2, channels=(8, 8), hidden_dim=16)
     planner.set_vocabulary(random_anchors())
     head, backbone = planner.head_parameters(), planner.backbone_parameters()
     assert {id(p) for p in head} | {id(p) for p in backbone} == {id(p) for p in planner.parameters()}
     assert not {id(p) for p in head} & {id(p) for p in backbone}
-    assert len(head) == 4  # classification and regression layers: weight and bias each
+    heads = (planner.classification_head, planner.path_head, planner.regression_head)
+    assert {id(p) for p in head} == {id(p) for m in heads for p in m.parameters()} | {id(planner.log_temperature)}
     groups = parameter_groups(planner, lr=1e-2, backbone_lr_scale=0.1)
     assert [g["lr"] for g in groups] == [1e-2, pytest.approx(1e-3)]
     before = [p.detach().clone() for p in (planner.regression_head.weight, planner.image_encoder[0].weight)]
@@ -219,6 +255,17 @@ def test_constant_velocity_planner_hand_numbers():
     expected = torch.tensor([[[2.0, 0, 0], [4.0, 0, 0], [6.0, 0, 0]], [[0.0, 0, 0]] * 3])
     torch.testing.assert_close(out.trajectories[:, 0], expected)
     assert out.logits.shape == (2, 1) and cv.head_parameters() == [] and cv.backbone_parameters() == []
+
+
+def test_planner_config_holds_only_its_own_init_args():
+    """A planner built inside another module's __init__ must not record that module's arguments."""
+    module = PlannerPretrainModule(CameraPlanner(num_anchors=K, horizon=N, hidden_dim=16), lr=3e-3)
+    assert dict(module.baseline.hparams) == {"horizon": N, "frame_rate": 12.0}
+    config = module.planner.config()
+    assert config["class_path"] == "roxdrive.planner.CameraPlanner"
+    assert config["init_args"]["num_anchors"] == K and "lr" not in config["init_args"]
+    rebuilt = build_from_config(config)
+    assert {k: tuple(v) if isinstance(v, list) else v for k, v in dict(rebuilt.hparams).items()} == config["init_args"]
 
 
 class TinyModule(nn.Module):
@@ -337,3 +384,44 @@ def test_wrong_stage_or_missing_checkpoint_is_a_clear_error(tmp_path):
     torch.save(bare, tmp_path / "bare.ckpt")
     with pytest.raises(CheckpointError, match="no planner metadata"):
         load_planner(tmp_path / "bare.ckpt")
+
+
+# -------------------------------------------------------------------------------------- a short training run
+@pytest.fixture()
+def one_thread():
+    """Tiny models gain nothing from intra-op threads, and on shared cores they oversubscribe."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def test_short_pretraining_beats_constant_velocity_and_round_trips(tmp_path, one_thread):
+    generate_dataset(tmp_path / "data", num_scenes=16, seed=0, split_fractions=(0.75, 0.25, 0.0))
+    L.seed_everything(0)
+    dm = DrivingDataModule(source="scenes", root=str(tmp_path / "data"), task="imitation", batch_size=16,
+                           num_workers=0, image_height=16, image_width=32, history_frames=1, window_stride=12,
+                           scene_cache=16, cache_frames=True)
+    planner = CameraPlanner(num_anchors=32, history_frames=1, channels=(8, 16), hidden_dim=64, status_frequencies=2)
+    module = PlannerPretrainModule(planner, vocabulary=str(tmp_path / "vocab.npz"), lr=1e-2, kmeans_n_init=1)
+    trainer = L.Trainer(max_epochs=40, accelerator="cpu", logger=False, enable_checkpointing=False,
+                        enable_progress_bar=False, enable_model_summary=False, num_sanity_val_steps=0,
+                        check_val_every_n_epoch=40)
+    trainer.fit(module, dm)
+    metrics = {k: v.item() for k, v in trainer.callback_metrics.items()}
+    # the vocabulary was built from the training split on first use: K anchors at the data rate and horizon
+    vocab = load_vocabulary(tmp_path / "vocab.npz", frame_rate=12.0, horizon_frames=36, k=32)
+    torch.testing.assert_close(planner.vocabulary, vocab.anchors)
+    # on the held-out scenes the trained planner beats driving straight at the current speed, at every horizon
+    for t in ("1s", "2s", "3s"):
+        assert metrics[f"val/l2_{t}"] < 0.9 * metrics[f"val/cv_l2_{t}"], (t, metrics)
+    assert metrics["val/ade"] < metrics["val/cv_ade"]
+    # the stamped checkpoint rebuilds the same planner from its stored class_path config
+    path = tmp_path / "last.ckpt"
+    trainer.save_checkpoint(path)
+    loaded = load_planner(path, frame_rate=12.0)
+    batch = next(iter(dm.val_dataloader()))
+    planner.eval()
+    with torch.no_grad():
+        torch.testing.assert_close(loaded(batch).trajectories, planner(batch).trajectories)
+        torch.testing.assert_close(loaded(batch).logits, planner(batch).logits)

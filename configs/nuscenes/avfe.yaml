@@ -56,7 +56,7 @@ trainer:
     init_args: {project: roxdrive, name: nuscenes-avfe, save_dir: runs/nuscenes/avfe, offline: true}
   callbacks:
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
-      init_args: {dirpath: runs/nuscenes/avfe/checkpoints, save_last: true, save_top_k: 1, monitor: val/ade_6s,
+      init_args: {dirpath: runs/nuscenes/avfe/checkpoints, save_last: true, enable_version_counter: false, save_top_k: 1, monitor: val/ade_6s,
                   mode: min}
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor
       init_args: {logging_interval: step}

@@ -70,4 +70,4 @@ trainer:
     - class_path: callbacks.HardSceneQueue
       init_args: {size: 4, every_n_updates: 4, max_steps_per_scene: 10, alpha: 1.0, gradient_clip: 30.0}
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
-      init_args: {dirpath: runs/nuscenes/grpo/checkpoints, save_last: true, every_n_train_steps: 25}
+      init_args: {dirpath: runs/nuscenes/grpo/checkpoints, save_last: true, enable_version_counter: false, every_n_train_steps: 25}

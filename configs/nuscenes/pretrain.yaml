@@ -50,7 +50,7 @@ trainer:
     init_args: {project: roxdrive, name: nuscenes-pretrain, save_dir: runs/nuscenes/pretrain, offline: true}
   callbacks:
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
-      init_args: {dirpath: runs/nuscenes/pretrain/checkpoints, save_last: true, save_top_k: 1, monitor: val/l2_2s,
-                  mode: min}
+      init_args: {dirpath: runs/nuscenes/pretrain/checkpoints, save_last: true, enable_version_counter: false,
+                  every_n_train_steps: 2000}     # no monitor: last.ckpt always holds the latest weights
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor
       init_args: {logging_interval: step}

@@ -37,6 +37,7 @@ If the wrapped planner runs at another rate or horizon, resample its output to t
 
 from __future__ import annotations
 
+import inspect
 import json
 import math
 from abc import ABC, abstractmethod
@@ -104,6 +105,15 @@ class Planner(HyperparametersMixin, nn.Module, ABC):
         self.num_anchors, self.horizon = num_anchors, horizon
         self.register_buffer("vocabulary", torch.zeros(num_anchors, horizon, 3))
         self._vocabulary_checked = False
+
+    def save_init_args(self, init_locals: dict[str, Any], ignore: tuple[str, ...] = ()) -> None:
+        """Record this class's own ``__init__`` arguments (``locals()``) as ``hparams``, which ``config`` serializes.
+
+        Lightning's argument-free ``save_hyperparameters`` walks every enclosing ``__init__`` frame, so a planner
+        built inside another module's ``__init__`` would also record (and warn about) that module's arguments.
+        """
+        names = [n for n in inspect.signature(type(self).__init__).parameters if n != "self" and n not in ignore]
+        self.save_hyperparameters({n: init_locals[n] for n in names})
 
     def set_vocabulary(self, anchors: Tensor | Vocabulary) -> None:
         """Copy ``anchors [K, n, 3]`` (ego frame) into the ``vocabulary`` buffer; K and n must match."""
@@ -187,7 +197,7 @@ class CameraPlanner(Planner):
                  channels: tuple[int, ...] = (32, 64, 64), hidden_dim: int = 128, speed_scale: float = 10.0,
                  accel_scale: float = 3.0, status_frequencies: int = 8, temperature: float = 1.0):
         super().__init__(num_anchors, horizon)
-        self.save_hyperparameters()
+        self.save_init_args(locals())
         if not channels or min(channels) < 1 or hidden_dim < 1 or history_frames < 1 or cameras < 1:
             raise ValueError("CameraPlanner: channels must be non-empty and positive; hidden_dim, history_frames and "
                              "cameras must be >= 1")
@@ -259,7 +269,7 @@ class ConstantVelocityPlanner(Planner):
 
     def __init__(self, horizon: int = 36, frame_rate: float = 12.0):
         super().__init__(1, horizon)
-        self.save_hyperparameters()
+        self.save_init_args(locals())
         if frame_rate <= 0:
             raise ValueError(f"frame_rate={frame_rate}: must be > 0")
         unit = torch.zeros(1, horizon, 3)
@@ -301,7 +311,7 @@ class ModulePlanner(Planner):
 
     def __init__(self, module: nn.Module, num_anchors: int, horizon: int, head_modules: list[str] | None = None):
         super().__init__(num_anchors, horizon)
-        self.save_hyperparameters(ignore=["module"])
+        self.save_init_args(locals(), ignore=("module",))
         self.module = module
         if head_modules is None:
             if not callable(getattr(module, "head_parameters", None)):

@@ -24,9 +24,9 @@ from roxdrive.metrics.open_loop import OpenLoopMetrics
 from roxdrive.planner import ConstantVelocityPlanner, Planner, parameter_groups
 from roxdrive.vocabulary import Vocabulary, VocabularyError, build_from_datamodule, load_vocabulary
 
-#: the metrics ``validate`` prints (``val/<name>``), in order.
-VAL_METRICS = ("l2_1s", "l2_2s", "l2_3s", "ade", "fde", "ade_median", "fde_median", "collision_rate_1s",
-               "collision_rate_2s")
+#: anchors (m, rad) closer than this are the same vocabulary: k-means rebuilt with another thread count differs
+#: by float noise (~2e-6 m measured on the embedded K = 128 vocabulary).
+ANCHOR_ATOL = 1e-4
 
 
 def planner_meta(planner: Planner, vocabulary: Vocabulary, config: dict[str, Any] | None,
@@ -76,7 +76,7 @@ def load_planner(path: str | os.PathLike, planner: Planner | None = None,
     if vocabulary is not None:
         expected = (vocabulary if isinstance(vocabulary, Tensor)
                     else load_vocabulary(vocabulary, vocab["frame_rate"], vocab["horizon_frames"]).anchors)
-        if expected.shape != anchors.shape or not torch.allclose(expected.float(), anchors.float(), atol=1e-6):
+        if expected.shape != anchors.shape or not torch.allclose(expected.float(), anchors.float(), atol=ANCHOR_ATOL):
             raise VocabularyError(f"checkpoint {path} was trained on another vocabulary (K={anchors.shape[0]}, "
                                   f"{vocab['source']}, seed {vocab['seed']}) than the one given "
                                   f"(shape {list(expected.shape)}); use the checkpoint's vocabulary or retrain")
@@ -237,6 +237,6 @@ class PlannerPretrainModule(L.LightningModule):
         if saved is None or self.vocabulary_info is None:
             return
         current = self.vocabulary_info.anchors
-        if saved["anchors"].shape != current.shape or not torch.allclose(saved["anchors"], current, atol=1e-6):
+        if saved["anchors"].shape != current.shape or not torch.allclose(saved["anchors"], current, atol=ANCHOR_ATOL):
             raise VocabularyError(f"the checkpoint was trained on another vocabulary than {self.hparams.vocabulary}; "
                                   "point model.init_args.vocabulary at the checkpoint's file or start a new run")
