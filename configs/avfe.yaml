@@ -2,7 +2,7 @@
 # Algorithm 2): an inverse-dynamics Rectified-Flow velocity field over front-view windows, trained with
 #   L_AVFE = L_RF + lambda_geo * m(sigma) * L_geo   (paper defaults: lambda_geo 1e-3, gate [0.2, 0.7], shift 10)
 # on the embedded synthetic world (generated into data/synthetic on first use; no download).
-#   python train.py fit --config configs/avfe.yaml        # ~10 min on 2 CPU cores
+#   python train.py fit --config configs/avfe.yaml        # ~8 min on 2 CPU cores (7m52s measured, shared cores)
 #   python train.py validate --config configs/avfe.yaml --ckpt_path runs/avfe/checkpoints/last.ckpt
 # Plain RF fine-tuning (the paper's baseline): add --model.init_args.lambda_geo 0
 # Writes runs/avfe/checkpoints/last.ckpt (read by configs/grpo.yaml's AVFEFilter and the evaluation stage), the

@@ -247,6 +247,15 @@ def arc_data(root: Path, **kw) -> DrivingDataModule:
     return DrivingDataModule(**kw)
 
 
+def test_cached_frames_equal_rendered_frames(arc_dataset):
+    """``cache_frames`` (each frame rendered once for all overlapping windows) changes no pixel."""
+    cached, plain = arc_data(arc_dataset).train_dataset, arc_data(arc_dataset, cache_frames=False).train_dataset
+    for i in (0, 1, 5):  # windows 0 and 1 overlap in 35 of 37 frames
+        torch.testing.assert_close(cached[i]["frames"], plain[i]["frames"], atol=0, rtol=0)
+    (slot,) = [v for v in cached.store._cache.values() if "frames" in v]
+    assert sorted(slot["frames"]) == list(range(5 * 2 + 37))
+
+
 def test_short_training_beats_the_constant_velocity_baseline(arc_dataset):
     """3 s ADE on held-out speeds, against the constant-velocity baseline: the training set's mean token
     (its mean speed and yaw rate) repeated, the best guess that does not look at the frames."""
