@@ -69,6 +69,24 @@ def avfe_eligible(consumed_generated: Tensor, commanded: Tensor, frames_executed
     return consumed_generated & (frames_executed > 0) & ~is_slow.any(-1)
 
 
+def judged_frames(frames_executed: Tensor, is_terminal: Tensor, terminal_index: Tensor, chunk_frames: int) -> Tensor:
+    """Generated frames ``[B, G]`` the AVFE judges: all executed ones, or for a terminal rollout those up to and
+    including its first terminal point (Sec. "Dense Safety-Aware Scoring": a terminal rollout "is stopped
+    immediately").
+
+    Args:
+        frames_executed: ``[B, G]`` long, generated frames after the start frame.
+        is_terminal: ``[B, G, L]`` bool, the valid terminal steps; terminal_index ``[B, G, L]`` long, the first
+            terminal point (0-based) of each step's chunk.
+        chunk_frames: frames per decision step.
+    """
+    has_terminal = is_terminal.any(-1)  # (B, G)
+    step = is_terminal.int().argmax(-1)  # (B, G) the first terminal step
+    point = terminal_index.gather(-1, step.unsqueeze(-1)).squeeze(-1)  # (B, G)
+    through_terminal = step * chunk_frames + point + 1
+    return torch.where(has_terminal, torch.minimum(frames_executed, through_terminal), frames_executed)
+
+
 class AVFEFilter(L.Callback):
     """Owns the frozen AVFE E_phi and eta; :meth:`filter` returns the faithful mask of a group of rollouts.
 
@@ -129,10 +147,15 @@ class AVFEFilter(L.Callback):
         return next(self.avfe.parameters()).device if self.avfe is not None else torch.device("cpu")
 
     def filter(self, record: RolloutRecord) -> FilterResult:
-        """Faithful mask ``[B, G]`` of a rollout record (``roxdrive.evaluation.rollout`` or the tree rollout)."""
-        frames_executed = record.video_valid.sum(-1) - 1  # (B, G) generated frames after the start frame
-        return self.faithful_mask(record.video, record.commanded_from_start(), frames_executed,
-                                  record.consumed_generated, record.is_session_failed)
+        """Faithful mask ``[B, G]`` of a rollout record (``roxdrive.evaluation.rollout`` or the tree rollout).
+
+        A rollout is judged on its frames up to its first terminal point (``judged_frames``): the rest of a
+        terminal chunk shows the ego driving through what it hit, which no world model renders faithfully.
+        """
+        frames = judged_frames(record.video_valid.sum(-1) - 1, record.is_terminal & record.is_valid,
+                               record.terminal_index, record.chunk_frames)
+        return self.faithful_mask(record.video, record.commanded_from_start(), frames, record.consumed_generated,
+                                  record.is_session_failed)
 
     @torch.no_grad()
     def faithful_mask(self, video: Tensor, commanded: Tensor, frames_executed: Tensor, consumed_generated: Tensor,

@@ -9,9 +9,12 @@ Decisions taken here, once:
   had no terminal event (collision or boundary contact) and its raw progress (the ungated q_prog of every
   valid step, summed) reaches ``min_progress_ratio`` (0.5) of what the logged expert makes over the same
   frames (``rollout_progress``). Relative to the expert, so a scene the log drives slowly (or stops in) is
-  not hard merely for being slow. A scene is hard iff none of its VALID rollouts (faithful and not failed:
-  the ``keep`` mask) succeeds; a scene with no valid rollout at all is therefore hard too (its expert log is
-  still a safe target).
+  not hard merely for being slow.
+* A scene is hard iff it has rollouts and none of them succeeds (appendix: "scenes in which all sampled
+  rollouts fail to satisfy the safety-progress criterion"). The rollouts judged are those that ran: a session
+  the world model failed, or a duplicate leaf of tree mode, is not one; the AVFE verdict is not used, since the
+  outcomes are scored on the commanded trajectory, not on the pictures (with the filter's verdict a scene whose
+  rollouts were merely judged unfaithful would be sent to imitation, and with a strict filter most would be).
 * The queue is first-in first-out with ``size`` slots; a scene already queued (same scene id and start
   frame) is not queued twice; admitting into a full queue evicts the oldest scene.
 * A revision consumes the queue: every queued scene is revised once, then the queue is emptied (a scene
@@ -83,7 +86,7 @@ def rollout_progress(scenes: list[Scene], executed: Tensor, start_xyyaw: Tensor,
     return achieved, expert
 
 
-def is_hard_scene(is_terminal: Tensor, achieved: Tensor, expert: Tensor, keep: Tensor,
+def is_hard_scene(is_terminal: Tensor, achieved: Tensor, expert: Tensor, ran: Tensor,
                   min_progress_ratio: float = 0.5) -> Tensor:
     """Admission rule: no valid rollout meets the safety-progress criterion (see the module docstring).
 
@@ -91,17 +94,17 @@ def is_hard_scene(is_terminal: Tensor, achieved: Tensor, expert: Tensor, keep: T
         is_terminal: ``[B, G]`` bool, the rollout hit a terminal event (raw collision or boundary contact).
         achieved: ``[B, G]`` the rollout's raw progress, expert: ``[B, G]`` the log's over the same frames
             (``rollout_progress``).
-        keep: ``[B, G]`` bool, the valid rollouts (faithful and not failed).
+        ran: ``[B, G]`` bool, the rollouts that ran (world-model session not failed, not a duplicate leaf).
         min_progress_ratio: the share of the expert's progress a successful rollout needs.
 
     Returns:
         ``[B]`` bool, the scenes to queue.
     """
-    if not (is_terminal.shape == achieved.shape == expert.shape == keep.shape) or is_terminal.dim() != 2:
-        raise ValueError(f"is_terminal, achieved, expert and keep must share a [B, G] shape, got "
-                         f"{list(is_terminal.shape)}, {list(achieved.shape)}, {list(expert.shape)}, {list(keep.shape)}")
-    is_success = keep & ~is_terminal & (achieved >= min_progress_ratio * expert)  # (B, G)
-    return ~is_success.any(-1)
+    if not (is_terminal.shape == achieved.shape == expert.shape == ran.shape) or is_terminal.dim() != 2:
+        raise ValueError(f"is_terminal, achieved, expert and ran must share a [B, G] shape, got "
+                         f"{list(is_terminal.shape)}, {list(achieved.shape)}, {list(expert.shape)}, {list(ran.shape)}")
+    is_success = ran & ~is_terminal & (achieved >= min_progress_ratio * expert)  # (B, G)
+    return ran.any(-1) & ~is_success.any(-1)
 
 
 def rank_entries(queues: list[list], rank: int, world_size: int) -> list:

@@ -18,12 +18,13 @@ model:
         chunk_frames: 12        # 4 decision steps x 12 frames = 4 s (the embedded preset of configs/eval.yaml)
         unfaithful_prob: 0.3    # camera: the default 64 x 128 (= the data's; setup checks they agree)
     group_mode: sample
-    group_size: 4
+    group_size: 4              # G sessions per scene (the in-house setting)
     steps: 4
-    lr: 3.0e-4                 # a 15-minute run has 100 updates of 2 scenes, so the schedule is compressed and
-    lr_milestones: [60, 90]    # 3x higher (paper: 1e-4, 3e-5 after 50 updates, 1e-5 after 100)
-    lr_values: [1.0e-4, 3.0e-5]
-    val_episodes_per_scene: 4  # 4 x 6 validation scenes = 24 greedy closed-loop episodes per validation
+    lr: 1.0e-4                 # the paper's base lr; its decay points (50, 100) are moved to the end of this
+    lr_milestones: [150, 180]  # 200-update run (a larger lr made the policy worse on held-out scenes: docs/grpo.md)
+    lr_values: [3.0e-5, 1.0e-5]
+    val_episodes_per_scene: 16 # 16 x 6 validation scenes = 96 greedy closed-loop episodes per validation
+    val_episode_stride: 12
     picture_every_n_updates: 25
 data:
   class_path: datamodules.DrivingDataModule
@@ -31,16 +32,16 @@ data:
     source: synthetic
     root: data/synthetic
     task: closed_loop
-    batch_size: 2              # scenes per update (paper: 4 nuScenes, 10 in-house)
+    batch_size: 8              # scenes per update (paper: 4 nuScenes, 10 in-house)
     num_workers: 0             # the rollout, not the loader, is the cost
     rollout_frames: 48
     scene_cache: 64
 trainer:
   accelerator: cpu
   devices: 1
-  max_steps: 100               # RL updates (one optimizer step each, revision updates included)
+  max_steps: 200               # RL updates (one optimizer step each, revision updates included)
   max_time: "00:01:00:00"      # safety stop
-  val_check_interval: 25       # closed-loop validation every 25 updates
+  val_check_interval: 50       # closed-loop validation every 50 updates
   check_val_every_n_epoch: null
   num_sanity_val_steps: 0
   log_every_n_steps: 1
@@ -53,4 +54,4 @@ trainer:
     - class_path: callbacks.HardSceneQueue
       init_args: {size: 4, every_n_updates: 4, max_steps_per_scene: 10, alpha: 1.0, gradient_clip: 30.0}
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
-      init_args: {dirpath: runs/grpo/checkpoints, save_last: true, enable_version_counter: false, every_n_train_steps: 25}
+      init_args: {dirpath: runs/grpo/checkpoints, save_last: true, enable_version_counter: false, every_n_train_steps: 50}

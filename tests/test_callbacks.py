@@ -5,7 +5,15 @@ import pytest
 import torch
 from factories import RATE, arc_scene
 
-from callbacks import AVFEFilter, HardScene, HardSceneQueue, avfe_eligible, is_hard_scene, rollout_progress
+from callbacks import (
+    AVFEFilter,
+    HardScene,
+    HardSceneQueue,
+    avfe_eligible,
+    is_hard_scene,
+    judged_frames,
+    rollout_progress,
+)
 from callbacks.hard_scene_queue import rank_entries
 from datamodules import DrivingDataModule, ImitationBatch
 from roxdrive.scenes import write_index, write_scene
@@ -74,6 +82,17 @@ def test_failed_sessions_are_not_sent_to_the_avfe(rollouts):
     assert all(0 not in ids for ids, _ in calls) and not result.is_eligible[0, 0]
 
 
+def test_terminal_rollouts_are_judged_up_to_their_first_terminal_point():
+    # rollout 0 safe (all 47 generated frames); rollout 1 terminal at step 2, point 5: frames 1..(2*12 + 5 + 1) = 30;
+    # rollout 2 terminal at step 1, point 3 (its session stopped after 24 frames): 12 + 3 + 1 = 16
+    frames_executed = torch.tensor([[47, 47, 24]])
+    is_terminal = torch.zeros(1, 3, 4, dtype=torch.bool)
+    is_terminal[0, 1, 2] = is_terminal[0, 2, 1] = True
+    terminal_index = torch.full((1, 3, 4), -1)
+    terminal_index[0, 1, 2], terminal_index[0, 2, 1] = 5, 3
+    assert judged_frames(frames_executed, is_terminal, terminal_index, 12).tolist() == [[47, 30, 16]]
+
+
 def test_filter_without_estimator_and_bad_knobs_fail_clearly(rollouts):
     with pytest.raises(RuntimeError, match="from_estimator"):
         AVFEFilter().faithful_mask(**rollouts)
@@ -83,15 +102,16 @@ def test_filter_without_estimator_and_bad_knobs_fail_clearly(rollouts):
 
 # ---------------------------------------------------------------------------------------- hard scenes
 def test_admission_rule_on_raw_outcomes():
-    is_terminal = torch.tensor([[True, False, False], [False, False, False], [True, True, True], [False, False, True]])
-    achieved = torch.tensor([[9.0, 1.0, 2.0], [0.2, 0.3, 0.49], [9.0, 9.0, 9.0], [8.0, 9.0, 9.0]])
-    expert = torch.tensor([[4.0] * 3, [1.0] * 3, [1.0] * 3, [1.0] * 3])
-    keep = torch.tensor([[True, True, True], [True, True, True], [True, True, True], [False, False, True]])
+    is_terminal = torch.tensor([[True, False, False], [False, False, False], [True, True, True], [False, False, True],
+                                [False, False, False]])
+    achieved = torch.tensor([[9.0, 1.0, 2.0], [0.2, 0.3, 0.49], [9.0, 9.0, 9.0], [8.0, 9.0, 9.0], [9.0, 9.0, 9.0]])
+    expert = torch.tensor([[4.0] * 3, [1.0] * 3, [1.0] * 3, [1.0] * 3, [1.0] * 3])
+    ran = torch.tensor([[True] * 3, [True] * 3, [True] * 3, [False, False, True], [False] * 3])
     # scene 0: rollout 2 is safe with half the expert's progress; scene 1: all too slow (< 0.5 of the log's);
-    # scene 2: all crash; scene 3: its successful rollouts are unfaithful, the kept one crashed
-    assert is_hard_scene(is_terminal, achieved, expert, keep, 0.5).tolist() == [False, True, True, True]
+    # scene 2: all crash; scene 3: its successes are failed sessions, the one that ran crashed; scene 4: nothing ran
+    assert is_hard_scene(is_terminal, achieved, expert, ran, 0.5).tolist() == [False, True, True, True, False]
     with pytest.raises(ValueError, match="shape"):
-        is_hard_scene(is_terminal, achieved[:, :2], expert, keep)
+        is_hard_scene(is_terminal, achieved[:, :2], expert, ran)
 
 
 def test_rollout_progress_against_hand_numbers():

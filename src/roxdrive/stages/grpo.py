@@ -401,7 +401,7 @@ class GRPOModule(L.LightningModule):
             keep = is_faithful & ~record.is_session_failed & ~is_absent     # (B, G) the group G* of each scene
             returns = grpo.discounted_returns(record.reward, record.is_valid, hp.gamma)  # line 15: R_g (B, G)
             adv = grpo.group_advantages(returns, keep, hp.a_max, hp.eps, hp.zero_std_tol)  # line 15: Eq. 9
-            is_hard = self.admit_hard_scenes(batch, record, keep)           # lines 16-18: D_hard
+            is_hard = self.admit_hard_scenes(batch, record, is_absent)      # lines 16-18: D_hard
             terms = self.rl_losses(record, state_of, adv.advantage, keep)   # line 19: Eqs. 10-11, 13
             revision = self.revision_loss()                                 # line 19: Eq. 12 when due
             grad_norms = self.update(terms["loss/total"], revision)         # line 20: Eq. 4 (total_loss)
@@ -432,14 +432,15 @@ class GRPOModule(L.LightningModule):
             result = self.avfe_filter.filter(record)
         return result.is_faithful, result
 
-    def admit_hard_scenes(self, batch: ClosedLoopBatch, record: RolloutRecord, keep: Tensor) -> Tensor:
-        """``is_hard [B]`` on raw outcomes (terminal events, progress relative to the log), queued when the queue
-        exists (``callbacks.hard_scene_queue``)."""
+    def admit_hard_scenes(self, batch: ClosedLoopBatch, record: RolloutRecord, is_absent: Tensor) -> Tensor:
+        """``is_hard [B]``: no rollout that ran met the safety-progress criterion (raw outcomes: terminal events,
+        progress relative to the log; ``callbacks.hard_scene_queue``), queued when the queue exists."""
         is_terminal = (record.is_terminal & record.is_valid).any(-1)  # (B, G)
+        ran = ~record.is_session_failed & ~is_absent  # (B, G)
         achieved, expert = rollout_progress(batch.scenes, record.executed, record.start_xyyaw, record.start_frame,
                                             record.is_valid, self.scorer_config.e_max)
         ratio = self.hard_queue.min_progress_ratio if self.hard_queue is not None else 0.5
-        is_hard = is_hard_scene(is_terminal, achieved, expert, keep, ratio)
+        is_hard = is_hard_scene(is_terminal, achieved, expert, ran, ratio)
         if self.hard_queue is not None:
             self.hard_queue.admit(batch.scene_id, batch.start_frame.cpu(), is_hard)
         return is_hard
