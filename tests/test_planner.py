@@ -24,7 +24,7 @@ from roxdrive.planner import (
 )
 from roxdrive.scenes import write_index, write_scene
 from roxdrive.scenes.synthetic import generate_dataset
-from roxdrive.stages.pretrain import PlannerPretrainModule, load_planner, planner_meta
+from roxdrive.stages.pretrain import PlannerPretrainModule, load_planner, planner_meta, same_anchors
 from roxdrive.vocabulary import (
     Vocabulary,
     VocabularyError,
@@ -425,3 +425,10 @@ def test_short_pretraining_beats_constant_velocity_and_round_trips(tmp_path, one
     with torch.no_grad():
         torch.testing.assert_close(loaded(batch).trajectories, planner(batch).trajectories)
         torch.testing.assert_close(loaded(batch).logits, planner(batch).logits)
+
+
+def test_same_anchors_tolerates_float_noise_only():
+    anchors = torch.zeros(2, 3, 3)
+    assert same_anchors(anchors, anchors + 5e-5)  # k-means float noise (~2e-6 m measured) is the same vocabulary
+    assert not same_anchors(anchors, anchors + 2e-4)
+    assert not same_anchors(anchors, torch.zeros(3, 3, 3)) and not same_anchors(None, anchors)

@@ -54,7 +54,7 @@ from roxdrive.evaluation import ClosedLoopEvaluator, RolloutRecord, rollout, rol
 from roxdrive.losses import imitation_loss
 from roxdrive.planner import Planner, PlannerOutput, parameter_groups
 from roxdrive.scoring import ScorerConfig
-from roxdrive.stages.pretrain import ANCHOR_ATOL, load_planner
+from roxdrive.stages.pretrain import load_planner, same_anchors
 from roxdrive.vocabulary import VocabularyError
 from roxdrive.world_model import EmbeddedWorldModel, Sessions, SessionWorldModel
 
@@ -725,9 +725,7 @@ class GRPOModule(L.LightningModule):
                                   "written by `python train.py fit --config configs/grpo.yaml`")
         saved = checkpoint.get("roxdrive_meta", {}).get("vocabulary", {}).get("anchors")
         current = self.policy.vocabulary.detach().cpu()
-        same = saved is not None and saved.shape == current.shape and torch.allclose(saved.float(), current.float(),
-                                                                                    atol=ANCHOR_ATOL)
-        if not same:
+        if not same_anchors(saved, current):
             raise VocabularyError("the GRPO checkpoint was trained on another vocabulary than the policy built from "
                                   f"{self.hparams.planner_checkpoint}; resume with the planner_checkpoint it started from")
         self.updates = int(state["updates"])

@@ -29,6 +29,11 @@ from roxdrive.vocabulary import Vocabulary, VocabularyError, build_from_datamodu
 ANCHOR_ATOL = 1e-4
 
 
+def same_anchors(a: Tensor | None, b: Tensor) -> bool:
+    """Whether two vocabularies ``[K, n, 3]`` are the same one (equal shapes, anchors within ``ANCHOR_ATOL``)."""
+    return a is not None and a.shape == b.shape and torch.allclose(a.float(), b.float(), atol=ANCHOR_ATOL)
+
+
 def planner_meta(planner: Planner, vocabulary: Vocabulary, config: dict[str, Any] | None,
                  state_prefix: str) -> dict[str, Any]:
     """The ``roxdrive_meta`` entries a stage stamps so ``load_planner`` can rebuild ``planner`` from a checkpoint.
@@ -76,7 +81,7 @@ def load_planner(path: str | os.PathLike, planner: Planner | None = None,
     if vocabulary is not None:
         expected = (vocabulary if isinstance(vocabulary, Tensor)
                     else load_vocabulary(vocabulary, vocab["frame_rate"], vocab["horizon_frames"]).anchors)
-        if expected.shape != anchors.shape or not torch.allclose(expected.float(), anchors.float(), atol=ANCHOR_ATOL):
+        if not same_anchors(expected, anchors):
             raise VocabularyError(f"checkpoint {path} was trained on another vocabulary (K={anchors.shape[0]}, "
                                   f"{vocab['source']}, seed {vocab['seed']}) than the one given "
                                   f"(shape {list(expected.shape)}); use the checkpoint's vocabulary or retrain")
@@ -237,6 +242,6 @@ class PlannerPretrainModule(L.LightningModule):
         if saved is None or self.vocabulary_info is None:
             return
         current = self.vocabulary_info.anchors
-        if saved["anchors"].shape != current.shape or not torch.allclose(saved["anchors"], current, atol=ANCHOR_ATOL):
+        if not same_anchors(saved["anchors"], current):
             raise VocabularyError(f"the checkpoint was trained on another vocabulary than {self.hparams.vocabulary}; "
                                   "point model.init_args.vocabulary at the checkpoint's file or start a new run")
