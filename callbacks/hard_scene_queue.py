@@ -88,7 +88,7 @@ def rollout_progress(scenes: list[Scene], executed: Tensor, start_xyyaw: Tensor,
 
 def is_hard_scene(is_terminal: Tensor, achieved: Tensor, expert: Tensor, ran: Tensor,
                   min_progress_ratio: float = 0.5) -> Tensor:
-    """Admission rule: no valid rollout meets the safety-progress criterion (see the module docstring).
+    """Admission rule: no rollout that ran meets the safety-progress criterion (see the module docstring).
 
     Args:
         is_terminal: ``[B, G]`` bool, the rollout hit a terminal event (raw collision or boundary contact).
