@@ -20,13 +20,16 @@ from roxdrive.evaluation import (
     RolloutRecord,
     action_following,
     action_following_row,
+    compare_planners,
     draw_bev,
+    episode_starts,
     episode_summary,
     format_table,
     main,
     rollout,
     rollout_pictures,
     select_candidates,
+    sign_test_pvalue,
     trajectory_errors,
 )
 from roxdrive.planner import CameraPlanner, ConstantVelocityPlanner, PlannerOutput
@@ -101,7 +104,14 @@ def test_driving_score_and_table_on_hand_numbers():
     assert out["closed_loop/comfort"] == pytest.approx((0.75 + 0.9) / 2)
     assert out["closed_loop/episodes"] == 2 and out["closed_loop/steps"] == pytest.approx(1.5)
     table = format_table({"hand": out})
-    assert "| hand | 1 | 0 | 0.550 | 0.825 |" in table and "driving_score" in table
+    assert "| hand | 1 | 0 | 1 | 0.550 | 0.825 |" in table and "driving_score" in table
+    both = hand_record(1, 1, 1, q_prog=[[[0.0]]], q_comf=[[[0.0]]], q_obj=[[[0.0]]], q_lane=[[[0.0]]],
+                       is_terminal=[[[True]]], is_collision=[[[True]]], is_lane_violation=[[[True]]],
+                       is_valid=[[[True]]])
+    metrics.update(both)  # an episode with both contacts counts in both columns and once as a failure
+    out = {k: v.item() for k, v in metrics.compute().items()}
+    counts = out["closed_loop/obj_collisions"], out["closed_loop/lane_violations"], out["closed_loop/failures"]
+    assert counts == (2, 1, 2)
 
 
 def hand_record(B, G, Lh, **fields) -> RolloutRecord:
@@ -116,7 +126,7 @@ def hand_record(B, G, Lh, **fields) -> RolloutRecord:
         start_frame=torch.zeros(B, G, Lh, dtype=torch.long), reward=zeros, q_obj=t["q_obj"].double(),
         q_lane=t["q_lane"].double(), q_prog=t["q_prog"].double(), q_comf=t["q_comf"].double(),
         q_ctr=torch.full_like(zeros, math.nan), d_obj=zeros, d_lane=zeros, is_collision=t["is_collision"],
-        is_lane_violation=flags, is_terminal=t["is_terminal"], terminal_index=torch.full((B, G, Lh), -1),
+        is_lane_violation=t.get("is_lane_violation", flags), is_terminal=t["is_terminal"], terminal_index=torch.full((B, G, Lh), -1),
         is_valid=t["is_valid"], obs_frames=torch.zeros(B, G, Lh, 1, 1, 3, 1, 1), obs_speed=zeros.float(),
         obs_acceleration=zeros.float(), obs_command=torch.ones(B, G, Lh, dtype=torch.long),
         video=torch.zeros(B, G, 1, 3, 1, 1), video_valid=torch.ones(B, G, 1, dtype=torch.bool),
@@ -267,8 +277,9 @@ def test_closed_loop_command_compares_planners(tmp_path, scenes, capsys):
     main(["closed-loop", "--planner", str(paths["grpo"]), "constant_velocity", "--source", "scenes",
           "--root", str(tmp_path / "data"), "--image-height", "16", "--image-width", "32", "--out", str(tmp_path)])
     out = capsys.readouterr().out
-    assert "| planner | obj_collisions | lane_violations | progress | comfort | clearance | driving_score |" in out
-    assert f"| {paths['grpo']} |" in out and "| constant_velocity | 1 | 0 |" in out
+    assert "| planner | obj_collisions | lane_violations | failures | progress | comfort | clearance |" in out
+    assert f"| {paths['grpo']} |" in out and "| constant_velocity | 1 | 0 | 1 |" in out
+    assert "fewer_failures | more_failures | sign_test_p |" in out
     rows = list(csv.reader(open(tmp_path / "closed_loop.csv")))
     assert [r[0] for r in rows] == ["planner", str(paths["grpo"]), "constant_velocity"]
 
@@ -301,3 +312,42 @@ def test_failed_session_leaves_the_rollout_and_the_table(scenes):
     assert not torch.isnan(rec.reward[0, 0]).any()  # the healthy session was scored at every step
     out = evaluator.metrics.compute()
     assert out["closed_loop/episodes"].item() == 1 and out["closed_loop/failed_sessions"].item() == 1
+
+
+class StandStill(nn.Module):
+    """One candidate: stay at the current pose (never reaches the parked car of ``car_ahead``)."""
+
+    def forward(self, obs):
+        return PlannerOutput(torch.zeros(len(obs.speed), 1, CHUNK, 3), torch.zeros(len(obs.speed), 1))
+
+
+def test_sign_test_on_hand_numbers_and_by_enumeration():
+    assert sign_test_pvalue(0, 0) == 1.0
+    assert sign_test_pvalue(1, 6) == pytest.approx(2 * (1 + 7) / 2**7)  # 0.125
+    assert sign_test_pvalue(0, 5) == pytest.approx(2 / 32) and sign_test_pvalue(5, 0) == sign_test_pvalue(0, 5)
+    assert sign_test_pvalue(3, 3) == 1.0
+    for n in range(1, 11):  # brute force: every sign pattern of n flips, the share at least as lopsided
+        patterns = np.array(np.meshgrid(*[[0, 1]] * n)).reshape(n, -1).sum(axis=0)  # "fewer" count of each
+        for fewer in range(n + 1):
+            extreme = np.abs(patterns - n / 2) >= abs(fewer - n / 2)
+            assert sign_test_pvalue(fewer, n - fewer) == pytest.approx(extreme.mean()), (n, fewer)
+    with pytest.raises(ValueError, match=">= 0"):
+        sign_test_pvalue(-1, 2)
+
+
+def test_episode_starts_keep_the_episodes_that_fit():
+    long, short = straight_scene("a", T=80), straight_scene("b", T=40)
+    scenes, starts = episode_starts([long, short], torch.tensor([10, 4]), per_scene=5, stride=12, span=24)
+    assert starts.tolist() == [10, 22, 34, 46, 4]  # 58 + 24 > 79; 16 + 24 > 39
+    assert [s.scene_id for s in scenes] == ["a", "a", "a", "a", "b"]
+
+
+def test_compare_planners_pairs_each_planner_with_the_first(scenes):
+    planners = {"cv": ConstantVelocityPlanner(), "still": StandStill(), "cv again": ConstantVelocityPlanner()}
+    rows = compare_planners(planners, lambda: EmbeddedWorldModel(TINY_CAMERA, chunk_frames=CHUNK), scenes,
+                            torch.tensor([10, 10]), steps=2)
+    assert rows["cv"]["closed_loop/failures"] == 1 and "closed_loop/fewer_failures" not in rows["cv"]
+    assert rows["still"]["closed_loop/failures"] == 0  # the parked car at x = 20 m is never reached
+    assert (rows["still"]["closed_loop/fewer_failures"], rows["still"]["closed_loop/more_failures"]) == (1, 0)
+    assert rows["still"]["closed_loop/sign_test_p"] == 1.0  # one flip proves nothing
+    assert (rows["cv again"]["closed_loop/fewer_failures"], rows["cv again"]["closed_loop/more_failures"]) == (0, 0)

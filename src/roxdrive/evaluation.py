@@ -9,7 +9,9 @@
 * ``action_following`` gives paper Table 2: a world model's generated front video is read back by the AVFE
   and compared with the commanded trajectory (SE(2) ADE / FDE, rotation mean / final error).
   CLI: ``python -m roxdrive.evaluation action-following --avfe runs/avfe/checkpoints/last.ckpt``.
-* ``compare_planners`` gives the closed-loop table of several planners on the same scenes and world model.
+* ``compare_planners`` gives the closed-loop table of several planners on the same episodes and world model,
+  each paired with the first: the episodes it turns from failed to safe and back, and the exact sign test of
+  those flips (``sign_test_pvalue``), so a before/after table says whether a change is beyond the noise.
   CLI: ``python -m roxdrive.evaluation closed-loop --planner runs/pretrain/checkpoints/last.ckpt constant_velocity``.
 """
 
@@ -283,6 +285,7 @@ class ClosedLoopMetrics(Metric):
     """The closed-loop table (paper Sec. "Experiments", Tables 3-4), summed over episodes and DDP ranks.
 
     ``compute`` returns ``closed_loop/obj_collisions`` and ``closed_loop/lane_violations`` (episode counts),
+    ``closed_loop/failures`` (episodes with either: one with both counts once),
     ``closed_loop/progress``, ``closed_loop/comfort``, ``closed_loop/clearance`` or ``closed_loop/centering``
     (``quality_term``), ``closed_loop/driving_score`` (means over counted episodes, see ``episode_summary``),
     ``closed_loop/episodes`` (counted), ``closed_loop/failed_sessions`` and ``closed_loop/steps`` (mean steps
@@ -290,7 +293,7 @@ class ClosedLoopMetrics(Metric):
     """
 
     full_state_update = False
-    SUMS = ("obj_collision", "lane_violation", "progress", "comfort", "quality", "driving_score", "steps")
+    SUMS = ("obj_collision", "lane_violation", "failure", "progress", "comfort", "quality", "driving_score", "steps")
 
     def __init__(self, quality_term: Literal["clearance", "centering"] = "clearance"):
         super().__init__()
@@ -304,6 +307,7 @@ class ClosedLoopMetrics(Metric):
         ep = episode_summary(record)
         counted = ep["is_counted"]
         ep["quality"] = ep[self.quality_term]
+        ep["failure"] = ~ep["is_safe"]
         for name in self.SUMS:
             value = ep[name].to(torch.float64)
             setattr(self, name, getattr(self, name) + torch.where(counted & ~torch.isnan(value), value, 0.0).sum())
@@ -314,6 +318,7 @@ class ClosedLoopMetrics(Metric):
     def compute(self) -> dict[str, Tensor]:
         n = self.episodes.clamp(min=1)
         return {"closed_loop/obj_collisions": self.obj_collision, "closed_loop/lane_violations": self.lane_violation,
+                "closed_loop/failures": self.failure,
                 "closed_loop/progress": self.progress / n, "closed_loop/comfort": self.comfort / n,
                 f"closed_loop/{self.quality_term}": self.quality / self.quality_count.clamp(min=1),
                 "closed_loop/driving_score": self.driving_score / n, "closed_loop/episodes": self.episodes,
@@ -368,26 +373,62 @@ def load_eval_planner(spec: str, horizon: int = 36) -> nn.Module:
     return load_planner(spec)
 
 
+def episode_starts(scenes: list[Scene], start_frames: Tensor, per_scene: int, stride: int,
+                   span: int) -> tuple[list[Scene], Tensor]:
+    """Closed-loop episodes (Sec. "Experiments"): ``per_scene`` per scene, ``stride`` frames apart from its start
+    frame, those whose ``span`` frames fit in the scene; returns the episodes' scenes and start frames ``[E]``."""
+    episodes = [(scene, start + k * stride) for scene, start in zip(scenes, torch.as_tensor(start_frames).tolist(),
+                                                                    strict=True)
+                for k in range(per_scene) if start + k * stride + span <= scene.num_frames - 1]
+    return [scene for scene, _ in episodes], torch.tensor([start for _, start in episodes], dtype=torch.long)
+
+
+def sign_test_pvalue(n_fewer: int, n_more: int) -> float:
+    """Exact two-sided sign test (McNemar's exact test) of paired episode flips: the probability, if each flip
+    were equally likely either way, of a split at least as lopsided as ``n_fewer`` : ``n_more``."""
+    if n_fewer < 0 or n_more < 0:
+        raise ValueError(f"flip counts must be >= 0, got {n_fewer} and {n_more}")
+    n = n_fewer + n_more
+    tail = sum(math.comb(n, i) for i in range(min(n_fewer, n_more) + 1)) / 2**n
+    return min(1.0, 2.0 * tail)
+
+
 def compare_planners(planners: dict[str, nn.Module], make_world_model, scenes: list[Scene], start_frames: Tensor,
                      steps: int, scorer_config: ScorerConfig | None = None, batch_size: int = 8,
                      history_frames: int = 3, history_stride: int = 4) -> dict[str, dict[str, float]]:
-    """The closed-loop table (one row per planner) on the same scenes, each planner against a fresh world model
-    from ``make_world_model()`` (same seed: the same sessions are unfaithful for every planner)."""
+    """The closed-loop table (one row per planner) on the same episodes, each planner against a fresh world model
+    from ``make_world_model()`` (same seed: the same sessions are unfaithful for every planner).
+
+    Every planner after the first is paired with it over the episodes both drove: ``closed_loop/fewer_failures``
+    (the first failed, this one is safe), ``closed_loop/more_failures`` (the reverse) and
+    ``closed_loop/sign_test_p``, their ``sign_test_pvalue``.
+    """
     start_frames = torch.as_tensor(start_frames, dtype=torch.long)
-    rows = {}
+    rows, outcomes = {}, []
     for name, planner in planners.items():
         evaluator = ClosedLoopEvaluator(make_world_model(), steps, scorer_config, history_frames=history_frames,
                                         history_stride=history_stride)
         planner.eval()
+        counted, failed = [], []
         for lo in range(0, len(scenes), batch_size):
-            evaluator(planner, scenes[lo:lo + batch_size], start_frames[lo:lo + batch_size])
+            episode = episode_summary(evaluator(planner, scenes[lo:lo + batch_size], start_frames[lo:lo + batch_size]))
+            counted.append(episode["is_counted"].flatten())
+            failed.append(~episode["is_safe"].flatten())
         rows[name] = {k: float(v) for k, v in evaluator.metrics.compute().items()}
+        outcomes.append((name, torch.cat(counted), torch.cat(failed)))
+    _, ref_counted, ref_failed = outcomes[0]
+    for name, counted, failed in outcomes[1:]:
+        both = ref_counted & counted
+        fewer, more = int((both & ref_failed & ~failed).sum()), int((both & ~ref_failed & failed).sum())
+        rows[name] |= {"closed_loop/fewer_failures": float(fewer), "closed_loop/more_failures": float(more),
+                       "closed_loop/sign_test_p": sign_test_pvalue(fewer, more)}
     return rows
 
 
 # -------------------------------------------------------------------------------------------- tables
 #: table columns that count episodes or sessions (printed as integers; every other column with 3 decimals).
-COUNT_COLUMNS = ("obj_collisions", "lane_violations", "episodes", "failed_sessions", "videos", "unfaithful")
+COUNT_COLUMNS = ("obj_collisions", "lane_violations", "failures", "fewer_failures", "more_failures", "episodes",
+                 "failed_sessions", "videos", "unfaithful")
 
 
 def table_columns(rows: dict[str, dict[str, float]]) -> list[str]:
@@ -627,15 +668,15 @@ def action_following(avfe, scenes: list[Scene], start_frames: Tensor, camera: Ca
     return rows
 
 
-def _test_items(args: argparse.Namespace, frames: int) -> tuple[object, list[Scene], Tensor]:
-    """The DataModule of the CLI's data options and its ``closed_loop`` test scenes and start frames."""
+def _split_items(args: argparse.Namespace, frames: int) -> tuple[object, list[Scene], Tensor]:
+    """The DataModule of the CLI's data options and its ``closed_loop`` scenes and start frames of ``args.split``."""
     from datamodules import DrivingDataModule
 
     dm = DrivingDataModule(source=args.source, root=args.root, task="closed_loop", rollout_frames=frames,
                            image_height=args.image_height, image_width=args.image_width, hfov_deg=args.hfov_deg,
                            max_scenes=args.max_scenes, num_workers=0)
-    dm.setup("test")
-    dataset = dm.datasets["test"]
+    dm.setup("validate" if args.split == "val" else "test")
+    dataset = dm.datasets[args.split]
     items = [dataset[i] for i in range(len(dataset))]
     return dm, [it["scene"] for it in items], torch.tensor([it["start_frame"] for it in items])
 
@@ -643,7 +684,7 @@ def _test_items(args: argparse.Namespace, frames: int) -> tuple[object, list[Sce
 def _action_following_main(args: argparse.Namespace) -> None:
     from roxdrive.avfe import AVFE
 
-    dm, scenes, starts = _test_items(args, args.frames)
+    dm, scenes, starts = _split_items(args, args.frames)
     avfe = AVFE.from_checkpoint(args.avfe)
     rows = action_following(avfe, scenes, starts, dm.camera_config(), args.unfaithful_prob, args.frames,
                             args.chunk_frames, args.batch_size, args.seed, args.group_size)
@@ -656,7 +697,8 @@ def _action_following_main(args: argparse.Namespace) -> None:
 
 def _closed_loop_main(args: argparse.Namespace) -> None:
     steps, chunk = PRESETS[args.preset]
-    dm, scenes, starts = _test_items(args, steps * chunk)
+    dm, scenes, starts = _split_items(args, steps * chunk)
+    scenes, starts = episode_starts(scenes, starts, args.episodes_per_scene, args.episode_stride, steps * chunk)
     scorer = ScorerConfig.inhouse() if args.preset == "inhouse" else ScorerConfig.nuscenes()
     planners = {spec: load_eval_planner(spec, max(36, chunk)) for spec in args.planner}
     context = (dm.history_frames - 1) * dm.history_stride + 1
@@ -667,8 +709,9 @@ def _closed_loop_main(args: argparse.Namespace) -> None:
 
     rows = compare_planners(planners, make_world_model, scenes, starts, steps, scorer, args.batch_size,
                             dm.history_frames, dm.history_stride)
-    print(f"Closed-loop evaluation ({len(scenes)} test scenes, preset {args.preset}: {steps} steps x {chunk} frames, "
-          f"argmax, embedded world model unfaithful_prob {args.unfaithful_prob:g})")
+    print(f"Closed-loop evaluation ({len(scenes)} episodes of the {args.split} split, preset {args.preset}: {steps} "
+          f"steps x {chunk} frames, argmax, embedded world model unfaithful_prob {args.unfaithful_prob:g}; "
+          f"fewer/more_failures and sign_test_p pair each planner with {args.planner[0]})")
     print(format_table(rows, "planner"))
     if args.out:
         for path in write_table(rows, args.out, "closed_loop", "planner"):
@@ -685,7 +728,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     data.add_argument("--image-height", type=int, default=64)
     data.add_argument("--image-width", type=int, default=128)
     data.add_argument("--hfov-deg", type=float, default=100.0)
-    data.add_argument("--max-scenes", type=int, default=None, help="use the first N test scenes")
+    data.add_argument("--split", choices=("val", "test"), default="test", help="the scenes' split")
+    data.add_argument("--max-scenes", type=int, default=None, help="use the first N scenes of the split")
     data.add_argument("--batch-size", type=int, default=8)
     data.add_argument("--seed", type=int, default=0, help="seed of the world model's error draws (and AVFE noise)")
     data.add_argument("--out", default=None, help="folder for the table as .csv / .md")
@@ -704,6 +748,8 @@ def main(argv: Sequence[str] | None = None) -> None:
                     help=f"pretrain / grpo checkpoints or {CONSTANT_VELOCITY}, one table row each")
     cl.add_argument("--preset", choices=sorted(PRESETS), default="embedded", help="steps x frames per step")
     cl.add_argument("--unfaithful-prob", type=float, default=0.0, help="the embedded world model's error rate")
+    cl.add_argument("--episodes-per-scene", type=int, default=1, help="episodes per scene (the GRPO validation: 16)")
+    cl.add_argument("--episode-stride", type=int, default=12, help="frames between a scene's episode starts")
     args = parser.parse_args(argv)
     (_action_following_main if args.command == "action-following" else _closed_loop_main)(args)
 

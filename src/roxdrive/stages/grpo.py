@@ -50,7 +50,7 @@ from callbacks.hard_scene_queue import HardSceneQueue, is_hard_scene, rollout_pr
 from datamodules.batches import ClosedLoopBatch, Observation
 from roxdrive import grpo
 from roxdrive.checkpoints import CheckpointError, load_stage_checkpoint, stamp
-from roxdrive.evaluation import ClosedLoopEvaluator, RolloutRecord, rollout, rollout_pictures
+from roxdrive.evaluation import ClosedLoopEvaluator, RolloutRecord, episode_starts, rollout, rollout_pictures
 from roxdrive.losses import imitation_loss
 from roxdrive.planner import Planner, PlannerOutput, parameter_groups
 from roxdrive.scoring import ScorerConfig
@@ -655,12 +655,8 @@ class GRPOModule(L.LightningModule):
     def validation_episodes(self, batch: ClosedLoopBatch) -> tuple[list, Tensor]:
         """Scenes and start frames ``[E]`` of the validation episodes of a batch (``val_episodes_per_scene``)."""
         hp = self.hparams
-        span = hp.steps * self.evaluator.world_model.chunk_frames
-        episodes = [(scene, start + k * hp.val_episode_stride)
-                    for scene, start in zip(batch.scenes, batch.start_frame.tolist(), strict=True)
-                    for k in range(hp.val_episodes_per_scene)
-                    if start + k * hp.val_episode_stride + span <= scene.num_frames - 1]
-        return [scene for scene, _ in episodes], torch.tensor([start for _, start in episodes], dtype=torch.long)
+        return episode_starts(batch.scenes, batch.start_frame.cpu(), hp.val_episodes_per_scene, hp.val_episode_stride,
+                              hp.steps * self.evaluator.world_model.chunk_frames)
 
     def validation_step(self, batch: ClosedLoopBatch, batch_idx: int) -> None:
         scenes, starts = self.validation_episodes(batch)
