@@ -655,7 +655,7 @@ class GRPOModule(L.LightningModule):
     def validation_episodes(self, batch: ClosedLoopBatch) -> tuple[list, Tensor]:
         """Scenes and start frames ``[E]`` of the validation episodes of a batch (``val_episodes_per_scene``)."""
         hp = self.hparams
-        return episode_starts(batch.scenes, batch.start_frame.cpu(), hp.val_episodes_per_scene, hp.val_episode_stride,
+        return episode_starts(batch.scenes, batch.start_frame, hp.val_episodes_per_scene, hp.val_episode_stride,
                               hp.steps * self.evaluator.world_model.chunk_frames)
 
     def validation_step(self, batch: ClosedLoopBatch, batch_idx: int) -> None:
