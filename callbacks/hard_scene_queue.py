@@ -41,8 +41,8 @@ import torch
 import torch.distributed as dist
 from torch import Tensor
 
-from datamodules.batches import ImitationBatch
 from datamodules.driving import collate, imitation_item
+from roxdrive.batches import ImitationBatch
 from roxdrive.scenes import Scene
 from roxdrive.scoring import progress_score
 

@@ -1,6 +1,6 @@
 """The shared DrivingDataModule and its typed batches."""
 
-from datamodules.batches import ClosedLoopBatch, ImitationBatch, InverseDynamicsBatch, Observation
 from datamodules.driving import SOURCES, DrivingDataModule
+from roxdrive.batches import ClosedLoopBatch, ImitationBatch, InverseDynamicsBatch, Observation
 
 __all__ = ["SOURCES", "ClosedLoopBatch", "DrivingDataModule", "ImitationBatch", "InverseDynamicsBatch", "Observation"]

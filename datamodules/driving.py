@@ -16,8 +16,8 @@ import torch
 from PIL import Image
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
-from datamodules.batches import ClosedLoopBatch, ImitationBatch, InverseDynamicsBatch
-from roxdrive.geometry import global_to_ego_xyyaw, poses_to_tokens
+from roxdrive.batches import ClosedLoopBatch, ImitationBatch, InverseDynamicsBatch
+from roxdrive.geometry import ego_speed_accel, global_to_ego_xyyaw, poses_to_tokens
 from roxdrive.render import CameraConfig, SceneRenderer
 from roxdrive.scenes import IndexEntry, Scene, SceneError, SceneIndex
 
@@ -222,17 +222,6 @@ class WindowDataset(Dataset):
         return imitation_item(self.store, entry, t, self.dm)
 
 
-def ego_speed_accel(xyyaw: np.ndarray, t: int, rate: float) -> tuple[float, float]:
-    """Longitudinal speed (m/s) and acceleration (m/s^2) at frame t by backward differences of the log."""
-
-    def speed(k: int) -> float:
-        k = max(k, 1)
-        d = xyyaw[k, :2] - xyyaw[k - 1, :2]
-        return float(d[0] * np.cos(xyyaw[k, 2]) + d[1] * np.sin(xyyaw[k, 2])) * rate
-
-    return speed(t), (speed(t) - speed(t - 1)) * rate
-
-
 def imitation_item(store: SceneStore, entry: IndexEntry, t: int, dm: DrivingDataModule) -> dict:
     """One ``ImitationBatch`` row: history frames up to t, ego status at t, expert future and agents."""
     scene = store.scene(entry)
@@ -305,7 +294,7 @@ class DrivingDataModule(L.LightningDataModule):
             (a folder in the documented canonical format) or ``nuscenes`` (a converted nuScenes folder).
         root: dataset folder holding ``index.json`` and the ``.npz`` scenes.
         task: ``imitation`` (planner pre-training), ``inverse_dynamics`` (AVFE) or ``closed_loop``
-            (GRPO and closed-loop evaluation); the batch types are in ``datamodules.batches``.
+            (GRPO and closed-loop evaluation); the batch types are in ``roxdrive.batches``.
         batch_size: windows (or scenes, for ``closed_loop``) per batch and per device.
         num_workers: DataLoader worker processes (each keeps its own scene cache).
         cameras: camera names; scenes without images provide only the rendered ``front`` camera.

@@ -32,7 +32,7 @@ from PIL import Image, ImageDraw
 from torch import Tensor, nn
 from torchmetrics import Metric
 
-from datamodules.batches import Observation
+from roxdrive.batches import Observation
 from roxdrive.faithfulness import faithfulness_score, is_faithful
 from roxdrive.geometry import global_to_ego_xyyaw, wrap_angle
 from roxdrive.render import CATEGORY_COLORS, CameraConfig, SceneRenderer

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor
@@ -266,3 +267,14 @@ def xyyaw_to_tokens(traj: Tensor) -> Tensor:
     """9-number action tokens of a planar trajectory ``[..., T, 3]`` (z = 0, roll = pitch = 0): ``[..., T-1, 9]``."""
     _check_sequence(traj, "traj", 3, 2)
     return poses_to_tokens(xyyaw_to_se3(traj))
+
+
+def ego_speed_accel(xyyaw: np.ndarray, t: int, rate: float) -> tuple[float, float]:
+    """Longitudinal speed (m/s) and acceleration (m/s^2) at frame t by backward differences of the log."""
+
+    def speed(k: int) -> float:
+        k = max(k, 1)
+        d = xyyaw[k, :2] - xyyaw[k - 1, :2]
+        return float(d[0] * np.cos(xyyaw[k, 2]) + d[1] * np.sin(xyyaw[k, 2])) * rate
+
+    return speed(t), (speed(t) - speed(t - 1)) * rate

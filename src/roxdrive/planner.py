@@ -5,7 +5,7 @@ first paragraph: the policy pi_theta(k | s) is a distribution over trajectory ca
 Implementation Details": an anchor-selection head over a fixed anchor vocabulary plus an offset regression
 head). ``Planner.forward(obs) -> PlannerOutput(trajectories [B, K, n, 3], logits [B, K])``:
 
-* ``obs`` is a ``datamodules.batches.Observation`` or anything with its fields (an ``ImitationBatch``
+* ``obs`` is a ``roxdrive.batches.Observation`` or anything with its fields (an ``ImitationBatch``
   has them): ``frames [B, T_h, C, 3, H, W]`` in [0, 1] (oldest first, last = now), ``speed [B]`` m/s,
   ``acceleration [B]`` m/s^2, ``command [B]`` long (0 left, 1 straight, 2 right).
 * ``trajectories`` are in the ego frame of the current frame (x forward, y left; metres; yaw in rad,

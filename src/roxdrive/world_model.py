@@ -33,10 +33,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from datamodules.batches import Observation
-from datamodules.driving import ego_speed_accel
+from roxdrive.batches import Observation
 from roxdrive.geometry import (
     compose_tokens,
+    ego_speed_accel,
     ego_to_global_xyyaw,
     global_to_ego_xyyaw,
     matrix_to_rot6d,

@@ -2,7 +2,7 @@
 Evaluation", Eq. avfe_objective; Algorithm 1 line 2).
 
 ``python train.py fit --config configs/avfe.yaml`` trains on ``task: inverse_dynamics`` windows
-(:class:`datamodules.batches.InverseDynamicsBatch`) with
+(:class:`roxdrive.batches.InverseDynamicsBatch`) with
 
     L_AVFE = L_RF + lambda_geo * m(sigma) * L_geo,
 

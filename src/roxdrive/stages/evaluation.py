@@ -16,7 +16,7 @@ import lightning as L
 from lightning.pytorch.loggers import WandbLogger
 from lightning.pytorch.utilities import rank_zero_only
 
-from datamodules.batches import ClosedLoopBatch
+from roxdrive.batches import ClosedLoopBatch
 from roxdrive.evaluation import (
     PRESETS,
     ClosedLoopEvaluator,

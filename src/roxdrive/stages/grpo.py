@@ -47,8 +47,8 @@ from torch import Tensor, nn
 
 from callbacks.avfe_filter import AVFEFilter, FilterResult
 from callbacks.hard_scene_queue import HardSceneQueue, is_hard_scene, rollout_progress
-from datamodules.batches import ClosedLoopBatch, Observation
 from roxdrive import grpo
+from roxdrive.batches import ClosedLoopBatch, Observation
 from roxdrive.checkpoints import CheckpointError, load_stage_checkpoint, stamp
 from roxdrive.evaluation import ClosedLoopEvaluator, RolloutRecord, episode_starts, rollout, rollout_pictures
 from roxdrive.losses import imitation_loss

@@ -1,4 +1,5 @@
-"""Typed batches of the shared DrivingDataModule, one per task; every shape is documented here once.
+"""Typed batches of the shared DrivingDataModule, one per task, and the planner's ``Observation``; every shape is
+documented here once (the world model builds ``Observation`` rows, so these types live in ``roxdrive``).
 
 Legend (see ``roxdrive``): B windows/scenes, T frames, C cameras, H x W pixels, n future points at
 the data rate (12 Hz), A agents (padded per batch), 9 = action token (3D translation + 6D rotation).
