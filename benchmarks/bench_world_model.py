@@ -16,8 +16,8 @@ import time
 
 import torch
 
-from roxdrive.evaluation import expert_actions
 from roxdrive.render import CameraConfig
+from roxdrive.reports import expert_actions
 from roxdrive.scenes.synthetic import generate_scene
 from roxdrive.world_model import EmbeddedWorldModel
 

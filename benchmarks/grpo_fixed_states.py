@@ -23,11 +23,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from datamodules import DrivingDataModule  # noqa: E402
 from roxdrive import grpo  # noqa: E402
-from roxdrive.evaluation import RolloutRecord, rollout  # noqa: E402
+from roxdrive.checkpoints import load_planner  # noqa: E402
 from roxdrive.planner import parameter_groups  # noqa: E402
+from roxdrive.rollout import RolloutRecord, observation_rows, rollout  # noqa: E402
 from roxdrive.scoring import ScorerConfig  # noqa: E402
-from roxdrive.stages.grpo import observation_rows  # noqa: E402
-from roxdrive.stages.pretrain import load_planner  # noqa: E402
 from roxdrive.world_model import EmbeddedWorldModel  # noqa: E402
 
 STEPS, CHUNK = 4, 12  # the embedded preset: 4 decision steps x 12 frames

@@ -18,80 +18,21 @@ kept (the paper's "RL w. All Rollouts" ablation).
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from typing import NamedTuple
-
-import lightning as L
+import lightning.pytorch as pl
 import torch
 from torch import Tensor
 
 from roxdrive.avfe import AVFE
-from roxdrive.evaluation import RolloutRecord
-from roxdrive.faithfulness import faithfulness_score, low_speed_mask
-
-#: estimate_trajectory(frames [N, T, 3, H, W], generator=...) -> [N, T-1, 3] ego poses in the first frame's frame
-Estimator = Callable[..., Tensor]
+from roxdrive.faithfulness import Estimator, FilterResult, faithful_mask, judged_frames
+from roxdrive.rollout import RolloutRecord
 
 
-class FilterResult(NamedTuple):
-    """Per-rollout verdicts, each ``[B, G]``."""
-
-    is_faithful: Tensor  #: bool: kept by the filter (ineligible, or eligible with S_g <= eta)
-    is_eligible: Tensor  #: bool: AVFE-eligible (see the module docstring)
-    score: Tensor  #: float: S_g of Eq. sr; NaN where not eligible
-
-
-def avfe_eligible(consumed_generated: Tensor, commanded: Tensor, frames_executed: Tensor, frame_rate: float = 12.0,
-                  min_speed: float = 0.6) -> Tensor:
-    """AVFE eligibility of S rollouts (appendix "More Implementation Details").
-
-    Args:
-        consumed_generated: ``[S]`` bool, the policy consumed a generated frame.
-        commanded: ``[S, T, 3]`` commanded poses (x, y m; yaw rad) of the executed frames, in the ego frame of
-            the rollout start (the start pose is the origin); rows past ``frames_executed`` are ignored.
-        frames_executed: ``[S]`` long, frames each rollout executed (<= T).
-        frame_rate: Hz of the poses; min_speed: m/s the speed must stay above (paper 0.6).
-
-    Returns:
-        ``[S]`` bool; a rollout that executed no frame is not eligible.
-    """
-    if commanded.dim() != 3 or commanded.shape[-1] != 3:
-        raise ValueError(f"commanded must have shape [S, T, 3], got {list(commanded.shape)}")
-    S, T = commanded.shape[:2]
-    if consumed_generated.shape != (S,) or frames_executed.shape != (S,):
-        raise ValueError(f"consumed_generated and frames_executed must have shape [{S}], got "
-                         f"{list(consumed_generated.shape)}, {list(frames_executed.shape)}")
-    if T == 0:
-        return torch.zeros(S, dtype=torch.bool)
-    is_executed = torch.arange(T) < frames_executed[:, None]  # (S, T)
-    safe = torch.where(is_executed[..., None], commanded, torch.zeros_like(commanded))  # NaN rows -> 0
-    is_slow = low_speed_mask(safe.double(), frame_rate, min_speed) & is_executed  # (S, T)
-    return consumed_generated & (frames_executed > 0) & ~is_slow.any(-1)
-
-
-def judged_frames(frames_executed: Tensor, is_terminal: Tensor, terminal_index: Tensor, chunk_frames: int) -> Tensor:
-    """Generated frames ``[B, G]`` the AVFE judges: all executed ones, or for a terminal rollout those up to and
-    including its first terminal point (Sec. "Dense Safety-Aware Scoring": a terminal rollout "is stopped
-    immediately").
-
-    Args:
-        frames_executed: ``[B, G]`` long, generated frames after the start frame.
-        is_terminal: ``[B, G, L]`` bool, the valid terminal steps; terminal_index ``[B, G, L]`` long, the first
-            terminal point (0-based) of each step's chunk.
-        chunk_frames: frames per decision step.
-    """
-    has_terminal = is_terminal.any(-1)  # (B, G)
-    step = is_terminal.int().argmax(-1)  # (B, G) the first terminal step
-    point = terminal_index.gather(-1, step.unsqueeze(-1)).squeeze(-1)  # (B, G)
-    through_terminal = step * chunk_frames + point + 1
-    return torch.where(has_terminal, torch.minimum(frames_executed, through_terminal), frames_executed)
-
-
-class AVFEFilter(L.Callback):
+class AVFEFilter(pl.Callback):
     """Owns the frozen AVFE E_phi and eta; :meth:`filter` returns the faithful mask of a group of rollouts.
 
-    The GRPO module finds this callback in ``trainer.callbacks`` by type and calls :meth:`filter` on every
-    rollout record (Algorithm 1: "Get G using E_phi by Algorithm 2").
+    In ``setup`` it attaches itself to the GRPO module (``pl_module.avfe_filter``, a
+    ``roxdrive.faithfulness.RolloutFilter``), which calls :meth:`filter` on every rollout record (Algorithm 1:
+    "Get G using E_phi by Algorithm 2"); ``teardown`` detaches it.
 
     Args:
         checkpoint: the AVFE stage's checkpoint (``python train.py fit --config configs/avfe.yaml`` writes it);
@@ -131,14 +72,21 @@ class AVFEFilter(L.Callback):
         out.estimator = estimator
         return out
 
-    def setup(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
-        """Load the frozen AVFE (wrong-stage or missing checkpoints raise ``CheckpointError``)."""
+    def setup(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
+        """Load the frozen AVFE (wrong-stage or missing checkpoints raise ``CheckpointError``) and attach."""
+        if not hasattr(pl_module, "avfe_filter"):
+            raise ValueError(f"AVFEFilter is a callback of the GRPO stage; {type(pl_module).__name__} has no "
+                             "avfe_filter to attach to")
         self.generator = torch.Generator().manual_seed(self.seed + trainer.global_rank)
         if self.estimator is None:
             self.avfe = AVFE.from_checkpoint(self.checkpoint)
             self.estimator = self.avfe.estimate_trajectory
+        pl_module.avfe_filter = self
 
-    def on_fit_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+    def teardown(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
+        pl_module.avfe_filter = None
+
+    def on_fit_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
         """Move the AVFE to the policy's device (known only once the strategy has placed the module)."""
         if self.avfe is not None:
             self.avfe.to(pl_module.device)
@@ -147,7 +95,7 @@ class AVFEFilter(L.Callback):
         return next(self.avfe.parameters()).device if self.avfe is not None else torch.device("cpu")
 
     def filter(self, record: RolloutRecord) -> FilterResult:
-        """Faithful mask ``[B, G]`` of a rollout record (``roxdrive.evaluation.rollout`` or the tree rollout).
+        """Faithful mask ``[B, G]`` of a rollout record (``roxdrive.rollout``, either group mode).
 
         A rollout is judged on its frames up to its first terminal point (``judged_frames``): the rest of a
         terminal chunk shows the ego driving through what it hit, which no world model renders faithfully.
@@ -157,36 +105,12 @@ class AVFEFilter(L.Callback):
         return self.faithful_mask(record.video, record.commanded_from_start(), frames, record.consumed_generated,
                                   record.is_session_failed)
 
-    @torch.no_grad()
     def faithful_mask(self, video: Tensor, commanded: Tensor, frames_executed: Tensor, consumed_generated: Tensor,
                       is_session_failed: Tensor) -> FilterResult:
-        """Faithful mask of B x G rollouts (Algorithm 2).
-
-        Args:
-            video: ``[B, G, 1 + T, 3, H, W]`` front frames: the start frame, then every generated frame.
-            commanded: ``[B, G, T, 3]`` commanded poses in the ego frame of the rollout start (NaN after a stop).
-            frames_executed: ``[B, G]`` long, frames each rollout executed.
-            consumed_generated: ``[B, G]`` bool, the policy consumed a generated frame.
-            is_session_failed: ``[B, G]`` bool, the world model failed (not sent to the AVFE, not eligible).
-
-        The AVFE reads each eligible rollout's first ``1 + frames_executed`` frames (one AVFE batch per length)
-        and its estimate is compared with the commanded poses (Eq. sr).
-        """
+        """``roxdrive.faithfulness.faithful_mask`` with this filter's estimator, thresholds and noise stream."""
         if self.estimator is None:
             raise RuntimeError("AVFEFilter has no estimator: it is loaded in setup(); outside a Trainer build it "
                                "with AVFEFilter.from_estimator(...)")
-        B, G = frames_executed.shape
-        flat = lambda x: x.reshape(B * G, *x.shape[2:]).cpu()  # noqa: E731  (B, G, ...) -> (S, ...)
-        commanded, executed = flat(commanded), flat(frames_executed)
-        is_eligible = avfe_eligible(flat(consumed_generated), commanded, executed, self.frame_rate, self.min_speed)
-        is_eligible &= ~flat(is_session_failed)
-        score = torch.full((B * G,), float("nan"), dtype=torch.float64)
-        for t in torch.unique(executed[is_eligible]).tolist():  # one AVFE batch per rollout length
-            index = torch.nonzero(is_eligible & (executed == t)).flatten()
-            clip = video.reshape(B * G, *video.shape[2:])[index.to(video.device), : t + 1]  # (N, 1 + t, 3, H, W)
-            clip = clip.to(self._device())
-            estimated = self.estimator(clip, steps=self.sampler_steps, generator=self.generator)  # (N, t, 3)
-            score[index] = faithfulness_score(estimated.double().cpu(), commanded[index, :t].double())
-        is_faithful = ~is_eligible | (score <= self.eta)
-        view = lambda x: x.view(B, G)  # noqa: E731  (S,) -> (B, G)
-        return FilterResult(view(is_faithful), view(is_eligible), view(score))
+        return faithful_mask(self.estimator, video, commanded, frames_executed, consumed_generated, is_session_failed,
+                             self.eta, self.min_speed, self.frame_rate, self.sampler_steps, self.generator,
+                             self._device())

@@ -35,84 +35,13 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
-import lightning as L
-import numpy as np
-import torch
+import lightning.pytorch as pl
 import torch.distributed as dist
 from torch import Tensor
 
 from datamodules.driving import collate, imitation_item
 from roxdrive.batches import ImitationBatch
-from roxdrive.scenes import Scene
-from roxdrive.scoring import progress_score
-
-
-def rollout_progress(scenes: list[Scene], executed: Tensor, start_xyyaw: Tensor, start_frame: Tensor, valid: Tensor,
-                     e_max: float = 10.0) -> tuple[Tensor, Tensor]:
-    """Raw progress of every rollout and of the logged expert over the same frames (safety-progress criterion).
-
-    Per valid step, the rollout's raw ``q_prog`` is ``scoring.progress_score`` of its executed chunk (the
-    ungated Sec. 3.3 term: projected displacement toward the logged ego position at the chunk's end, over
-    ``e_max``), and the expert's is the same score of the log's own motion from the step's scene frame.
-
-    Args:
-        scenes: the B logged scenes.
-        executed: ``[B, G, L, chunk, 3]`` global executed poses (``RolloutRecord.executed``).
-        start_xyyaw: ``[B, G, L, 3]`` global pose each step started from; start_frame ``[B, G, L]`` its frame.
-        valid: ``[B, G, L]`` bool, the steps driven.
-        e_max: metres of progress that score 1 (the scorer's ``e_max``, paper 10 m).
-
-    Returns:
-        ``(achieved, expert)``, each ``[B, G]`` float64: the sums over the valid steps.
-    """
-    B, G, L, chunk = executed.shape[:4]
-    if len(scenes) != B or start_xyyaw.shape != (B, G, L, 3) or start_frame.shape != (B, G, L) \
-            or valid.shape != (B, G, L):
-        raise ValueError(f"rollout_progress: {len(scenes)} scenes, executed {list(executed.shape)}, start_xyyaw "
-                         f"{list(start_xyyaw.shape)}, start_frame {list(start_frame.shape)}, valid "
-                         f"{list(valid.shape)} do not describe the same [B, G, L] rollouts")
-    achieved = torch.zeros(B, G, dtype=torch.float64)
-    expert = torch.zeros(B, G, dtype=torch.float64)
-    for b, scene in enumerate(scenes):
-        log_xy = scene.ego_xyyaw()[:, :2]
-        last = scene.num_frames - 1
-        frame = start_frame[b].clamp(0, last).numpy()  # (G, L)
-        end_xy = log_xy[np.minimum(frame + chunk, last)]  # (G, L, 2) the scorer's expert endpoint
-        final = torch.nan_to_num(executed[b, :, :, -1, :2].double()).numpy()  # (G, L, 2)
-        start = torch.nan_to_num(start_xyyaw[b, ..., :2].double()).numpy()
-        mask = valid[b].numpy()
-        achieved[b] = torch.from_numpy(np.where(mask, progress_score(final, start, end_xy, e_max), 0.0).sum(-1))
-        expert[b] = torch.from_numpy(np.where(mask, progress_score(end_xy, log_xy[frame], end_xy, e_max), 0.0).sum(-1))
-    return achieved, expert
-
-
-def is_hard_scene(is_terminal: Tensor, achieved: Tensor, expert: Tensor, ran: Tensor,
-                  min_progress_ratio: float = 0.5) -> Tensor:
-    """Admission rule: no rollout that ran meets the safety-progress criterion (see the module docstring).
-
-    Args:
-        is_terminal: ``[B, G]`` bool, the rollout hit a terminal event (raw collision or boundary contact).
-        achieved: ``[B, G]`` the rollout's raw progress, expert: ``[B, G]`` the log's over the same frames
-            (``rollout_progress``).
-        ran: ``[B, G]`` bool, the rollouts that ran (world-model session not failed, not a duplicate leaf).
-        min_progress_ratio: the share of the expert's progress a successful rollout needs.
-
-    Returns:
-        ``[B]`` bool, the scenes to queue.
-    """
-    if not (is_terminal.shape == achieved.shape == expert.shape == ran.shape) or is_terminal.dim() != 2:
-        raise ValueError(f"is_terminal, achieved, expert and ran must share a [B, G] shape, got "
-                         f"{list(is_terminal.shape)}, {list(achieved.shape)}, {list(expert.shape)}, {list(ran.shape)}")
-    is_success = ran & ~is_terminal & (achieved >= min_progress_ratio * expert)  # (B, G)
-    return ran.any(-1) & ~is_success.any(-1)
-
-
-def rank_entries(queues: list[list], rank: int, world_size: int) -> list:
-    """The saved queue entries rank ``rank`` of ``world_size`` resumes with: ``queues[rank]`` when the run had as
-    many ranks, else every saved entry (rank-major order) dealt out round-robin."""
-    if len(queues) == world_size:
-        return list(queues[rank])
-    return [entry for queue in queues for entry in queue][rank::world_size]
+from roxdrive.grpo import rank_entries, revision_frames
 
 
 @dataclass(frozen=True)
@@ -123,8 +52,9 @@ class HardScene:
     start_frame: int
 
 
-class HardSceneQueue(L.Callback):
-    """The hard-scene queue D_hard and its revision schedule; the GRPO module finds it by type.
+class HardSceneQueue(pl.Callback):
+    """The hard-scene queue D_hard and its revision schedule (a ``roxdrive.grpo.HardSceneReplay``); in ``setup``
+    it attaches itself to the GRPO module (``pl_module.hard_queue``), ``teardown`` detaches it.
 
     Args:
         size: queue slots (paper 4).
@@ -158,6 +88,15 @@ class HardSceneQueue(L.Callback):
     def __len__(self) -> int:
         return len(self.queue)
 
+    def setup(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
+        if not hasattr(pl_module, "hard_queue"):
+            raise ValueError(f"HardSceneQueue is a callback of the GRPO stage; {type(pl_module).__name__} has no "
+                             "hard_queue to attach to")
+        pl_module.hard_queue = self
+
+    def teardown(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
+        pl_module.hard_queue = None
+
     def admit(self, scene_id: list[str], start_frame: Tensor, is_hard: Tensor) -> int:
         """Queue the scenes flagged ``is_hard [B]``; returns how many entered (duplicates do not)."""
         entered = 0
@@ -177,8 +116,8 @@ class HardSceneQueue(L.Callback):
                         future_frames: int) -> list[int]:
         """Logged decision frames revised for one hard scene: ``start + l * decision_frames`` for
         ``l < max_steps_per_scene`` with ``before`` history frames and ``future_frames`` expert frames."""
-        frames = [start_frame + step * decision_frames for step in range(self.max_steps_per_scene)]
-        return [t for t in frames if t - before >= 0 and t + future_frames <= num_frames - 1]
+        return revision_frames(start_frame, num_frames, decision_frames, before, future_frames,
+                               self.max_steps_per_scene)
 
     def pop_batch(self, datamodule: Any, decision_frames: int) -> ImitationBatch | None:
         """Empty the queue into one imitation batch of logged states (None when there is nothing to revise).

@@ -5,17 +5,10 @@ import pytest
 import torch
 from factories import RATE, arc_scene
 
-from callbacks import (
-    AVFEFilter,
-    HardScene,
-    HardSceneQueue,
-    avfe_eligible,
-    is_hard_scene,
-    judged_frames,
-    rollout_progress,
-)
-from callbacks.hard_scene_queue import rank_entries
+from callbacks import AVFEFilter, HardScene, HardSceneQueue
 from datamodules import DrivingDataModule, ImitationBatch
+from roxdrive.faithfulness import avfe_eligible, judged_frames
+from roxdrive.grpo import is_hard_scene, rank_entries, rollout_progress
 from roxdrive.scenes import write_index, write_scene
 
 

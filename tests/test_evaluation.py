@@ -13,29 +13,28 @@ from torch import nn
 
 from datamodules import DrivingDataModule
 from roxdrive.avfe import AVFE, InverseDynamicsVelocityField
-from roxdrive.checkpoints import CheckpointError, stamp
+from roxdrive.checkpoints import CheckpointError, planner_meta, stamp
 from roxdrive.evaluation import (
     ClosedLoopEvaluator,
     ClosedLoopMetrics,
-    RolloutRecord,
-    action_following,
-    action_following_row,
     compare_planners,
-    draw_bev,
     episode_starts,
     episode_summary,
-    format_table,
-    main,
-    rollout,
-    rollout_pictures,
-    select_candidates,
     sign_test_pvalue,
-    trajectory_errors,
 )
 from roxdrive.planner import CameraPlanner, ConstantVelocityPlanner, PlannerOutput
+from roxdrive.reports import (
+    action_following,
+    action_following_row,
+    draw_bev,
+    format_table,
+    main,
+    rollout_pictures,
+    trajectory_errors,
+)
+from roxdrive.rollout import RolloutRecord, rollout, select_candidates
 from roxdrive.scenes import write_index, write_scene
 from roxdrive.stages.evaluation import ClosedLoopEvalModule
-from roxdrive.stages.pretrain import planner_meta
 from roxdrive.vocabulary import Vocabulary
 from roxdrive.world_model import EmbeddedWorldModel
 

@@ -9,7 +9,7 @@ import torch
 from closed_loop_scenes import TINY_CAMERA
 from grpo_world import CHUNK, REPO, STEPS, N, make_world
 
-from roxdrive.stages.pretrain import load_planner
+from roxdrive.checkpoints import load_planner
 
 
 @pytest.fixture(scope="module")

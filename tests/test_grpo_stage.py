@@ -11,11 +11,12 @@ from grpo_world import CHUNK, STEPS, N, anchors, datamodule, make_world
 from lightning.pytorch.callbacks import Callback, ModelCheckpoint
 
 from callbacks import AVFEFilter, HardScene, HardSceneQueue
-from roxdrive.checkpoints import CheckpointError
+from roxdrive.checkpoints import CheckpointError, load_planner
 from roxdrive.planner import CameraPlanner
+from roxdrive.rollout import tree_rollout
 from roxdrive.scoring import ScorerConfig
-from roxdrive.stages.grpo import GRPOModule, Timer, tree_rollout
-from roxdrive.stages.pretrain import load_planner
+from roxdrive.stages.grpo import GRPOModule
+from roxdrive.timing import Timer
 from roxdrive.vocabulary import VocabularyError, save_vocabulary
 from roxdrive.world_model import EmbeddedWorldModel
 

@@ -12,7 +12,7 @@ from jsonargparse import ArgumentParser
 from torch import nn
 
 from datamodules import DrivingDataModule
-from roxdrive.checkpoints import CheckpointError, stamp
+from roxdrive.checkpoints import CheckpointError, load_planner, planner_meta, same_anchors, stamp
 from roxdrive.losses import expert_matched_index, imitation_loss, trajectory_l1
 from roxdrive.planner import (
     CameraPlanner,
@@ -24,7 +24,7 @@ from roxdrive.planner import (
 )
 from roxdrive.scenes import write_index, write_scene
 from roxdrive.scenes.synthetic import generate_dataset
-from roxdrive.stages.pretrain import PlannerPretrainModule, load_planner, planner_meta, same_anchors
+from roxdrive.stages.pretrain import PlannerPretrainModule
 from roxdrive.vocabulary import (
     Vocabulary,
     VocabularyError,

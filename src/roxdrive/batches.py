@@ -8,11 +8,27 @@ All trajectories are in the ego frame of the window's current frame (x forward, 
 
 from __future__ import annotations
 
+import importlib
 from dataclasses import dataclass, fields
+from typing import Any
 
 import torch
 
 from roxdrive.scenes import Scene
+
+#: the DataModule the command-line tools build (``python -m roxdrive.evaluation``, ``python -m roxdrive.vocabulary``),
+#: named by class path as in the stage configs: ``datamodules`` imports ``roxdrive``, never the reverse.
+DATAMODULE = "datamodules.DrivingDataModule"
+
+
+def build_datamodule(class_path: str = DATAMODULE, **init_args: Any) -> Any:
+    """The DataModule ``class_path`` (``package.module.Class``) built with ``init_args``."""
+    module, _, name = class_path.rpartition(".")
+    try:
+        cls = getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError, ValueError) as err:
+        raise ValueError(f"DataModule class path {class_path!r} does not name a class ({err})") from err
+    return cls(**init_args)
 
 
 class _Movable:

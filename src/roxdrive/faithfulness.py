@@ -13,12 +13,16 @@ on the commanded trajectory from ``origin``:
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from collections.abc import Callable
+from typing import TYPE_CHECKING, NamedTuple, Protocol
 
 import torch
 from torch import Tensor
 
 from roxdrive.geometry import wrap_angle
+
+if TYPE_CHECKING:
+    from roxdrive.rollout import RolloutRecord
 
 
 class FaithfulnessTerms(NamedTuple):
@@ -146,3 +150,106 @@ def suppress_low_speed(
     xy = start[..., :2] + torch.cumsum(step * moving.unsqueeze(-1), dim=-2)
     yaw = wrap_angle(start[..., 2] + torch.cumsum(dyaw * moving, dim=-1))
     return torch.cat([xy, yaw.unsqueeze(-1)], dim=-1)
+
+
+# ------------------------------------------------------------------------------- the rollout filter
+#: estimate_trajectory(frames [N, T, 3, H, W], generator=...) -> [N, T-1, 3] ego poses in the first frame's frame
+Estimator = Callable[..., Tensor]
+
+
+class FilterResult(NamedTuple):
+    """Per-rollout verdicts, each ``[B, G]``."""
+
+    is_faithful: Tensor  #: bool: kept by the filter (ineligible, or eligible with S_g <= eta)
+    is_eligible: Tensor  #: bool: AVFE-eligible (see the module docstring)
+    score: Tensor  #: float: S_g of Eq. sr; NaN where not eligible
+
+
+def avfe_eligible(consumed_generated: Tensor, commanded: Tensor, frames_executed: Tensor, frame_rate: float = 12.0,
+                  min_speed: float = 0.6) -> Tensor:
+    """AVFE eligibility of S rollouts (appendix "More Implementation Details").
+
+    Args:
+        consumed_generated: ``[S]`` bool, the policy consumed a generated frame.
+        commanded: ``[S, T, 3]`` commanded poses (x, y m; yaw rad) of the executed frames, in the ego frame of
+            the rollout start (the start pose is the origin); rows past ``frames_executed`` are ignored.
+        frames_executed: ``[S]`` long, frames each rollout executed (<= T).
+        frame_rate: Hz of the poses; min_speed: m/s the speed must stay above (paper 0.6).
+
+    Returns:
+        ``[S]`` bool; a rollout that executed no frame is not eligible.
+    """
+    if commanded.dim() != 3 or commanded.shape[-1] != 3:
+        raise ValueError(f"commanded must have shape [S, T, 3], got {list(commanded.shape)}")
+    S, T = commanded.shape[:2]
+    if consumed_generated.shape != (S,) or frames_executed.shape != (S,):
+        raise ValueError(f"consumed_generated and frames_executed must have shape [{S}], got "
+                         f"{list(consumed_generated.shape)}, {list(frames_executed.shape)}")
+    if T == 0:
+        return torch.zeros(S, dtype=torch.bool)
+    is_executed = torch.arange(T) < frames_executed[:, None]  # (S, T)
+    safe = torch.where(is_executed[..., None], commanded, torch.zeros_like(commanded))  # NaN rows -> 0
+    is_slow = low_speed_mask(safe.double(), frame_rate, min_speed) & is_executed  # (S, T)
+    return consumed_generated & (frames_executed > 0) & ~is_slow.any(-1)
+
+
+def judged_frames(frames_executed: Tensor, is_terminal: Tensor, terminal_index: Tensor, chunk_frames: int) -> Tensor:
+    """Generated frames ``[B, G]`` the AVFE judges: all executed ones, or for a terminal rollout those up to and
+    including its first terminal point (Sec. "Dense Safety-Aware Scoring": a terminal rollout "is stopped
+    immediately").
+
+    Args:
+        frames_executed: ``[B, G]`` long, generated frames after the start frame.
+        is_terminal: ``[B, G, L]`` bool, the valid terminal steps; terminal_index ``[B, G, L]`` long, the first
+            terminal point (0-based) of each step's chunk.
+        chunk_frames: frames per decision step.
+    """
+    has_terminal = is_terminal.any(-1)  # (B, G)
+    step = is_terminal.int().argmax(-1)  # (B, G) the first terminal step
+    point = terminal_index.gather(-1, step.unsqueeze(-1)).squeeze(-1)  # (B, G)
+    through_terminal = step * chunk_frames + point + 1
+    return torch.where(has_terminal, torch.minimum(frames_executed, through_terminal), frames_executed)
+
+
+@torch.no_grad()
+def faithful_mask(estimator: Estimator, video: Tensor, commanded: Tensor, frames_executed: Tensor,
+                  consumed_generated: Tensor, is_session_failed: Tensor, eta: float = 0.75, min_speed: float = 0.6,
+                  frame_rate: float = 12.0, sampler_steps: int = 10, generator: torch.Generator | None = None,
+                  device: torch.device | str = "cpu") -> FilterResult:
+    """Faithful mask of B x G rollouts (Algorithm 2): eligible rollouts are kept iff S_g <= ``eta`` (Eq. 22),
+    ineligible ones (``avfe_eligible``) are kept, failed sessions are neither judged nor eligible.
+
+    Args:
+        estimator: ``AVFE.estimate_trajectory`` (or a stand-in), run on ``device`` with ``sampler_steps`` Euler
+            steps and ``generator``.
+        video: ``[B, G, 1 + T, 3, H, W]`` front frames: the start frame, then every generated frame.
+        commanded: ``[B, G, T, 3]`` commanded poses in the ego frame of the rollout start (NaN after a stop).
+        frames_executed: ``[B, G]`` long, frames each rollout executed (``judged_frames``).
+        consumed_generated: ``[B, G]`` bool, the policy consumed a generated frame.
+        is_session_failed: ``[B, G]`` bool, the world model failed (not sent to the AVFE, not eligible).
+
+    The estimator reads each eligible rollout's first ``1 + frames_executed`` frames (one batch per length)
+    and its estimate is compared with the commanded poses (``faithfulness_score``).
+    """
+    B, G = frames_executed.shape
+    flat = lambda x: x.reshape(B * G, *x.shape[2:]).cpu()  # noqa: E731  (B, G, ...) -> (S, ...)
+    commanded, executed = flat(commanded), flat(frames_executed)
+    is_eligible = avfe_eligible(flat(consumed_generated), commanded, executed, frame_rate, min_speed)
+    is_eligible &= ~flat(is_session_failed)
+    score = torch.full((B * G,), float("nan"), dtype=torch.float64)
+    for t in torch.unique(executed[is_eligible]).tolist():  # one estimator batch per rollout length
+        index = torch.nonzero(is_eligible & (executed == t)).flatten()
+        clip = video.reshape(B * G, *video.shape[2:])[index.to(video.device), : t + 1]  # (N, 1 + t, 3, H, W)
+        estimated = estimator(clip.to(device), steps=sampler_steps, generator=generator)  # (N, t, 3)
+        score[index] = faithfulness_score(estimated.double().cpu(), commanded[index, :t].double())
+    is_faithful = ~is_eligible | (score <= eta)
+    view = lambda x: x.view(B, G)  # noqa: E731  (S,) -> (B, G)
+    return FilterResult(view(is_faithful), view(is_eligible), view(score))
+
+
+class RolloutFilter(Protocol):
+    """What the GRPO stage asks of its rollout filter (Algorithm 1 line 14; ``callbacks.AVFEFilter``)."""
+
+    def filter(self, record: RolloutRecord) -> FilterResult:
+        """Faithful mask ``[B, G]`` of a rollout record."""
+        ...

@@ -11,10 +11,14 @@ session failed). Every function is pure torch and differentiable where a gradien
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple, Protocol
 
+import numpy as np
 import torch
 from torch import Tensor
+
+from roxdrive.scenes import Scene
+from roxdrive.scoring import progress_score
 
 
 def _check_mask(mask: Tensor, name: str, shape: torch.Size) -> None:
@@ -191,3 +195,103 @@ def total_loss(cl_grpo: Tensor, kl: Tensor, entropy: Tensor, beta: float = 0.4, 
     if beta < 0 or lam < 0:
         raise ValueError(f"beta and lam must be >= 0, got {beta}, {lam}")
     return cl_grpo + beta * kl - lam * entropy
+
+
+# ------------------------------------------------------------------------------- hard-scene revision
+def rollout_progress(scenes: list[Scene], executed: Tensor, start_xyyaw: Tensor, start_frame: Tensor, valid: Tensor,
+                     e_max: float = 10.0) -> tuple[Tensor, Tensor]:
+    """Raw progress of every rollout and of the logged expert over the same frames (safety-progress criterion).
+
+    Per valid step, the rollout's raw ``q_prog`` is ``scoring.progress_score`` of its executed chunk (the
+    ungated Sec. 3.3 term: projected displacement toward the logged ego position at the chunk's end, over
+    ``e_max``), and the expert's is the same score of the log's own motion from the step's scene frame.
+
+    Args:
+        scenes: the B logged scenes.
+        executed: ``[B, G, L, chunk, 3]`` global executed poses (``RolloutRecord.executed``).
+        start_xyyaw: ``[B, G, L, 3]`` global pose each step started from; start_frame ``[B, G, L]`` its frame.
+        valid: ``[B, G, L]`` bool, the steps driven.
+        e_max: metres of progress that score 1 (the scorer's ``e_max``, paper 10 m).
+
+    Returns:
+        ``(achieved, expert)``, each ``[B, G]`` float64: the sums over the valid steps.
+    """
+    B, G, L, chunk = executed.shape[:4]
+    if len(scenes) != B or start_xyyaw.shape != (B, G, L, 3) or start_frame.shape != (B, G, L) \
+            or valid.shape != (B, G, L):
+        raise ValueError(f"rollout_progress: {len(scenes)} scenes, executed {list(executed.shape)}, start_xyyaw "
+                         f"{list(start_xyyaw.shape)}, start_frame {list(start_frame.shape)}, valid "
+                         f"{list(valid.shape)} do not describe the same [B, G, L] rollouts")
+    achieved = torch.zeros(B, G, dtype=torch.float64)
+    expert = torch.zeros(B, G, dtype=torch.float64)
+    for b, scene in enumerate(scenes):
+        log_xy = scene.ego_xyyaw()[:, :2]
+        last = scene.num_frames - 1
+        frame = start_frame[b].clamp(0, last).numpy()  # (G, L)
+        end_xy = log_xy[np.minimum(frame + chunk, last)]  # (G, L, 2) the scorer's expert endpoint
+        final = torch.nan_to_num(executed[b, :, :, -1, :2].double()).numpy()  # (G, L, 2)
+        start = torch.nan_to_num(start_xyyaw[b, ..., :2].double()).numpy()
+        mask = valid[b].numpy()
+        achieved[b] = torch.from_numpy(np.where(mask, progress_score(final, start, end_xy, e_max), 0.0).sum(-1))
+        expert[b] = torch.from_numpy(np.where(mask, progress_score(end_xy, log_xy[frame], end_xy, e_max), 0.0).sum(-1))
+    return achieved, expert
+
+
+def is_hard_scene(is_terminal: Tensor, achieved: Tensor, expert: Tensor, ran: Tensor,
+                  min_progress_ratio: float = 0.5) -> Tensor:
+    """Admission rule: no rollout that ran meets the safety-progress criterion (see the module docstring).
+
+    Args:
+        is_terminal: ``[B, G]`` bool, the rollout hit a terminal event (raw collision or boundary contact).
+        achieved: ``[B, G]`` the rollout's raw progress, expert: ``[B, G]`` the log's over the same frames
+            (``rollout_progress``).
+        ran: ``[B, G]`` bool, the rollouts that ran (world-model session not failed, not a duplicate leaf).
+        min_progress_ratio: the share of the expert's progress a successful rollout needs.
+
+    Returns:
+        ``[B]`` bool, the scenes to queue.
+    """
+    if not (is_terminal.shape == achieved.shape == expert.shape == ran.shape) or is_terminal.dim() != 2:
+        raise ValueError(f"is_terminal, achieved, expert and ran must share a [B, G] shape, got "
+                         f"{list(is_terminal.shape)}, {list(achieved.shape)}, {list(expert.shape)}, {list(ran.shape)}")
+    is_success = ran & ~is_terminal & (achieved >= min_progress_ratio * expert)  # (B, G)
+    return ran.any(-1) & ~is_success.any(-1)
+
+
+def rank_entries(queues: list[list], rank: int, world_size: int) -> list:
+    """The saved queue entries rank ``rank`` of ``world_size`` resumes with: ``queues[rank]`` when the run had as
+    many ranks, else every saved entry (rank-major order) dealt out round-robin."""
+    if len(queues) == world_size:
+        return list(queues[rank])
+    return [entry for queue in queues for entry in queue][rank::world_size]
+
+
+def revision_frames(start_frame: int, num_frames: int, decision_frames: int, before: int, future_frames: int,
+                    max_steps: int) -> list[int]:
+    """Logged decision frames revised for one hard scene (Eq. 12): ``start + l * decision_frames`` for
+    ``l < max_steps`` with ``before`` history frames and ``future_frames`` expert frames inside the scene."""
+    frames = [start_frame + step * decision_frames for step in range(max_steps)]
+    return [t for t in frames if t - before >= 0 and t + future_frames <= num_frames - 1]
+
+
+class HardSceneReplay(Protocol):
+    """What the GRPO stage asks of its hard-scene queue D_hard (Algorithm 1 lines 16-19;
+    ``callbacks.HardSceneQueue``)."""
+
+    alpha: float  #: weight of L_hard (Eq. 4)
+    gradient_clip: float  #: gradient-norm clipping of the revision gradient
+    min_progress_ratio: float  #: the safety-progress criterion's share of the expert's progress
+
+    def __len__(self) -> int: ...
+
+    def admit(self, scene_id: list[str], start_frame: Tensor, is_hard: Tensor) -> int:
+        """Queue the scenes flagged ``is_hard [B]``; how many entered."""
+        ...
+
+    def is_due(self, update: int) -> bool:
+        """Whether update ``update`` (1-based) revises."""
+        ...
+
+    def pop_batch(self, datamodule: Any, decision_frames: int) -> Any:
+        """Empty the queue into one ``ImitationBatch`` of logged states (None when there is nothing)."""
+        ...

@@ -30,6 +30,8 @@ import torch
 import yaml
 from sklearn.cluster import KMeans
 
+from roxdrive.batches import DATAMODULE, build_datamodule
+
 
 class VocabularyError(ValueError):
     """A vocabulary file is missing, malformed, or does not match the data (frame rate, horizon, K)."""
@@ -131,18 +133,18 @@ def load_vocabulary(path: str | os.PathLike, frame_rate: float, horizon_frames: 
 
 def datamodule_from(data: str | os.PathLike):
     """A ``DrivingDataModule`` (task ``imitation``) from a stage YAML, a DataModule YAML, or a dataset folder."""
-    from datamodules import DrivingDataModule
-
     data = Path(data)
     if data.is_dir():
-        return DrivingDataModule(source="scenes", root=str(data), task="imitation")
+        return build_datamodule(source="scenes", root=str(data), task="imitation")
     if not data.is_file():
         raise ValueError(f"--data {data}: neither a YAML file nor a dataset folder")
     config = yaml.safe_load(data.read_text()) or {}
     block = config.get("data", config)
-    init_args = dict(block.get("init_args", block) if isinstance(block, dict) else {})
+    block = block if isinstance(block, dict) else {}
+    init_args = dict(block.get("init_args", block))
     init_args["task"] = "imitation"
-    return DrivingDataModule(**init_args)
+    init_args.pop("class_path", None)
+    return build_datamodule(block.get("class_path", DATAMODULE), **init_args)
 
 
 def build_from_datamodule(dm, k: int, out: str | os.PathLike, seed: int = 0, n_init: int = 4) -> Vocabulary:

@@ -33,7 +33,7 @@ class ClosedLoopEvalModule(L.LightningModule):
     """Evaluates one planner in closed loop against a world model on the DataModule's ``closed_loop`` test split.
 
     Args:
-        planner: a ``pretrain`` or ``grpo`` stage checkpoint (rebuilt with ``roxdrive.stages.pretrain.load_planner``)
+        planner: a ``pretrain`` or ``grpo`` stage checkpoint (rebuilt with ``roxdrive.checkpoints.load_planner``)
             or ``constant_velocity`` for the ``ConstantVelocityPlanner`` baseline.
         preset: ``embedded`` (4 steps x 12 frames = 4 s, the default), ``nuscenes`` (2 x 24) or ``inhouse``
             (10 x 8); sets ``steps`` and ``chunk_frames`` unless those are given.

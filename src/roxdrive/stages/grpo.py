@@ -31,184 +31,48 @@ from __future__ import annotations
 
 import copy
 import random
-import time
-from collections import defaultdict
-from collections.abc import Iterator
-from contextlib import contextmanager
-from dataclasses import fields, replace
+from dataclasses import dataclass
 from typing import Any, Literal
 
-import lightning as L
+import lightning.pytorch as pl
 import numpy as np
 import torch
 from lightning.pytorch.loggers import WandbLogger
-from lightning.pytorch.utilities import rank_zero_info
 from torch import Tensor, nn
 
-from callbacks.avfe_filter import AVFEFilter, FilterResult
-from callbacks.hard_scene_queue import HardSceneQueue, is_hard_scene, rollout_progress
 from roxdrive import grpo
-from roxdrive.batches import ClosedLoopBatch, Observation
-from roxdrive.checkpoints import CheckpointError, load_stage_checkpoint, stamp
-from roxdrive.evaluation import ClosedLoopEvaluator, RolloutRecord, episode_starts, rollout, rollout_pictures
+from roxdrive.batches import ClosedLoopBatch
+from roxdrive.checkpoints import CheckpointError, load_planner, load_stage_checkpoint, same_anchors, stamp
+from roxdrive.evaluation import ClosedLoopEvaluator, episode_starts
+from roxdrive.faithfulness import FilterResult, RolloutFilter
 from roxdrive.losses import imitation_loss
-from roxdrive.planner import Planner, PlannerOutput, parameter_groups
+from roxdrive.planner import Planner, parameter_groups
+from roxdrive.reports import rollout_pictures
+from roxdrive.rollout import RolloutRecord, group_rollout, observation_rows
 from roxdrive.scoring import ScorerConfig
-from roxdrive.stages.pretrain import load_planner, same_anchors
+from roxdrive.timing import Timer
 from roxdrive.vocabulary import VocabularyError
-from roxdrive.world_model import EmbeddedWorldModel, Sessions, SessionWorldModel
+from roxdrive.world_model import EmbeddedWorldModel, SessionWorldModel
 
 #: state_dict prefixes that are never saved: pi_ref is rebuilt from ``planner_checkpoint``, a world model that is an
 #: ``nn.Module`` from its own config.
 FROZEN_PREFIXES = ("reference.", "world_model.", "val_world_model.")
-#: Timer sections, in the order the closing summary prints them: ``rollout`` is the sum of the first three,
-#: ``update`` (all of ``training_step``) the sum of ``rollout`` to ``backward``; ``framework`` is the rest of a
-#: training iteration (Lightning hooks, logging, checkpointing), ``data`` the loader's time between iterations.
-TIME_SECTIONS = ("world_model", "rollout_policy", "rollout_scoring_and_glue", "rollout", "avfe", "policy",
-                 "revision", "backward", "update", "framework", "data", "validation")
 
 
-# ------------------------------------------------------------------------------------------ timing
-class Timer:
-    """Wall-clock seconds per named section, accumulated until ``pop``."""
+@dataclass
+class UpdateResult:
+    """Everything one RL update produced, for the per-update log (shapes: B scenes, G group members)."""
 
-    def __init__(self):
-        self.seconds: dict[str, float] = defaultdict(float)
-
-    @contextmanager
-    def section(self, name: str) -> Iterator[None]:
-        start = time.perf_counter()
-        try:
-            yield
-        finally:
-            self.seconds[name] += time.perf_counter() - start
-
-    def pop(self) -> dict[str, float]:
-        out, self.seconds = dict(self.seconds), defaultdict(float)
-        return out
-
-
-class _TimedPlanner(nn.Module):
-    """The planner, with its forward time counted as ``rollout_policy``."""
-
-    def __init__(self, planner: nn.Module, timer: Timer):
-        super().__init__()
-        self.planner, self.timer = planner, timer
-
-    def forward(self, obs: Any) -> PlannerOutput:
-        with self.timer.section("rollout_policy"):
-            return self.planner(obs)
-
-
-class _TimedWorldModel:
-    """A world model with its ``reset`` / ``step`` time counted as ``world_model``; keeps the last step's sessions
-    and, when ``fork_from`` is given, opens its sessions by forking those instead of resetting (tree mode)."""
-
-    def __init__(self, base: Any, timer: Timer, fork_from: Sessions | None = None, repeats: int = 1):
-        self.base, self.timer, self.fork_from, self.repeats = base, timer, fork_from, repeats
-        self.frame_rate, self.chunk_frames, self.cameras = base.frame_rate, base.chunk_frames, base.cameras
-        self.last_sessions: Sessions | None = None
-
-    def reset(self, scenes, start_frames, group_size) -> Sessions:
-        if self.fork_from is not None:
-            return fork_sessions(self.fork_from, self.repeats)
-        with self.timer.section("world_model"):
-            return self.base.reset(scenes, start_frames, group_size)
-
-    def step(self, sessions: Sessions, actions: Tensor):
-        with self.timer.section("world_model"):
-            result = self.base.step(sessions, actions)
-        self.last_sessions = result.sessions
-        return result
-
-
-def observation_rows(obs: Observation, rows: Tensor) -> Observation:
-    """The observations of ``rows [N]`` (long indices) of ``obs``."""
-    index = rows.to(obs.frames.device)
-    return Observation(frames=obs.frames[index], speed=obs.speed[index], acceleration=obs.acceleration[index],
-                       command=obs.command[index], scene_id=[obs.scene_id[i] for i in rows.tolist()])
-
-
-# ------------------------------------------------------------------------------------- tree rollout
-def fork_sessions(sessions: Sessions, repeats: int) -> Sessions:
-    """Each session copied ``repeats`` times, copies adjacent (session s -> rows s * repeats ... ), so a scene's
-    ``group_size`` becomes ``group_size * repeats``; every per-session tensor, list and state entry is copied."""
-    S = len(sessions)
-
-    def rep(value: Any) -> Any:
-        if isinstance(value, Tensor) and value.dim() > 0 and value.shape[0] == S:
-            return value.repeat_interleave(repeats, dim=0)
-        if isinstance(value, list) and len(value) == S and value is not sessions.scenes:
-            return [v for v in value for _ in range(repeats)]
-        return value
-
-    changes = {f.name: rep(getattr(sessions, f.name)) for f in fields(sessions)
-               if f.name not in ("scenes", "group_size", "state")}
-    return replace(sessions, **changes, group_size=sessions.group_size * repeats,
-                   state={k: rep(v) for k, v in sessions.state.items()})
-
-
-class _EnumeratingPlanner(nn.Module):
-    """Tree mode: rows come in blocks of ``branches`` copies of one state; the planner runs once per block and
-    row j of a block is forced (one-hot logits, taken by ``argmax``) onto the j-th of ``branches`` distinct
-    candidates drawn without replacement from softmax(z / temperature) of that state (Gumbel top-k)."""
-
-    def __init__(self, planner: nn.Module, branches: int, temperature: float, generator: torch.Generator):
-        super().__init__()
-        self.planner, self.branches, self.temperature, self.generator = planner, branches, temperature, generator
-
-    def forward(self, obs: Observation) -> PlannerOutput:
-        parents = torch.arange(0, len(obs.speed), self.branches)  # (P,) the first row of each block
-        out = self.planner(observation_rows(obs, parents))
-        logits = out.logits.detach().float().cpu() / self.temperature  # (P, K)
-        gumbel = -torch.log(-torch.log(torch.rand(logits.shape, generator=self.generator).clamp_min(1e-20)))
-        chosen = (logits + gumbel).topk(self.branches, dim=-1).indices.flatten()  # (S,) row p*b+j -> j-th draw
-        forced = torch.full((len(chosen), logits.shape[1]), -1e9).scatter_(1, chosen[:, None], 0.0)
-        trajectories = out.trajectories.repeat_interleave(self.branches, dim=0)  # (S, K, n, 3)
-        return PlannerOutput(trajectories=trajectories, logits=forced.to(out.logits.device))
-
-
-def tree_rollout(planner: nn.Module, world_model: Any, scenes: list, start_frames: Tensor, branches: int,
-                 steps: int, scorer_config: ScorerConfig, temperature: float, generator: torch.Generator,
-                 history_frames: int, history_stride: int, timer: Timer) -> tuple[RolloutRecord, Tensor, Tensor]:
-    """Tree-mode rollout: ``steps`` stages of one decision step, each expanding every session ``branches``
-    ways (see the module docstring). Built from ``roxdrive.evaluation.rollout`` stage by stage.
-
-    Returns ``(record, is_absent [B, b^L], state_of [B, b^L, L])``: the record over the b^L leaves (leaf g's
-    stage-l step is its stage-l ancestor's), the duplicate leaves of branches that ended early, and an id of
-    the state each step was decided in (siblings share it; the policy is re-run once per state).
-    """
-    B, b, Lh = len(scenes), branches, steps
-    stages: list[RolloutRecord] = []
-    wm = _TimedWorldModel(world_model, timer)
-    enum = _EnumeratingPlanner(planner, b, temperature, generator)
-    for stage in range(Lh):
-        stages.append(rollout(enum, wm, scenes, start_frames + stage * world_model.chunk_frames, b ** (stage + 1), 1,
-                              scorer_config, "argmax", 1.0, None, history_frames, history_stride))
-        ended = stages[-1].is_terminal[:, :, 0].reshape(-1)  # rollout() deactivates terminal sessions itself
-        last = replace(wm.last_sessions, is_active=wm.last_sessions.is_active & ~ended,
-                       consumed_generated=stages[-1].consumed_generated.reshape(-1))
-        wm = _TimedWorldModel(world_model, timer, fork_from=last, repeats=b)
-    G = b**Lh
-    leaf = torch.arange(G)
-    grids: dict[str, Any] = {}
-    for f in fields(RolloutRecord):
-        first = getattr(stages[0], f.name)
-        if isinstance(first, Tensor) and first.dim() >= 3 and first.shape[:3] == (B, b, 1):
-            grids[f.name] = torch.cat([getattr(rec, f.name)[:, leaf // b ** (Lh - 1 - stage)]
-                                       for stage, rec in enumerate(stages)], dim=2)  # (B, G, L, ...)
-    final = stages[-1]
-    chunk = final.chunk_frames
-    video_valid = torch.cat([torch.ones(B, G, 1, dtype=torch.bool), grids["is_valid"].repeat_interleave(chunk, -1)], -1)
-    record = RolloutRecord(scene_id=final.scene_id, group_size=G, chunk_frames=chunk, **grids, video=final.video,
-                           video_valid=video_valid, is_session_failed=final.is_session_failed,
-                           failure_reason=final.failure_reason, consumed_generated=final.consumed_generated,
-                           is_faithful=final.is_faithful)
-    child = torch.stack([(leaf // b ** (Lh - 1 - stage)) % b for stage in range(Lh)], -1)  # (G, L) branch per stage
-    is_absent = (~record.is_valid & (child != 0)).any(-1)  # (B, G) a copy of a branch that had already ended
-    node = torch.stack([leaf // b ** (Lh - stage) for stage in range(Lh)], -1)  # (G, L) the deciding state's node
-    state_of = (torch.arange(B)[:, None, None] * Lh + torch.arange(Lh)) * G + node  # (B, G, L)
-    return record, is_absent, state_of
+    record: RolloutRecord  #: the group's rollouts
+    is_absent: Tensor  #: [B, G] bool, a duplicate leaf of a tree branch that ended early (not a group member)
+    keep: Tensor  #: [B, G] bool, the kept group G* (faithful, session not failed, present)
+    returns: Tensor  #: [B, G] float64, R_g
+    advantages: grpo.GroupAdvantages  #: A_g and the group masks (Eq. 9)
+    filtered: FilterResult | None  #: the AVFE filter's verdicts (None without the filter)
+    is_hard: Tensor  #: [B] bool, scenes that met no safety-progress criterion
+    terms: dict[str, Tensor]  #: the losses (``loss/*``) and the log-prob gap
+    revision: dict[str, Tensor] | None  #: L_hard and its parts on a revision update
+    grad_norms: dict[str, Tensor]  #: gradient norms before clipping
 
 
 def _numpy_state() -> list:
@@ -224,7 +88,7 @@ def _fraction(flag: Tensor, mask: Tensor) -> Tensor:
 
 
 # ------------------------------------------------------------------------------------------- module
-class GRPOModule(L.LightningModule):
+class GRPOModule(pl.LightningModule):
     """Scene-level closed-loop GRPO (manual optimisation; one ``training_step`` = one RL update).
 
     Args:
@@ -325,14 +189,11 @@ class GRPOModule(L.LightningModule):
         self.scorer_config = getattr(ScorerConfig, scorer_preset)(**(scorer_overrides or {}))
         self.lr_milestones, self.lr_values = lr_milestones, lr_values
         self.updates = 0  # RL updates done (the schedule's clock; saved in checkpoints)
-        self.timer = Timer()
-        self.time_totals: dict[str, float] = defaultdict(float)  # whole-run sums of the Timer sections
-        self.rollouts_done = 0
-        self._clock: dict[str, float] = {}  # perf_counter marks of the loop's hooks (framework / data / validation)
+        self.timer = Timer()  # sections of every update (logged as time/*; callbacks.StageTimer sums the run)
         self.generator = torch.Generator().manual_seed(seed)
         self.evaluator: ClosedLoopEvaluator | None = None
-        self.avfe_filter: AVFEFilter | None = None
-        self.hard_queue: HardSceneQueue | None = None
+        self.avfe_filter: RolloutFilter | None = None  # attached by callbacks.AVFEFilter in its setup
+        self.hard_queue: grpo.HardSceneReplay | None = None  # attached by callbacks.HardSceneQueue in its setup
         self._resume_state: dict[str, Any] | None = None
 
     # ---------------------------------------------------------------------------------------- setup
@@ -388,8 +249,6 @@ class GRPOModule(L.LightningModule):
         self.evaluator = ClosedLoopEvaluator(self.val_world_model, hp.steps, self.scorer_config, hp.val_group_size,
                                              hp.val_select, hp.temperature, seed=hp.seed, **self.history)
         self.evaluator_generator_state = getattr(self.val_world_model, "generator", torch.Generator()).get_state()
-        self.avfe_filter = next((c for c in self.trainer.callbacks if isinstance(c, AVFEFilter)), None)
-        self.hard_queue = next((c for c in self.trainer.callbacks if isinstance(c, HardSceneQueue)), None)
 
     # -------------------------------------------------------------------------------------- training
     def training_step(self, batch: ClosedLoopBatch, batch_idx: int) -> None:
@@ -404,25 +263,19 @@ class GRPOModule(L.LightningModule):
             is_hard = self.admit_hard_scenes(batch, record, is_absent)      # lines 16-18: D_hard
             terms = self.rl_losses(record, state_of, adv.advantage, keep)   # line 19: Eqs. 10-11, 13
             revision = self.revision_loss()                                 # line 19: Eq. 12 when due
-            grad_norms = self.update(terms["loss/total"], revision)         # line 20: Eq. 4 (total_loss)
-        self.log_update(batch, record, returns, adv, keep, is_absent, filtered, is_hard, terms, revision, grad_norms)
+            grad_norms = self.update(terms["loss/total"], revision)         # line 20: Eq. 4
+        self.log_update(batch, UpdateResult(record, is_absent, keep, returns, adv, filtered, is_hard, terms, revision,
+                                            grad_norms))
 
     @torch.no_grad()
     def rollout(self, batch: ClosedLoopBatch) -> tuple[RolloutRecord, Tensor, Tensor]:
-        """G sessions per scene (sample or tree mode); ``(record, is_absent [B, G], state_of [B, G, L])``."""
+        """G sessions per scene (``roxdrive.rollout.group_rollout``, sample or tree mode);
+        ``(record, is_absent [B, G], state_of [B, G, L])``."""
         hp = self.hparams
-        start = batch.start_frame.cpu()
-        planner = _TimedPlanner(self.policy, self.timer)
         with self.timer.section("rollout"):
-            if hp.group_mode == "tree":
-                return tree_rollout(planner, self.world_model, batch.scenes, start, hp.group_size, hp.steps,
-                                    self.scorer_config, hp.temperature, self.generator, timer=self.timer,
-                                    **self.history)
-            record = rollout(planner, _TimedWorldModel(self.world_model, self.timer), batch.scenes, start,
-                             hp.group_size, hp.steps, self.scorer_config, "sample", hp.temperature, self.generator,
-                             **self.history)
-        B, G, Lh = record.index.shape
-        return record, torch.zeros(B, G, dtype=torch.bool), torch.arange(B * G * Lh).view(B, G, Lh)
+            return group_rollout(hp.group_mode, self.policy, self.world_model, batch.scenes, batch.start_frame.cpu(),
+                                 hp.group_size, hp.steps, self.scorer_config, hp.temperature, self.generator,
+                                 timer=self.timer, **self.history)
 
     def filter_rollouts(self, record: RolloutRecord) -> tuple[Tensor, FilterResult | None]:
         """``is_faithful [B, G]`` from the AVFE filter (all True without the callback) and its full result."""
@@ -434,13 +287,13 @@ class GRPOModule(L.LightningModule):
 
     def admit_hard_scenes(self, batch: ClosedLoopBatch, record: RolloutRecord, is_absent: Tensor) -> Tensor:
         """``is_hard [B]``: no rollout that ran met the safety-progress criterion (raw outcomes: terminal events,
-        progress relative to the log; ``callbacks.hard_scene_queue``), queued when the queue exists."""
+        progress relative to the log; ``roxdrive.grpo.is_hard_scene``), queued when the queue exists."""
         is_terminal = (record.is_terminal & record.is_valid).any(-1)  # (B, G)
         ran = ~record.is_session_failed & ~is_absent  # (B, G)
-        achieved, expert = rollout_progress(batch.scenes, record.executed, record.start_xyyaw, record.start_frame,
+        achieved, expert = grpo.rollout_progress(batch.scenes, record.executed, record.start_xyyaw, record.start_frame,
                                             record.is_valid, self.scorer_config.e_max)
         ratio = self.hard_queue.min_progress_ratio if self.hard_queue is not None else 0.5
-        is_hard = is_hard_scene(is_terminal, achieved, expert, ran, ratio)
+        is_hard = grpo.is_hard_scene(is_terminal, achieved, expert, ran, ratio)
         if self.hard_queue is not None:
             self.hard_queue.admit(batch.scene_id, batch.start_frame.cpu(), is_hard)
         return is_hard
@@ -459,10 +312,12 @@ class GRPOModule(L.LightningModule):
         return logits[inverse], ref_logits[inverse]
 
     def rl_losses(self, record: RolloutRecord, state_of: Tensor, advantage: Tensor, keep: Tensor) -> dict[str, Tensor]:
-        """L_cl-grpo (Eqs. 10-11), L_kl and L_ae (Eq. 13) over the kept group, and the RL total of Eq. total_loss.
+        """L_cl-grpo (Eqs. 10-11), L_kl and L_ae (Eq. 13) over the kept group, and the RL total of Eq. 4.
 
         ``is_step_used [B, G, L]``: the valid steps of kept rollouts, the only ones whose log-probabilities,
-        KL and entropy reach the gradient; everything else contributes an exact zero.
+        KL and entropy reach the gradient; everything else contributes an exact zero. ``train/logprob_gap``
+        (mean) and ``train/logprob_gap_max`` compare the log-probability recorded at rollout time with the one
+        recomputed here with gradients over those steps: 0 up to float noise for this on-policy update.
         """
         is_step_used = record.is_valid & keep[..., None]  # (B, G, L)
         rows = torch.nonzero(is_step_used.flatten()).flatten()
@@ -476,14 +331,18 @@ class GRPOModule(L.LightningModule):
             logp = logp.index_put(at, grpo.selected_logprob(logits, index))
             kl = kl.index_put(at, grpo.categorical_kl(logits, ref_logits))
             entropy = entropy.index_put(at, grpo.categorical_entropy(logits))
+        gap = (logp.detach()[rows.to(self.device)].cpu() - record.log_prob.flatten()[rows]).abs()  # (N,)
         is_step_used, keep, advantage = is_step_used.to(self.device), keep.to(self.device), advantage.to(self.device)
         l_grpo = grpo.cl_grpo_loss(advantage.float(), grpo.rollout_logprob(logp.view(shape), is_step_used), keep)
         l_kl = grpo.regularization(kl.view(shape), is_step_used, keep)
         l_ae = grpo.regularization(entropy.view(shape), is_step_used, keep)
         total = grpo.total_loss(l_grpo, l_kl, l_ae, self.hparams.beta, self.hparams.lam)
         # + an exact zero through every parameter: DDP (find_unused_parameters=False) needs a gradient for all
+        none = torch.tensor(float("nan"))
         return {"loss/cl_grpo": l_grpo, "loss/kl": l_kl, "loss/entropy": l_ae,
-                "loss/total": total + self.zero_through_parameters()}
+                "loss/total": total + self.zero_through_parameters(),
+                "train/logprob_gap": gap.mean() if len(rows) else none,
+                "train/logprob_gap_max": gap.max() if len(rows) else none}
 
     def zero_through_parameters(self) -> Tensor:
         """An exact 0 connected to every trainable parameter (keeps DDP's gradient all-reduce in step)."""
@@ -534,10 +393,12 @@ class GRPOModule(L.LightningModule):
         return norms
 
     # --------------------------------------------------------------------------------------- logging
-    def log_update(self, batch: ClosedLoopBatch, record: RolloutRecord, returns: Tensor, adv: grpo.GroupAdvantages,
-                   keep: Tensor, is_absent: Tensor, filtered: FilterResult | None, is_hard: Tensor,
-                   terms: dict[str, Tensor], revision: dict[str, Tensor] | None, grad_norms: dict[str, Tensor]) -> None:
-        """Per-update diagnostics: returns, advantages, masks, losses, KL, entropy, learning rates, timings."""
+    def log_update(self, batch: ClosedLoopBatch, result: UpdateResult) -> None:
+        """Per-update diagnostics: returns, advantages, masks, losses, KL, entropy, the rollout-vs-recomputed
+        log-prob gap, learning rates, timings."""
+        record, returns, adv, keep, filtered = (result.record, result.returns, result.advantages, result.keep,
+                                                result.filtered)
+        is_absent = result.is_absent
         present = ~is_absent  # (B, G) distinct group members
         judged = present & ~record.is_session_failed  # (B, G) sessions the filter saw
         is_terminal = (record.is_terminal & record.is_valid).any(-1)  # (B, G)
@@ -560,7 +421,7 @@ class GRPOModule(L.LightningModule):
             "train/zero_std_group_fraction": adv.is_zero_std_group.float().mean(),
             "train/skipped_group_fraction": adv.is_skipped_group.float().mean(),
             "train/group_members": present.sum(-1).float().mean(),
-            "train/hard_scene_fraction": is_hard.float().mean(),
+            "train/hard_scene_fraction": result.is_hard.float().mean(),
             "train/queue_size": torch.tensor(float(len(self.hard_queue) if self.hard_queue is not None else 0)),
             "train/updates": torch.tensor(float(self.updates)),
             "train/reward_step_mean": record.reward[record.is_valid].mean(),
@@ -570,8 +431,10 @@ class GRPOModule(L.LightningModule):
             # repeat the last revision's values until the next one
             "revision/loss": none, "revision/classification": none, "revision/regression": none,
             "revision/grad_norm": none, "revision/samples": torch.tensor(0.0),
-            **terms, **grad_norms, **(revision or {}),
+            **result.terms, **result.grad_norms, **(result.revision or {}),
         }
+        if self.scorer_config.quality_term == "centering":  # the in-house preset's q_ctr (NaN off-lane)
+            stats["train/q_ctr"] = record.q_ctr[record.is_valid].nanmean()
         if filtered is not None:
             eligible = judged & filtered.is_eligible
             truth = record.is_faithful  # the world model's own error draw (all True when it reports none)
@@ -585,14 +448,11 @@ class GRPOModule(L.LightningModule):
         groups = self.optimizers().param_groups
         names = ("heads", "backbone") if len(groups) == 2 else tuple(f"group{i}" for i in range(len(groups)))
         stats |= {f"lr/{name}": torch.tensor(group["lr"]) for name, group in zip(names, groups, strict=True)}
+        t = self.timer.seconds  # rollout = world_model + rollout_policy + the rest (scoring and glue)
+        t["rollout_scoring_and_glue"] = t["rollout"] - t["world_model"] - t["rollout_policy"]
         seconds = self.timer.pop()
-        seconds["rollout_scoring_and_glue"] = (seconds.get("rollout", 0.0) - seconds.get("world_model", 0.0)
-                                               - seconds.get("rollout_policy", 0.0))
-        for k, v in seconds.items():
-            self.time_totals[k] += v
-        self._clock["update"] = seconds.get("update", 0.0)
         sessions = int(present.sum())
-        self.rollouts_done += sessions
+        self.timer.count("rollouts", sessions)
         stats |= {f"time/{k}": torch.tensor(v) for k, v in seconds.items()}
         stats["time/rollouts_per_s"] = torch.tensor(sessions / max(seconds.get("update", 0.0), 1e-9))
         self.log_dict({k: torch.as_tensor(v, dtype=torch.float32).detach().cpu() for k, v in stats.items()},
@@ -608,38 +468,6 @@ class GRPOModule(L.LightningModule):
         for logger in self.loggers:
             if isinstance(logger, WandbLogger) and pictures:
                 logger.log_image(key, [img for _, img in pictures], caption=[c for c, _ in pictures])
-
-    def on_train_batch_start(self, batch: Any, batch_idx: int) -> None:
-        now = time.perf_counter()
-        if "batch_end" in self._clock:  # loader time (validation runs in between too; it is timed on its own)
-            self.time_totals["data"] += now - self._clock.pop("batch_end") - self._clock.pop("validation", 0.0)
-        self._clock["batch_start"] = now
-
-    def on_train_batch_end(self, outputs: Any, batch: Any, batch_idx: int) -> None:
-        now = time.perf_counter()
-        self.time_totals["framework"] += now - self._clock["batch_start"] - self._clock.pop("update", 0.0)
-        self._clock["batch_end"] = now
-
-    def on_validation_start(self) -> None:
-        self._clock["validation_start"] = time.perf_counter()
-
-    def on_validation_end(self) -> None:
-        seconds = time.perf_counter() - self._clock.pop("validation_start")
-        self.time_totals["validation"] += seconds
-        self._clock["validation"] = self._clock.get("validation", 0.0) + seconds
-
-    def on_train_end(self) -> None:
-        """Print where the time went over the whole run (the Timer's sections) and the rollout throughput."""
-        update = self.time_totals.get("update", 0.0)
-        if not update:
-            return
-        total = sum(self.time_totals.get(k, 0.0) for k in ("update", "framework", "data", "validation"))
-        lines = [f"GRPO timing over {self.updates} updates on rank {self.global_rank}: {self.rollouts_done} scene "
-                 f"rollouts, {self.rollouts_done / update:.2f} rollouts/s inside training_step, "
-                 f"{self.rollouts_done / total:.2f} rollouts/s overall ({total:.1f} s)"]
-        lines += [f"  {name:<26}{self.time_totals[name]:9.1f} s  {100 * self.time_totals[name] / total:5.1f} %"
-                  for name in TIME_SECTIONS if name in self.time_totals]
-        rank_zero_info("\n".join(lines))
 
     # ------------------------------------------------------------------------------------ validation
     def on_validation_epoch_start(self) -> None:

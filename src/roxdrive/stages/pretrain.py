@@ -3,103 +3,24 @@
 
 ``python train.py fit --config configs/pretrain.yaml`` builds the vocabulary from the training split when its
 file does not exist, trains with ``imitation_loss`` (the form of Eq. hard_revision_loss) and writes a
-``pretrain``-stamped checkpoint whose planner ``load_planner`` rebuilds.
+``pretrain``-stamped checkpoint whose planner ``roxdrive.checkpoints.load_planner`` rebuilds.
 """
 
 from __future__ import annotations
 
-import os
 import warnings
 from pathlib import Path
 from typing import Any, Literal
 
 import lightning as L
 import torch
-from jsonargparse import ArgumentParser
 from torch import Tensor
 
-from roxdrive.checkpoints import CheckpointError, load_stage_checkpoint, stamp
+from roxdrive.checkpoints import planner_meta, same_anchors, stamp
 from roxdrive.losses import imitation_loss
 from roxdrive.metrics.open_loop import OpenLoopMetrics
 from roxdrive.planner import ConstantVelocityPlanner, Planner, parameter_groups
 from roxdrive.vocabulary import Vocabulary, VocabularyError, build_from_datamodule, load_vocabulary
-
-#: anchors (m, rad) closer than this are the same vocabulary: k-means rebuilt with another thread count differs
-#: by float noise (~2e-6 m measured on the embedded K = 128 vocabulary).
-ANCHOR_ATOL = 1e-4
-
-
-def same_anchors(a: Tensor | None, b: Tensor) -> bool:
-    """Whether two vocabularies ``[K, n, 3]`` are the same one (equal shapes, anchors within ``ANCHOR_ATOL``)."""
-    return a is not None and a.shape == b.shape and torch.allclose(a.float(), b.float(), atol=ANCHOR_ATOL)
-
-
-def planner_meta(planner: Planner, vocabulary: Vocabulary, config: dict[str, Any] | None,
-                 state_prefix: str) -> dict[str, Any]:
-    """The ``roxdrive_meta`` entries a stage stamps so ``load_planner`` can rebuild ``planner`` from a checkpoint.
-
-    ``config`` is the planner's ``{"class_path", "init_args"}`` (None: the loader must be given a planner);
-    ``state_prefix`` is the planner's key prefix in the LightningModule's ``state_dict`` (e.g. ``"planner."``).
-    """
-    return {
-        "planner": {"config": config, "state_prefix": state_prefix, "class": type(planner).__qualname__},
-        "vocabulary": {"anchors": planner.vocabulary.detach().cpu().clone(), "frame_rate": vocabulary.frame_rate,
-                       "horizon_frames": vocabulary.horizon_frames, "source": vocabulary.source,
-                       "k": vocabulary.k, "seed": vocabulary.seed},
-    }
-
-
-def _instantiate_planner(config: dict[str, Any]) -> Planner:
-    parser = ArgumentParser(exit_on_error=False)
-    parser.add_subclass_arguments(Planner, "planner", fail_untyped=False)
-    return parser.instantiate_classes(parser.parse_object({"planner": config})).planner
-
-
-def load_planner(path: str | os.PathLike, planner: Planner | None = None,
-                 vocabulary: str | os.PathLike | Tensor | None = None,
-                 frame_rate: float | None = None) -> Planner:
-    """Rebuild the planner of a ``pretrain`` (or ``grpo``) checkpoint, weights and vocabulary included.
-
-    Args:
-        path: the checkpoint (``runs/pretrain/checkpoints/last.ckpt`` by default config).
-        planner: a freshly built planner of the same architecture to load into; None rebuilds it from the
-            ``class_path`` config stored in the checkpoint.
-        vocabulary: a vocabulary file or ``[K, n, 3]`` anchors the caller expects (e.g. the RL config's);
-            a checkpoint trained on other anchors is an error.
-        frame_rate: the caller's data rate (Hz); a checkpoint whose vocabulary has another rate is an error.
-    """
-    ckpt = load_stage_checkpoint(path, ("pretrain", "grpo"))
-    meta = ckpt.get("roxdrive_meta", {})
-    if "planner" not in meta or "vocabulary" not in meta:
-        raise CheckpointError(f"checkpoint {path} has no planner metadata (roxdrive_meta.planner / .vocabulary); "
-                              "it was not written by PlannerPretrainModule or the GRPO stage")
-    info, vocab = meta["planner"], meta["vocabulary"]
-    anchors = vocab["anchors"]
-    if frame_rate is not None and abs(vocab["frame_rate"] - frame_rate) > 1e-6:
-        raise VocabularyError(f"checkpoint {path}: its vocabulary is at {vocab['frame_rate']} Hz but the data runs at "
-                              f"{frame_rate} Hz")
-    if vocabulary is not None:
-        expected = (vocabulary if isinstance(vocabulary, Tensor)
-                    else load_vocabulary(vocabulary, vocab["frame_rate"], vocab["horizon_frames"]).anchors)
-        if not same_anchors(expected, anchors):
-            raise VocabularyError(f"checkpoint {path} was trained on another vocabulary (K={anchors.shape[0]}, "
-                                  f"{vocab['source']}, seed {vocab['seed']}) than the one given "
-                                  f"(shape {list(expected.shape)}); use the checkpoint's vocabulary or retrain")
-    if planner is None:
-        if info["config"] is None:
-            raise CheckpointError(f"checkpoint {path} holds no planner config ({info['class']} was built in Python, "
-                                  "not from a class_path config); pass planner=<a new planner of that architecture>")
-        planner = _instantiate_planner(info["config"])
-    if tuple(planner.vocabulary.shape) != tuple(anchors.shape):
-        raise VocabularyError(f"checkpoint {path} has a vocabulary of shape {list(anchors.shape)} but the planner "
-                              f"expects {list(planner.vocabulary.shape)}; set num_anchors/horizon to match")
-    prefix = info["state_prefix"]
-    state = {k[len(prefix):]: v for k, v in ckpt["state_dict"].items() if k.startswith(prefix)}
-    try:
-        planner.load_state_dict(state)
-    except RuntimeError as err:
-        raise CheckpointError(f"checkpoint {path}: planner weights do not fit {type(planner).__name__}: {err}") from err
-    return planner
 
 
 class PlannerPretrainModule(L.LightningModule):

@@ -1,0 +1,377 @@
+"""Reports of the evaluation: tables, BEV pictures, the world-model action-following study and the command line.
+
+* ``format_table`` / ``write_table``: the markdown / CSV tables every evaluation prints and writes.
+* ``draw_bev`` / ``rollout_pictures``: bird's-eye pictures of rollouts (GRPO and evaluation logs).
+* ``action_following`` gives paper Table 2: a world model's generated front video is read back by the AVFE
+  and compared with the commanded trajectory (SE(2) ADE / FDE, rotation mean / final error).
+* ``main``, the command line ``python -m roxdrive.evaluation`` (``roxdrive.evaluation`` hands its ``__main__``
+  here):
+
+  - ``action-following --avfe runs/avfe/checkpoints/last.ckpt`` (Table 2);
+  - ``closed-loop --planner runs/pretrain/checkpoints/last.ckpt constant_velocity``: the closed-loop table of
+    several planners on the same episodes, each paired with the first (``roxdrive.evaluation.compare_planners``:
+    the episodes it turns from failed to safe and back, and the exact sign test of those flips).
+
+The data come from the DataModule named by ``--datamodule`` (a class path, default ``DATAMODULE``), built from
+the data options (``roxdrive.batches.build_datamodule``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+from PIL import Image, ImageDraw
+from torch import Tensor
+
+from roxdrive.batches import DATAMODULE, build_datamodule
+from roxdrive.evaluation import (
+    CONSTANT_VELOCITY,
+    PRESETS,
+    compare_planners,
+    episode_starts,
+    load_eval_planner,
+)
+from roxdrive.faithfulness import faithfulness_score, is_faithful
+from roxdrive.geometry import global_to_ego_xyyaw, wrap_angle
+from roxdrive.render import CATEGORY_COLORS, CameraConfig, SceneRenderer
+from roxdrive.rollout import RolloutRecord, device_of
+from roxdrive.scenes import Scene
+from roxdrive.scoring import ScorerConfig, box_corners
+from roxdrive.world_model import EmbeddedWorldModel, WorldModel
+
+# -------------------------------------------------------------------------------------------- tables
+#: table columns that count episodes or sessions (printed as integers; every other column with 3 decimals).
+COUNT_COLUMNS = ("obj_collisions", "lane_violations", "failures", "fewer_failures", "more_failures", "episodes",
+                 "failed_sessions", "videos", "unfaithful")
+
+
+def table_columns(rows: dict[str, dict[str, float]]) -> list[str]:
+    """Every key of ``rows``, in order of first appearance (rows may add columns, e.g. the filter's AUROC)."""
+    if not rows:
+        raise ValueError("rows: nothing to tabulate")
+    return list(dict.fromkeys(k for row in rows.values() for k in row))
+
+
+def format_table(rows: dict[str, dict[str, float]], title: str = "method",
+                 counts: Sequence[str] = COUNT_COLUMNS) -> str:
+    """A markdown table: one row per name, one column per key (``table_columns``, ``closed_loop/`` dropped).
+
+    Columns named in ``counts`` are printed as integers, the others with three decimals (a rate of 1 stays
+    ``1.000``, so counts and rates cannot be confused); a key a row lacks prints as ``nan``.
+    """
+    keys = table_columns(rows)
+    short = [k.split("/")[-1] for k in keys]
+
+    def cell(v: float, column: str) -> str:
+        v = float(v)
+        return f"{v:.0f}" if column in counts and math.isfinite(v) else f"{v:.3f}"
+
+    lines = ["| " + " | ".join([title, *short]) + " |", "|" + "---|" * (len(short) + 1)]
+    for name, row in rows.items():
+        cells = [cell(row.get(k, math.nan), c) for k, c in zip(keys, short, strict=True)]
+        lines.append("| " + " | ".join([name, *cells]) + " |")
+    return "\n".join(lines)
+
+
+def write_table(rows: dict[str, dict[str, float]], folder: str | Path, stem: str, title: str = "method") -> list[Path]:
+    """Write ``rows`` as ``<stem>.csv`` and ``<stem>.md`` into ``folder``; returns the two paths."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    keys = table_columns(rows)
+    with open(folder / f"{stem}.csv", "w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow([title, *keys])
+        writer.writerows([[name, *(float(row.get(k, math.nan)) for k in keys)] for name, row in rows.items()])
+    (folder / f"{stem}.md").write_text(format_table(rows, title) + "\n")
+    return [folder / f"{stem}.csv", folder / f"{stem}.md"]
+
+
+# ---------------------------------------------------------------------------------------------- BEV
+def draw_bev(scene: Scene, executed: Tensor, start_xyyaw: Tensor, frame: int, terminal_point: int | None = None,
+             size: int = 256, extent_m: float = 70.0, ego_length: float = 4.084, ego_width: float = 1.85,
+             ego_shift: float = 0.5, title: str = "") -> Image.Image:
+    """A bird's-eye picture of one rollout, drawn with Pillow in the start pose's ego frame (forward = up).
+
+    ``executed [t, 3]`` global executed poses (NaN rows ignored), ``start_xyyaw [3]`` global start pose,
+    ``frame`` the scene frame whose agents are drawn (usually the last driven or the terminal one),
+    ``terminal_point`` the index into ``executed`` of the terminal event (marked with a red box and cross).
+    Drawn: drivable area, boundaries (white), dividers (grey), the expert path (yellow), agents (category
+    colours), the ego path (green) and the ego box at its last pose (blue), the box as the scorer places it
+    (``ego_length`` x ``ego_width``, centre ``ego_shift`` m ahead of the pose). ``extent_m`` metres span the width.
+    """
+    img = Image.new("RGB", (size, size), (40, 60, 35))
+    draw = ImageDraw.Draw(img)
+    scale = size / extent_m
+    start = torch.as_tensor(start_xyyaw, dtype=torch.float64)
+
+    def px(xy_global: np.ndarray) -> list[tuple[float, float]]:
+        xy = np.asarray(xy_global, dtype=np.float64).reshape(-1, 2)
+        pose = torch.cat([torch.from_numpy(xy), torch.zeros(len(xy), 1, dtype=torch.float64)], -1)
+        local = global_to_ego_xyyaw(pose, start).numpy()  # ego x forward (up), y left
+        return [(size / 2 - y * scale, size * 0.8 - x * scale) for x, y, _ in local]
+
+    for ring in scene.map.get("drivable", None).lines() if "drivable" in scene.map else []:
+        draw.polygon(px(ring), fill=(70, 70, 74))
+    for layer, colour, width in (("divider", (150, 150, 150), 1), ("boundary", (235, 235, 235), 2)):
+        for line in scene.map[layer].lines() if layer in scene.map else []:
+            draw.line(px(line), fill=colour, width=width)
+    expert = scene.ego_xyyaw()[:, :2]
+    draw.line(px(expert), fill=(220, 200, 40), width=1)
+    f = min(max(int(frame), 0), scene.num_frames - 1)
+    for a in np.nonzero(scene.agent_valid[:, f])[0]:
+        pose = scene.agent_pose[a, f][[0, 1, 3]]
+        corners = box_corners(pose, scene.agent_size[a, 0], scene.agent_size[a, 1])
+        colour = tuple(int(255 * c) for c in CATEGORY_COLORS.get(str(scene.agent_category[a]), (0.8, 0.8, 0.8)))
+        draw.polygon(px(corners), outline=colour, fill=colour)
+    path = executed[~torch.isnan(executed).any(-1)].double().numpy()
+    if len(path):
+        draw.line(px(np.concatenate([start[None, :2].numpy(), path[:, :2]])), fill=(60, 220, 90), width=2)
+        draw.polygon(px(box_corners(path[-1], ego_length, ego_width, ego_shift)), outline=(80, 140, 255))
+    if terminal_point is not None and 0 <= terminal_point < len(executed):
+        hit = executed[terminal_point].double().numpy()
+        draw.polygon(px(box_corners(hit, ego_length, ego_width, ego_shift)), outline=(255, 40, 40))
+        (cx, cy), r = px(hit[None, :2])[0], 6
+        draw.line([(cx - r, cy - r), (cx + r, cy + r)], fill=(255, 40, 40), width=2)
+        draw.line([(cx - r, cy + r), (cx + r, cy - r)], fill=(255, 40, 40), width=2)
+    if title:
+        draw.text((4, 4), title, fill=(255, 255, 255))
+    return img
+
+
+def rollout_pictures(record: RolloutRecord, scenes: list[Scene], limit: int = 4,
+                     scorer_config: ScorerConfig | None = None) -> list[tuple[str, Image.Image]]:
+    """BEV pictures ``(caption, image)`` of the first session of up to ``limit`` scenes of a rollout; the ego box
+    is the one ``scorer_config`` (default nuScenes) scores: its size or the scene's own, and its shift."""
+    cfg = scorer_config if scorer_config is not None else ScorerConfig.nuscenes()
+    out = []
+    for b, scene in enumerate(scenes[:limit]):
+        length, width = ((cfg.ego_length, cfg.ego_width) if cfg.ego_length is not None
+                         else (float(scene.ego_size[0]), float(scene.ego_size[1])))
+        valid = record.is_valid[b, 0]
+        executed = record.executed[b, 0].flatten(0, 1)  # (L chunk, 3)
+        terminal = torch.nonzero(record.is_terminal[b, 0] & valid).flatten()
+        point, frame = None, int(record.start_frame[b, 0, 0])
+        if len(terminal):
+            step = int(terminal[0])
+            point = step * record.chunk_frames + int(record.terminal_index[b, 0, step])
+            frame += point + 1
+        else:
+            frame += int(valid.sum()) * record.chunk_frames
+        outcome = "safe" if point is None else ("collision" if bool(record.is_collision[b, 0].any())
+                                                else "lane violation")
+        caption = f"{scene.scene_id}: {outcome}, reward {float(record.reward[b, 0].nansum()):.2f}"
+        out.append((caption, draw_bev(scene, executed, record.start_xyyaw[b, 0, 0], frame, point,
+                                      ego_length=length, ego_width=width, ego_shift=cfg.ego_shift, title=caption)))
+    return out
+
+
+# --------------------------------------------------------------------------------- action following
+def trajectory_errors(estimated: Tensor, commanded: Tensor) -> dict[str, Tensor]:
+    """Paper Table 2 errors of ``estimated`` vs ``commanded`` ``[..., T, 3]`` (same frame; m, rad) -> ``[...]``:
+    SE(2) ADE / FDE (m, mean / final planar displacement), rotation mean / final (deg, |wrapped yaw error|)."""
+    if estimated.shape != commanded.shape or estimated.shape[-1] != 3:
+        raise ValueError(f"estimated {tuple(estimated.shape)} and commanded {tuple(commanded.shape)} must match "
+                         "as [..., T, 3]")
+    disp = torch.linalg.vector_norm(estimated[..., :2] - commanded[..., :2], dim=-1)  # (..., T)
+    rot = torch.rad2deg(wrap_angle(estimated[..., 2] - commanded[..., 2]).abs())
+    return {"ade": disp.mean(-1), "fde": disp[..., -1], "rot_mean": rot.mean(-1), "rot_final": rot[..., -1]}
+
+
+def expert_actions(scene: Scene, frame: int, count: int) -> Tensor:
+    """The log's next ``count`` poses after ``frame`` in the ego frame of ``frame`` ``[count, 3]`` float64."""
+    xyyaw = torch.as_tensor(scene.ego_xyyaw())
+    last = scene.num_frames - 1
+    future = xyyaw[torch.clamp(torch.arange(frame + 1, frame + 1 + count), max=last)]
+    return global_to_ego_xyyaw(future, xyyaw[min(frame, last)])
+
+
+def world_model_video(world_model: WorldModel, scenes: list[Scene], start_frames: Tensor, frames: int,
+                      group_size: int = 1) -> tuple[Tensor, Tensor, Tensor]:
+    """Drive ``group_size`` sessions of ``world_model`` per scene along the scene's expert log for ``frames``
+    frames (S = B x G sessions, scene-major; each session draws its own action-following error).
+
+    Returns the front video ``[S, 1 + frames, 3, H, W]``, the commanded trajectory ``[S, frames, 3]`` in the start
+    ego frame, and the model's ground-truth faithfulness ``[S]`` (all True when it reports none).
+    """
+    chunk = world_model.chunk_frames
+    if frames % chunk:
+        raise ValueError(f"frames={frames} must be a multiple of the world model's chunk_frames={chunk}")
+    sessions = world_model.reset(scenes, start_frames, group_size)
+    for _ in range(frames // chunk):
+        actions = torch.stack([expert_actions(scenes[int(b)], int(f), chunk)
+                               for b, f in zip(sessions.scene_index, sessions.frame, strict=True)])
+        result = world_model.step(sessions, actions)
+        sessions = result.sessions
+    if sessions.is_session_failed.any():
+        raise RuntimeError(f"world-model sessions failed: {[r for r in sessions.failure_reason if r]}")
+    commanded = global_to_ego_xyyaw(sessions.executed, sessions.start_xyyaw)
+    faithful = sessions.state.get("is_faithful", torch.ones(len(sessions), dtype=torch.bool))
+    return sessions.front_video, commanded, faithful
+
+
+def logged_video(scenes: list[Scene], start_frames: Tensor, frames: int, camera: CameraConfig
+                 ) -> tuple[Tensor, Tensor]:
+    """The "GT video" row: front frames rendered at the logged poses ``[B, 1 + frames, 3, H, W]`` and the logged
+    trajectory ``[B, frames, 3]`` in the start ego frame."""
+    videos, trajs = [], []
+    for scene, t in zip(scenes, torch.as_tensor(start_frames).tolist(), strict=True):
+        idx = torch.arange(t, t + frames + 1).clamp(max=scene.num_frames - 1)
+        xyyaw = torch.as_tensor(scene.ego_xyyaw())[idx]
+        videos.append(SceneRenderer(scene, camera).front(xyyaw, idx))
+        trajs.append(global_to_ego_xyyaw(xyyaw[1:], xyyaw[0]))
+    return torch.stack(videos), torch.stack(trajs)
+
+
+def action_following_row(estimated: Tensor, commanded: Tensor, faithful: Tensor | None = None,
+                         eta: float = 0.75) -> dict[str, float]:
+    """Table 2 row (means over videos) from AVFE estimates and commanded trajectories ``[B, T, 3]``.
+
+    ``videos`` counts the videos. With both faithful and unfaithful videos (``faithful [B]``), adds the
+    faithfulness-filter diagnostics of Eq. sr: ``unfaithful`` (their count), AUROC of the score S for telling
+    unfaithful from faithful videos, the kept share of faithful videos and the rejected share of unfaithful ones
+    at ``eta``.
+    """
+    row = {k: float(v.mean()) for k, v in trajectory_errors(estimated.double(), commanded.double()).items()}
+    row["videos"] = float(len(estimated))
+    if faithful is not None and 0 < int(faithful.sum()) < len(faithful):
+        from sklearn.metrics import roc_auc_score
+
+        score = faithfulness_score(estimated.double(), commanded.double())
+        row["unfaithful"] = float((~faithful).sum())
+        row["auroc"] = float(roc_auc_score((~faithful).numpy(), score.numpy()))
+        kept = is_faithful(score, eta)
+        row["kept_faithful"] = float(kept[faithful].float().mean())
+        row["rejected_unfaithful"] = float((~kept[~faithful]).float().mean())
+    return row
+
+
+def action_following(avfe, scenes: list[Scene], start_frames: Tensor, camera: CameraConfig,
+                     unfaithful_probs: Sequence[float] = (0.0, 0.5), frames: int = 48, chunk_frames: int = 12,
+                     batch_size: int = 8, seed: int = 0, group_size: int = 4) -> dict[str, dict[str, float]]:
+    """Paper Table 2 for the embedded world model: rows ``GT video`` and ``embedded p=<prob>`` per probability.
+
+    Each scene's expert log trajectory is commanded for ``frames`` frames; the AVFE (``estimate_trajectory``)
+    reads the front video back and ``action_following_row`` compares it with the command. The GT row has one
+    video per scene, the world-model rows ``group_size`` sessions per scene (each with its own error draw).
+    """
+    start_frames = torch.as_tensor(start_frames, dtype=torch.long)
+    batches = [range(i, min(i + batch_size, len(scenes))) for i in range(0, len(scenes), batch_size)]
+
+    def estimate(video: Tensor, gen: torch.Generator) -> Tensor:
+        return avfe.estimate_trajectory(video.to(device_of(avfe)), generator=gen).cpu()
+
+    rows = {}
+    est, cmd = [], []
+    gen = torch.Generator().manual_seed(seed)  # every row starts from the same AVFE noise stream
+    for idx in batches:
+        video, traj = logged_video([scenes[i] for i in idx], start_frames[list(idx)], frames, camera)
+        est.append(estimate(video, gen))
+        cmd.append(traj)
+    rows["GT video"] = action_following_row(torch.cat(est), torch.cat(cmd))
+    for p in unfaithful_probs:
+        model = EmbeddedWorldModel(camera, chunk_frames=chunk_frames, unfaithful_prob=p, seed=seed)
+        est, cmd, faithful = [], [], []
+        gen = torch.Generator().manual_seed(seed)
+        for idx in batches:
+            video, traj, ok = world_model_video(model, [scenes[i] for i in idx], start_frames[list(idx)], frames,
+                                                group_size)
+            est.append(estimate(video, gen))
+            cmd.append(traj)
+            faithful.append(ok)
+        rows[f"embedded p={p:g}"] = action_following_row(torch.cat(est), torch.cat(cmd), torch.cat(faithful))
+    return rows
+
+
+def _split_items(args: argparse.Namespace, frames: int) -> tuple[object, list[Scene], Tensor]:
+    """The DataModule of the CLI's data options and its ``closed_loop`` scenes and start frames of ``args.split``."""
+    dm = build_datamodule(args.datamodule, source=args.source, root=args.root, task="closed_loop", rollout_frames=frames,
+                           image_height=args.image_height, image_width=args.image_width, hfov_deg=args.hfov_deg,
+                           max_scenes=args.max_scenes, num_workers=0)
+    dm.setup("validate" if args.split == "val" else "test")
+    dataset = dm.datasets[args.split]
+    items = [dataset[i] for i in range(len(dataset))]
+    return dm, [it["scene"] for it in items], torch.tensor([it["start_frame"] for it in items])
+
+
+def _action_following_main(args: argparse.Namespace) -> None:
+    from roxdrive.avfe import AVFE
+
+    dm, scenes, starts = _split_items(args, args.frames)
+    avfe = AVFE.from_checkpoint(args.avfe)
+    rows = action_following(avfe, scenes, starts, dm.camera_config(), args.unfaithful_prob, args.frames,
+                            args.chunk_frames, args.batch_size, args.seed, args.group_size)
+    print(f"World-model action following ({len(scenes)} test scenes, {args.frames} frames, AVFE {args.avfe})")
+    print(format_table(rows, "video"))
+    if args.out:
+        for path in write_table(rows, args.out, "action_following", "video"):
+            print(f"wrote {path}")
+
+
+def _closed_loop_main(args: argparse.Namespace) -> None:
+    steps, chunk = PRESETS[args.preset]
+    dm, scenes, starts = _split_items(args, steps * chunk)
+    scenes, starts = episode_starts(scenes, starts, args.episodes_per_scene, args.episode_stride, steps * chunk)
+    scorer = ScorerConfig.inhouse() if args.preset == "inhouse" else ScorerConfig.nuscenes()
+    planners = {spec: load_eval_planner(spec, max(36, chunk)) for spec in args.planner}
+    context = (dm.history_frames - 1) * dm.history_stride + 1
+
+    def make_world_model() -> EmbeddedWorldModel:
+        return EmbeddedWorldModel(dm.camera_config(), chunk_frames=chunk, unfaithful_prob=args.unfaithful_prob,
+                                  frame_rate=dm.frame_rate, context_frames=context, seed=args.seed)
+
+    rows = compare_planners(planners, make_world_model, scenes, starts, steps, scorer, args.batch_size,
+                            dm.history_frames, dm.history_stride)
+    print(f"Closed-loop evaluation ({len(scenes)} episodes of the {args.split} split, preset {args.preset}: {steps} "
+          f"steps x {chunk} frames, argmax, embedded world model unfaithful_prob {args.unfaithful_prob:g}; "
+          f"fewer/more_failures and sign_test_p pair each planner with {args.planner[0]})")
+    print(format_table(rows, "planner"))
+    if args.out:
+        for path in write_table(rows, args.out, "closed_loop", "planner"):
+            print(f"wrote {path}")
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """``python -m roxdrive.evaluation {action-following, closed-loop} [options]`` (paper Tables 2 and 3-4)."""
+    parser = argparse.ArgumentParser(prog="python -m roxdrive.evaluation", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    data = argparse.ArgumentParser(add_help=False)
+    data.add_argument("--datamodule", default=DATAMODULE, help="class path of the DataModule the data come from")
+    data.add_argument("--source", default="synthetic", help="DataModule source (synthetic | scenes | nuscenes)")
+    data.add_argument("--root", default="data/synthetic", help="dataset folder")
+    data.add_argument("--image-height", type=int, default=64)
+    data.add_argument("--image-width", type=int, default=128)
+    data.add_argument("--hfov-deg", type=float, default=100.0)
+    data.add_argument("--split", choices=("val", "test"), default="test", help="the scenes' split")
+    data.add_argument("--max-scenes", type=int, default=None, help="use the first N scenes of the split")
+    data.add_argument("--batch-size", type=int, default=8)
+    data.add_argument("--seed", type=int, default=0, help="seed of the world model's error draws (and AVFE noise)")
+    data.add_argument("--out", default=None, help="folder for the table as .csv / .md")
+    sub = parser.add_subparsers(dest="command", required=True)
+    af = sub.add_parser("action-following", parents=[data],
+                        help="AVFE read-back of world-model videos (paper Table 2)")
+    af.add_argument("--avfe", default="runs/avfe/checkpoints/last.ckpt", help="AVFE stage checkpoint")
+    af.add_argument("--unfaithful-prob", type=float, nargs="+", default=[0.0, 0.5],
+                    help="embedded world-model rows, one per unfaithfulness probability")
+    af.add_argument("--frames", type=int, default=48, help="commanded frames per video (the AVFE window - 1)")
+    af.add_argument("--chunk-frames", type=int, default=12, help="world-model frames per step")
+    af.add_argument("--group-size", type=int, default=4, help="world-model sessions (videos) per scene")
+    cl = sub.add_parser("closed-loop", parents=[data],
+                        help="closed-loop table of several planners on the embedded world model (Tables 3-4)")
+    cl.add_argument("--planner", nargs="+", default=["runs/pretrain/checkpoints/last.ckpt", CONSTANT_VELOCITY],
+                    help=f"pretrain / grpo checkpoints or {CONSTANT_VELOCITY}, one table row each")
+    cl.add_argument("--preset", choices=sorted(PRESETS), default="embedded", help="steps x frames per step")
+    cl.add_argument("--unfaithful-prob", type=float, default=0.0, help="the embedded world model's error rate")
+    cl.add_argument("--episodes-per-scene", type=int, default=1, help="episodes per scene (the GRPO validation: 16)")
+    cl.add_argument("--episode-stride", type=int, default=12, help="frames between a scene's episode starts")
+    args = parser.parse_args(argv)
+    (_action_following_main if args.command == "action-following" else _closed_loop_main)(args)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,381 @@
+"""The rollout engine: a planner driven against a world model, for both group modes of the GRPO stage and for
+the closed-loop evaluator (paper Algorithm 1, lines 5-12; Sec. 4.3).
+
+* ``rollout``: G sessions per scene, each step's candidate chosen by ``select_candidates`` (``argmax`` for
+  evaluation, ``sample`` from softmax(z / temperature) for the in-house GRPO group).
+* ``tree_rollout``: the nuScenes group: at every decision step each live session enumerates ``branches``
+  distinct candidates (``enumerate_candidates``: Gumbel top-k, i.e. drawn without replacement from
+  softmax(z / temperature)) and each non-terminal branch is expanded again, giving ``branches ** steps``
+  leaves (6 x 6 = 36). Branching forks world-model sessions (``fork_sessions``), so the world model's session
+  state must live in ``Sessions`` (true of every ``SessionWorldModel``).
+* ``group_rollout`` picks one of the two and returns what the GRPO update needs: the ``RolloutRecord``, the
+  duplicate leaves ``is_absent`` and the id of the state each step was decided in.
+
+Each step: observation of every live session -> planner -> choose k -> the world model executes the first
+``chunk_frames`` points -> the executed chunk is scored against the logged scene (``SceneScorer``, Eq. 8)
+-> a session stops at its first terminal event, at the horizon, or when its world-model session fails. Nothing
+here takes gradients; the planner's mode (train / eval) is the caller's.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, fields, replace
+from functools import partial
+from typing import Any, Literal
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from roxdrive.batches import Observation
+from roxdrive.geometry import global_to_ego_xyyaw
+from roxdrive.scenes import Scene
+from roxdrive.scoring import SceneScorer, ScorerConfig
+from roxdrive.timing import Timer, section
+from roxdrive.world_model import Sessions, WorldModel, observation, observes_generated
+
+TERM_FIELDS = ("reward", "q_obj", "q_lane", "q_prog", "q_comf", "q_ctr", "d_obj", "d_lane")
+FLAG_FIELDS = ("is_collision", "is_lane_violation", "is_terminal")
+#: choose(logits [S, K]) -> (index [S], log-probability [S]) of the candidate each session executes
+Chooser = Callable[[Tensor], tuple[Tensor, Tensor]]
+
+
+@dataclass
+class RolloutRecord:
+    """Everything one rollout of B scenes x G sessions x L steps produced (chunk = frames per step).
+
+    Step fields are ``[B, G, L, ...]``; entries of steps that were not driven (``is_valid`` False: after the
+    session's terminal step, after the horizon was cut short, or from the step its world-model session failed)
+    hold NaN (floats), False (flags) or -1 (indices).
+
+    index              [B, G, L] long, the selected candidate k
+    log_prob           [B, G, L] log softmax(logits / temperature)[k], the behaviour policy's log-probability
+    logits             [B, G, L, K] the planner's logits
+    executed           [B, G, L, chunk, 3] float64 global executed poses (the commanded ones)
+    executed_ego       [B, G, L, chunk, 3] float64 the same in the ego frame of the step's start pose
+    start_xyyaw        [B, G, L, 3] float64 global ego pose at the step start; start_frame [B, G, L] long
+    reward, q_obj, q_lane, q_prog, q_comf, q_ctr, d_obj, d_lane   [B, G, L] float64 (``RewardTerms``)
+    is_collision, is_lane_violation, is_terminal                  [B, G, L] bool
+    terminal_index     [B, G, L] long, first terminal point of the chunk (-1 for none)
+    is_valid           [B, G, L] bool, the step was driven and scored
+    obs_frames         [B, G, L, T_h, C, 3, H, W] float32 the planner's observation at each step, with
+    obs_speed, obs_acceleration [B, G, L] float32 and obs_command [B, G, L] long (see ``observations``)
+    video              [B, G, 1 + L chunk, 3, H, W] float32 front frames: the start frame, then every generated
+                       frame (zeros after a session stopped); video_valid [B, G, 1 + L chunk] bool
+    is_session_failed  [B, G] bool, failure_reason list[list[str | None]] (B x G)
+    consumed_generated [B, G] bool, a generated frame was fed to the policy
+    is_faithful        [B, G] bool ground truth of the world model's own error draw (all True when the
+                       model reports none)
+    scene_id list[str] (B); group_size G; chunk_frames chunk
+    """
+
+    scene_id: list[str]
+    group_size: int
+    chunk_frames: int
+    index: Tensor
+    log_prob: Tensor
+    logits: Tensor
+    executed: Tensor
+    executed_ego: Tensor
+    start_xyyaw: Tensor
+    start_frame: Tensor
+    reward: Tensor
+    q_obj: Tensor
+    q_lane: Tensor
+    q_prog: Tensor
+    q_comf: Tensor
+    q_ctr: Tensor
+    d_obj: Tensor
+    d_lane: Tensor
+    is_collision: Tensor
+    is_lane_violation: Tensor
+    is_terminal: Tensor
+    terminal_index: Tensor
+    is_valid: Tensor
+    obs_frames: Tensor
+    obs_speed: Tensor
+    obs_acceleration: Tensor
+    obs_command: Tensor
+    video: Tensor
+    video_valid: Tensor
+    is_session_failed: Tensor
+    failure_reason: list[list[str | None]]
+    consumed_generated: Tensor
+    is_faithful: Tensor
+
+    @property
+    def steps(self) -> int:
+        return self.index.shape[2]
+
+    def observations(self) -> Observation:
+        """All stored observations flattened to B * G * L rows (scene-major, then session, then step), for
+        re-running the policy with gradients; mask the result with ``is_valid.reshape(-1)``."""
+        B, G, L = self.index.shape
+        return Observation(frames=self.obs_frames.flatten(0, 2), speed=self.obs_speed.flatten(),
+                           acceleration=self.obs_acceleration.flatten(), command=self.obs_command.flatten(),
+                           scene_id=[sid for sid in self.scene_id for _ in range(G * L)])
+
+    def commanded_from_start(self) -> Tensor:
+        """``[B, G, L chunk, 3]`` the executed trajectory in the ego frame of the rollout's start pose (the
+        frame of ``AVFE.estimate_trajectory(video)``); NaN after a session stopped."""
+        path = self.executed.flatten(2, 3)  # (B, G, L chunk, 3)
+        return global_to_ego_xyyaw(path, self.start_xyyaw[:, :, 0])
+
+
+def device_of(module: nn.Module) -> torch.device:
+    """The device of a module's first parameter or buffer (CPU for a module without any)."""
+    for tensor in (*module.parameters(), *module.buffers()):
+        return tensor.device
+    return torch.device("cpu")
+
+
+def observation_rows(obs: Observation, rows: Tensor) -> Observation:
+    """The observations of ``rows [N]`` (long indices) of ``obs``."""
+    index = rows.to(obs.frames.device)
+    return Observation(frames=obs.frames[index], speed=obs.speed[index], acceleration=obs.acceleration[index],
+                       command=obs.command[index], scene_id=[obs.scene_id[i] for i in rows.tolist()])
+
+
+# ------------------------------------------------------------------------------------ candidate choice
+def select_candidates(logits: Tensor, select: Literal["argmax", "sample"], temperature: float = 1.0,
+                      generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
+    """Candidate index ``[S]`` and its log-probability ``[S]`` under softmax(logits / temperature).
+
+    ``logits [S, K]``; ``argmax`` takes the highest logit, ``sample`` draws k ~ softmax(logits / temperature)
+    (paper Algorithm 1 line 8) with ``generator`` (a CPU generator: logits are moved to the CPU).
+    """
+    if select not in ("argmax", "sample"):
+        raise ValueError(f"select={select!r}: choose 'argmax' or 'sample'")
+    if not temperature > 0:
+        raise ValueError(f"temperature={temperature}: must be > 0")
+    log_p = F.log_softmax(logits.detach().float().cpu() / temperature, dim=-1)  # (S, K)
+    if select == "argmax":
+        k = log_p.argmax(dim=-1)
+    else:
+        k = torch.multinomial(log_p.exp(), 1, generator=generator).squeeze(-1)
+    return k, log_p.gather(1, k[:, None]).squeeze(1)
+
+
+def enumerate_candidates(logits: Tensor, branches: int, temperature: float,
+                         generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
+    """Tree mode: rows come in blocks of ``branches`` copies of one state; row j of a block gets the j-th of
+    ``branches`` distinct candidates drawn without replacement from softmax(logits / temperature) of that state
+    (Gumbel top-k). Returns the index ``[S]`` and its log-probability ``[S]`` under softmax(logits / temperature)
+    (what the GRPO loss recomputes with gradients)."""
+    scaled = logits.detach().float().cpu() / temperature  # (S, K)
+    parents = scaled[::branches]  # (P, K) the first row of each block
+    gumbel = -torch.log(-torch.log(torch.rand(parents.shape, generator=generator).clamp_min(1e-20)))
+    k = (parents + gumbel).topk(branches, dim=-1).indices.flatten()  # (S,) row p*b+j -> j-th draw
+    return k, F.log_softmax(scaled, dim=-1).gather(1, k[:, None]).squeeze(1)
+
+
+class EnumeratingPlanner(nn.Module):
+    """Tree mode: rows come in blocks of ``branches`` copies of one state; the planner runs once per block and
+    its output is repeated over the block's rows (``enumerate_candidates`` then gives each row its branch)."""
+
+    def __init__(self, planner: nn.Module, branches: int):
+        super().__init__()
+        self.planner, self.branches = planner, branches
+
+    def forward(self, obs: Observation) -> Any:
+        parents = torch.arange(0, len(obs.speed), self.branches)  # (P,) the first row of each block
+        out = self.planner(observation_rows(obs, parents))
+        return replace(out, trajectories=out.trajectories.repeat_interleave(self.branches, dim=0),  # (S, K, n, 3)
+                       logits=out.logits.repeat_interleave(self.branches, dim=0))  # (S, K)
+
+
+# ------------------------------------------------------------------------------------------ sessions
+def fork_sessions(sessions: Sessions, repeats: int) -> Sessions:
+    """Each session copied ``repeats`` times, copies adjacent (session s -> rows s * repeats ... ), so a scene's
+    ``group_size`` becomes ``group_size * repeats``; every per-session tensor, list and state entry is copied."""
+    S = len(sessions)
+
+    def rep(value: Any) -> Any:
+        if isinstance(value, Tensor) and value.dim() > 0 and value.shape[0] == S:
+            return value.repeat_interleave(repeats, dim=0)
+        if isinstance(value, list) and len(value) == S and value is not sessions.scenes:
+            return [v for v in value for _ in range(repeats)]
+        return value
+
+    changes = {f.name: rep(getattr(sessions, f.name)) for f in fields(sessions)
+               if f.name not in ("scenes", "group_size", "state")}
+    return replace(sessions, **changes, group_size=sessions.group_size * repeats,
+                   state={k: rep(v) for k, v in sessions.state.items()})
+
+
+def _check_horizon(scenes: list[Scene], start_frames: Tensor, steps: int, chunk: int) -> None:
+    if steps < 1:
+        raise ValueError(f"steps={steps}: must be >= 1")
+    short = [f"{s.scene_id} (start {int(t)}, {s.num_frames} frames)" for s, t in zip(scenes, start_frames, strict=True)
+             if int(t) + steps * chunk > s.num_frames - 1]
+    if short:
+        raise ValueError(f"a rollout of {steps} x {chunk} frames runs past the end of scenes {', '.join(short)}; "
+                         "start earlier (DataModule rollout_frames >= steps * chunk_frames) or take fewer steps")
+
+
+# ------------------------------------------------------------------------------------------- engine
+def drive(planner: nn.Module, world_model: WorldModel, scenes: list[Scene], sessions: Sessions, steps: int,
+          scorer_config: ScorerConfig, choose: Chooser, history_frames: int, history_stride: int,
+          timer: Timer | None = None) -> tuple[RolloutRecord, Sessions]:
+    """Drive open ``sessions`` (B scenes x G) for ``steps`` decision steps; the record and the final sessions
+    (terminal sessions deactivated). ``timer`` sections: ``rollout_policy`` (planner and choice), ``world_model``."""
+    chunk, B, G, L = world_model.chunk_frames, len(scenes), sessions.group_size, steps
+    scorers = [SceneScorer(scene, scorer_config) for scene in scenes]
+    S, device = len(sessions), device_of(planner)
+    rec: dict[str, list[Tensor]] = {name: [] for name in ("index", "log_prob", "logits", "executed", "executed_ego",
+                                                         "start_xyyaw", "start_frame", "is_valid", "obs_frames",
+                                                         "obs_speed", "obs_acceleration", "obs_command",
+                                                         "terminal_index", *TERM_FIELDS, *FLAG_FIELDS)}
+    for _ in range(L):
+        live = sessions.is_live
+        obs = observation(sessions, history_frames, history_stride)
+        sessions.consumed_generated = sessions.consumed_generated | (live & observes_generated(
+            sessions, history_frames, history_stride))
+        with torch.no_grad(), section(timer, "rollout_policy"):
+            out = planner(replace(obs).to(device))
+            if out.trajectories.shape[2] < chunk:
+                raise ValueError(f"the planner's trajectories have {out.trajectories.shape[2]} points, fewer than "
+                                 f"the world model's chunk_frames={chunk}")
+            k, log_p = choose(out.logits)
+        action = out.trajectories.detach().cpu().double()[torch.arange(S), k]  # (S, n, 3) ego frame
+        before = sessions
+        with section(timer, "world_model"):
+            result = world_model.step(sessions, action)
+        sessions, valid = result.sessions, result.is_valid
+        terms = {name: torch.full((S,), math.nan, dtype=torch.float64) for name in TERM_FIELDS}
+        terms |= {name: torch.zeros(S, dtype=torch.bool) for name in FLAG_FIELDS}
+        terminal_index = torch.full((S,), -1, dtype=torch.long)
+        speed0 = before.scorer_speed()
+        for b in torch.unique(before.scene_index[valid]).tolist():
+            idx = torch.nonzero(valid & (before.scene_index == b)).flatten()
+            scored = scorers[b].score(result.executed[idx].numpy(), before.frame[idx].numpy(),
+                                      before.ego_xyyaw[idx].numpy(), speed0[idx].numpy())
+            for name in (*TERM_FIELDS, *FLAG_FIELDS):
+                terms[name][idx] = torch.as_tensor(getattr(scored, name)).to(terms[name].dtype)
+            terminal_index[idx] = torch.as_tensor(scored.terminal_index, dtype=torch.long)
+        sessions = replace(sessions, is_active=sessions.is_active & ~terms["is_terminal"])
+        rec["index"].append(torch.where(valid, k, -1))
+        rec["log_prob"].append(torch.where(valid, log_p, math.nan))
+        rec["logits"].append(out.logits.detach().float().cpu())
+        rec["executed"].append(result.executed)
+        rec["executed_ego"].append(torch.where(valid[:, None, None], action[:, :chunk], math.nan))
+        rec["start_xyyaw"].append(before.ego_xyyaw)
+        rec["start_frame"].append(before.frame)
+        rec["is_valid"].append(valid)
+        rec["obs_frames"].append(obs.frames)
+        rec["obs_speed"].append(obs.speed)
+        rec["obs_acceleration"].append(obs.acceleration)
+        rec["obs_command"].append(obs.command)
+        rec["terminal_index"].append(terminal_index)
+        for name in (*TERM_FIELDS, *FLAG_FIELDS):
+            rec[name].append(terms[name])
+    grid = {name: torch.stack(values, dim=1).reshape(B, G, L, *values[0].shape[1:]) for name, values in rec.items()}
+    video = sessions.front_video.reshape(B, G, *sessions.front_video.shape[1:])  # (B, G, 1 + L chunk, 3, H, W)
+    video_valid = torch.cat([torch.ones(B, G, 1, dtype=torch.bool), grid["is_valid"].repeat_interleave(chunk, -1)], -1)
+    faithful = sessions.state.get("is_faithful", torch.ones(S, dtype=torch.bool))
+    record = RolloutRecord(
+        scene_id=[s.scene_id for s in scenes], group_size=G, chunk_frames=chunk, **grid, video=video,
+        video_valid=video_valid, is_session_failed=sessions.is_session_failed.reshape(B, G),
+        failure_reason=[sessions.failure_reason[b * G:(b + 1) * G] for b in range(B)],
+        consumed_generated=sessions.consumed_generated.reshape(B, G), is_faithful=faithful.reshape(B, G))
+    return record, sessions
+
+
+def rollout(planner: nn.Module, world_model: WorldModel, scenes: list[Scene], start_frames: Tensor,
+            group_size: int, steps: int, scorer_config: ScorerConfig | None = None,
+            select: Literal["argmax", "sample"] = "argmax", temperature: float = 1.0,
+            generator: torch.Generator | None = None, history_frames: int = 3,
+            history_stride: int = 4, timer: Timer | None = None) -> RolloutRecord:
+    """Closed-loop rollout of ``planner`` in ``world_model`` (paper Algorithm 1, lines 5-12), without gradients.
+
+    Args:
+        planner: maps an ``Observation`` to a ``PlannerOutput`` (trajectories [S, K, n >= chunk, 3], logits).
+        world_model: any ``WorldModel``.
+        scenes, start_frames: B scenes and their rollout start frames ``[B]``.
+        group_size: G sessions per scene from the same initial state.
+        steps: L decision steps; the scenes must hold ``steps * chunk_frames`` frames after each start.
+        scorer_config: the scorer preset (default ``ScorerConfig.nuscenes()``).
+        select, temperature, generator: see ``select_candidates``.
+        history_frames, history_stride: the planner's observation window (as in the DataModule).
+        timer: optional; times ``world_model`` (reset and steps) and ``rollout_policy``.
+    """
+    cfg = scorer_config if scorer_config is not None else ScorerConfig.nuscenes()
+    start_frames = torch.as_tensor(start_frames, dtype=torch.long).reshape(-1)
+    _check_horizon(scenes, start_frames, steps, world_model.chunk_frames)
+    with section(timer, "world_model"):
+        sessions = world_model.reset(scenes, start_frames, group_size)
+    choose = partial(select_candidates, select=select, temperature=temperature, generator=generator)
+    record, _ = drive(planner, world_model, scenes, sessions, steps, cfg, choose, history_frames, history_stride,
+                      timer)
+    return record
+
+
+def tree_rollout(planner: nn.Module, world_model: WorldModel, scenes: list[Scene], start_frames: Tensor,
+                 branches: int, steps: int, scorer_config: ScorerConfig, temperature: float,
+                 generator: torch.Generator | None, history_frames: int, history_stride: int,
+                 timer: Timer | None = None) -> tuple[RolloutRecord, Tensor, Tensor]:
+    """Tree-mode rollout: ``steps`` stages of one decision step, each expanding every session ``branches``
+    ways (see the module docstring), built from ``drive`` stage by stage.
+
+    Returns ``(record, is_absent [B, b^L], state_of [B, b^L, L])``: the record over the b^L leaves (leaf g's
+    stage-l step is its stage-l ancestor's), the duplicate leaves of branches that ended early, and an id of
+    the state each step was decided in (siblings share it; the policy is re-run once per state).
+    """
+    B, b, Lh = len(scenes), branches, steps
+    start_frames = torch.as_tensor(start_frames, dtype=torch.long).reshape(-1)
+    _check_horizon(scenes, start_frames, steps, world_model.chunk_frames)
+    stages: list[RolloutRecord] = []
+    enum = EnumeratingPlanner(planner, b)
+    choose = partial(enumerate_candidates, branches=b, temperature=temperature, generator=generator)
+    with section(timer, "world_model"):
+        sessions = world_model.reset(scenes, start_frames, b)
+    for stage in range(Lh):
+        if stage:
+            sessions = fork_sessions(sessions, b)  # every branch of the last stage, ``b`` ways again
+        record, sessions = drive(enum, world_model, scenes, sessions, 1, scorer_config, choose, history_frames,
+                                 history_stride, timer)
+        stages.append(record)
+    G = b**Lh
+    leaf = torch.arange(G)
+    grids: dict[str, Any] = {}
+    for f in fields(RolloutRecord):
+        first = getattr(stages[0], f.name)
+        if isinstance(first, Tensor) and first.dim() >= 3 and first.shape[:3] == (B, b, 1):
+            grids[f.name] = torch.cat([getattr(rec, f.name)[:, leaf // b ** (Lh - 1 - stage)]
+                                       for stage, rec in enumerate(stages)], dim=2)  # (B, G, L, ...)
+    final = stages[-1]
+    chunk = final.chunk_frames
+    video_valid = torch.cat([torch.ones(B, G, 1, dtype=torch.bool), grids["is_valid"].repeat_interleave(chunk, -1)], -1)
+    record = RolloutRecord(scene_id=final.scene_id, group_size=G, chunk_frames=chunk, **grids, video=final.video,
+                           video_valid=video_valid, is_session_failed=final.is_session_failed,
+                           failure_reason=final.failure_reason, consumed_generated=final.consumed_generated,
+                           is_faithful=final.is_faithful)
+    child = torch.stack([(leaf // b ** (Lh - 1 - stage)) % b for stage in range(Lh)], -1)  # (G, L) branch per stage
+    is_absent = (~record.is_valid & (child != 0)).any(-1)  # (B, G) a copy of a branch that had already ended
+    node = torch.stack([leaf // b ** (Lh - stage) for stage in range(Lh)], -1)  # (G, L) the deciding state's node
+    state_of = (torch.arange(B)[:, None, None] * Lh + torch.arange(Lh)) * G + node  # (B, G, L)
+    return record, is_absent, state_of
+
+
+def group_rollout(mode: Literal["sample", "tree"], planner: nn.Module, world_model: WorldModel,
+                  scenes: list[Scene], start_frames: Tensor, group_size: int, steps: int,
+                  scorer_config: ScorerConfig, temperature: float, generator: torch.Generator,
+                  history_frames: int, history_stride: int,
+                  timer: Timer | None = None) -> tuple[RolloutRecord, Tensor, Tensor]:
+    """The GRPO group of every scene (Sec. 4.3): ``sample`` (G independent sampled sessions, in-house) or
+    ``tree`` (``tree_rollout`` with ``group_size`` branches, nuScenes).
+
+    Returns ``(record, is_absent [B, G], state_of [B, G, L])``; in sample mode no member is absent and every
+    step has its own state.
+    """
+    if mode == "tree":
+        return tree_rollout(planner, world_model, scenes, start_frames, group_size, steps, scorer_config,
+                            temperature, generator, history_frames, history_stride, timer)
+    if mode != "sample":
+        raise ValueError(f"mode={mode!r}: choose sample or tree")
+    record = rollout(planner, world_model, scenes, start_frames, group_size, steps, scorer_config, "sample",
+                     temperature, generator, history_frames, history_stride, timer)
+    B, G, Lh = record.index.shape
+    return record, torch.zeros(B, G, dtype=torch.bool), torch.arange(B * G * Lh).view(B, G, Lh)
