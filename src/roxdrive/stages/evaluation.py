@@ -12,24 +12,18 @@ from dataclasses import fields
 from pathlib import Path
 from typing import Any, Literal
 
-import lightning as L
+import lightning.pytorch as pl
 from lightning.pytorch.loggers import WandbLogger
 from lightning.pytorch.utilities import rank_zero_only
 
 from roxdrive.batches import ClosedLoopBatch
-from roxdrive.evaluation import (
-    PRESETS,
-    ClosedLoopEvaluator,
-    format_table,
-    load_eval_planner,
-    rollout_pictures,
-    write_table,
-)
+from roxdrive.evaluation import PRESETS, ClosedLoopEvaluator, load_eval_planner
+from roxdrive.reports import format_table, rollout_pictures, write_table
 from roxdrive.scoring import ScorerConfig
 from roxdrive.world_model import EmbeddedWorldModel, SessionWorldModel
 
 
-class ClosedLoopEvalModule(L.LightningModule):
+class ClosedLoopEvalModule(pl.LightningModule):
     """Evaluates one planner in closed loop against a world model on the DataModule's ``closed_loop`` test split.
 
     Args:
