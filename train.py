@@ -3,8 +3,8 @@
 A ``--config`` value that is not a file in the working directory is looked up in this repository's
 ``configs/`` folder, with or without ``.yaml``: ``--config avfe.yaml``, ``--config avfe`` and
 ``--config configs/avfe.yaml`` name the same file. Seeding is on by default (``--seed_everything``),
-and the resolved config is saved beside every run (``config.yaml`` in the logger's folder, and in
-the wandb run's config).
+the resolved config is saved beside every run (``config.yaml`` in the logger's folder, and in
+the wandb run's config), and every run gets ``callbacks.StageTimer`` (where the time went, printed at the end).
 """
 
 from __future__ import annotations
@@ -17,6 +17,8 @@ import torch
 from lightning.pytorch import LightningDataModule, LightningModule, Trainer
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI, SaveConfigCallback
 from lightning.pytorch.loggers import WandbLogger
+
+from callbacks import StageTimer
 
 CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 
@@ -100,6 +102,7 @@ def main(argv: list[str] | None = None) -> RoXDriveCLI:
         parser_kwargs={"description": __doc__},
         args=argv,
         auto_configure_optimizers=False,
+        trainer_defaults={"callbacks": [StageTimer()]},
     )
 
 

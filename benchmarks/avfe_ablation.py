@@ -20,27 +20,14 @@ import json
 import time
 from pathlib import Path
 
-import lightning as L
+import lightning.pytorch as pl
 import yaml
 
+from callbacks import StageTimer
 from datamodules import DrivingDataModule
 from roxdrive.stages.avfe import AVFEModule
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-class StepTimer(L.Callback):
-    """Wall seconds and windows of the training steps (forward, backward, optimizer; no data wait)."""
-
-    def __init__(self) -> None:
-        self.seconds, self.windows, self._start = 0.0, 0, 0.0
-
-    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
-        self._start = time.perf_counter()
-
-    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
-        self.seconds += time.perf_counter() - self._start
-        self.windows += len(batch)
 
 
 def stage_settings(config: Path) -> tuple[dict, dict]:
@@ -55,22 +42,22 @@ def run(lambda_geo: float, args: argparse.Namespace) -> dict:
     data_kw.update(root=args.root, window_frames=args.window_frames, batch_size=args.batch_size,
                    num_workers=args.num_workers)
     model_kw.update(lambda_geo=lambda_geo, plot_windows=0)
-    L.seed_everything(args.seed, verbose=False)
+    pl.seed_everything(args.seed, verbose=False)
     data = DrivingDataModule(**data_kw)
     module = AVFEModule(**model_kw)
-    timer = StepTimer()
-    trainer = L.Trainer(accelerator="cpu", devices=1, max_steps=args.max_steps, max_epochs=-1, logger=False,
+    timer = StageTimer()
+    trainer = pl.Trainer(accelerator="cpu", devices=1, max_steps=args.max_steps, max_epochs=-1, logger=False,
                         enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
                         limit_val_batches=0, num_sanity_val_steps=0, callbacks=[timer])
     start = time.perf_counter()
     trainer.fit(module, data)
     fit_seconds = time.perf_counter() - start
-    L.seed_everything(args.seed, verbose=False)
-    evaluator = L.Trainer(accelerator="cpu", devices=1, logger=False, enable_progress_bar=False,
+    pl.seed_everything(args.seed, verbose=False)
+    evaluator = pl.Trainer(accelerator="cpu", devices=1, logger=False, enable_progress_bar=False,
                           enable_model_summary=False, limit_val_batches=args.limit_val_batches)
     (metrics,) = evaluator.validate(module, data, verbose=False)
-    return {**metrics, "step_windows_per_s": timer.windows / timer.seconds,
-            "fit_windows_per_s": timer.windows / fit_seconds, "fit_seconds": fit_seconds}
+    return {**metrics, "step_windows_per_s": timer.samples / timer.seconds["step"],
+            "fit_windows_per_s": timer.samples / fit_seconds, "fit_seconds": fit_seconds}
 
 
 def table(results: dict[str, dict]) -> str:

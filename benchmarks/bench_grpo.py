@@ -4,8 +4,8 @@ Usage: ``python benchmarks/bench_grpo.py [--config configs/grpo.yaml] [--updates
 
 Builds the model, the data and the ``AVFEFilter`` / ``HardSceneQueue`` callbacks from the stage config exactly as
 ``python train.py fit`` would (extra arguments are CLI overrides, e.g. ``--model.init_args.group_size 6``), then
-runs ``--updates`` RL updates without logger, checkpoints or validation and prints ``GRPOModule``'s timing summary
-(seconds and share per section, scene rollouts per second). Needs the pretrain and AVFE checkpoints the config
+runs ``--updates`` RL updates without logger, checkpoints or validation and prints ``callbacks.StageTimer``'s
+summary (seconds and share per section, scene rollouts per second). Needs the pretrain and AVFE checkpoints the config
 names.
 """
 
@@ -15,12 +15,12 @@ import argparse
 import sys
 from pathlib import Path
 
-import lightning as L
+import lightning.pytorch as pl
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import train  # noqa: E402
-from callbacks import AVFEFilter, HardSceneQueue  # noqa: E402
+from callbacks import AVFEFilter, HardSceneQueue, StageTimer  # noqa: E402
 
 
 def main() -> None:
@@ -28,14 +28,14 @@ def main() -> None:
     parser.add_argument("--config", default="configs/grpo.yaml")
     parser.add_argument("--updates", type=int, default=5)
     args, overrides = parser.parse_known_args()
-    cli = train.RoXDriveCLI(L.LightningModule, L.LightningDataModule, subclass_mode_model=True,
+    cli = train.RoXDriveCLI(pl.LightningModule, pl.LightningDataModule, subclass_mode_model=True,
                             subclass_mode_data=True, seed_everything_default=0, run=False,
                             args=["--config", args.config, *overrides], auto_configure_optimizers=False)
-    callbacks = [c for c in cli.trainer.callbacks if isinstance(c, (AVFEFilter, HardSceneQueue))]
-    trainer = L.Trainer(accelerator=cli.trainer.accelerator, devices=1, max_steps=args.updates, logger=False,
+    callbacks = [c for c in cli.trainer.callbacks if isinstance(c, (AVFEFilter, HardSceneQueue, StageTimer))]
+    trainer = pl.Trainer(accelerator=cli.trainer.accelerator, devices=1, max_steps=args.updates, logger=False,
                         enable_checkpointing=False, enable_progress_bar=False, limit_val_batches=0,
                         num_sanity_val_steps=0, callbacks=callbacks)
-    trainer.fit(cli.model, cli.datamodule)  # GRPOModule.on_train_end prints the summary
+    trainer.fit(cli.model, cli.datamodule)  # StageTimer.on_train_end prints the summary
 
 
 if __name__ == "__main__":

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-import lightning as L
+import lightning.pytorch as pl
 import numpy as np
 import torch
 from PIL import Image
@@ -286,7 +286,7 @@ def collate(items: list[dict]):
 
 
 # ----------------------------------------------------------------------------------------- data module
-class DrivingDataModule(L.LightningDataModule):
+class DrivingDataModule(pl.LightningDataModule):
     """One DataModule for every stage: a ``source`` of canonical scenes cut into ``task`` windows.
 
     Args:

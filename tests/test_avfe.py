@@ -18,7 +18,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-import lightning as L
+import lightning.pytorch as pl
 import pytest
 import torch
 from factories import arc_scene
@@ -259,10 +259,10 @@ def test_cached_frames_equal_rendered_frames(arc_dataset):
 def test_short_training_beats_the_constant_velocity_baseline(arc_dataset):
     """3 s ADE on held-out speeds, against the constant-velocity baseline: the training set's mean token
     (its mean speed and yaw rate) repeated, the best guess that does not look at the frames."""
-    L.seed_everything(0)
+    pl.seed_everything(0)
     module = AVFEModule(d_model=32, num_heads=2, num_layers=1, channels=[8, 16, 16], lr=3e-3, warmup_steps=10,
                         horizons_s=[0.5, 1.0, 2.0], plot_windows=0, cpu_threads=1)
-    trainer = L.Trainer(max_steps=200, accelerator="cpu", logger=False, enable_checkpointing=False,
+    trainer = pl.Trainer(max_steps=200, accelerator="cpu", logger=False, enable_checkpointing=False,
                         enable_progress_bar=False, enable_model_summary=False, num_sanity_val_steps=0,
                         check_val_every_n_epoch=1000)
     data = arc_data(arc_dataset)

@@ -3,7 +3,7 @@
 import csv
 import math
 
-import lightning as L
+import lightning.pytorch as pl
 import numpy as np
 import pytest
 import torch
@@ -198,7 +198,7 @@ def test_eval_stage_runs_end_to_end(tmp_path, scenes, capsys):
     dm = DrivingDataModule(source="scenes", root=str(tmp_path / "data"), task="closed_loop", batch_size=2,
                            num_workers=0, image_height=16, image_width=32, rollout_frames=48)
     module = ClosedLoopEvalModule(planner="constant_velocity", bev_images=2)
-    trainer = L.Trainer(accelerator="cpu", logger=CSVLogger(tmp_path / "runs"), enable_progress_bar=False,
+    trainer = pl.Trainer(accelerator="cpu", logger=CSVLogger(tmp_path / "runs"), enable_progress_bar=False,
                         enable_checkpointing=False, enable_model_summary=False)
     trainer.test(module, datamodule=dm)
     metrics = trainer.callback_metrics

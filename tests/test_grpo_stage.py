@@ -2,7 +2,7 @@
 with filtering / revision / validation / checkpointing, and kill-and-resume (the 2-process DDP run is in
 test_grpo_ddp.py)."""
 
-import lightning as L
+import lightning.pytorch as pl
 import numpy as np
 import pytest
 import torch
@@ -33,10 +33,10 @@ def grpo_module(world, **kwargs) -> GRPOModule:
     return GRPOModule(**{**defaults, **kwargs})
 
 
-def trainer(tmp_path, max_steps: int, callbacks=(), **kwargs) -> L.Trainer:
+def trainer(tmp_path, max_steps: int, callbacks=(), **kwargs) -> pl.Trainer:
     options = dict(accelerator="cpu", devices=1, max_steps=max_steps, logger=False, enable_progress_bar=False,
                    enable_model_summary=False, num_sanity_val_steps=0, limit_val_batches=0, default_root_dir=tmp_path)
-    return L.Trainer(callbacks=list(callbacks), **{**options, **kwargs})
+    return pl.Trainer(callbacks=list(callbacks), **{**options, **kwargs})
 
 
 def policy_vector(module: GRPOModule, name: str = "policy") -> torch.Tensor:
@@ -57,7 +57,7 @@ def test_wrong_stage_and_mismatched_vocabulary_checkpoints_are_clear_errors(worl
         module.on_load_checkpoint(torch.load(world["planner"], weights_only=False))
     avfe_filter = AVFEFilter(checkpoint=world["planner"])
     with pytest.raises(CheckpointError, match="configs/avfe.yaml"):
-        avfe_filter.setup(L.Trainer(logger=False), module, "fit")
+        avfe_filter.setup(pl.Trainer(logger=False), module, "fit")
 
 
 # ------------------------------------------------------------------------------------------------- fit
@@ -126,7 +126,7 @@ def test_fit_trains_only_the_policy_revises_validates_and_checkpoints(world, tmp
 def test_learning_rate_schedule_by_update():
     """Paper: 1e-4, then 3e-5 after 50 updates and 1e-5 after 100; the backbone stays at 0.1x throughout."""
     module = GRPOModule.__new__(GRPOModule)  # only the schedule's knobs are needed
-    L.LightningModule.__init__(module)
+    pl.LightningModule.__init__(module)
     module.save_hyperparameters({"lr": 1e-4, "backbone_lr_scale": 0.1, "weight_decay": 0.01})
     module.lr_milestones, module.lr_values = [50, 100], [3e-5, 1e-5]
     module.policy = CameraPlanner(num_anchors=2, horizon=N, channels=(4,), hidden_dim=8)

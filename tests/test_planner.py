@@ -3,7 +3,7 @@
 import math
 from types import SimpleNamespace
 
-import lightning as L
+import lightning.pytorch as pl
 import numpy as np
 import pytest
 import torch
@@ -398,13 +398,13 @@ def one_thread():
 
 def test_short_pretraining_beats_constant_velocity_and_round_trips(tmp_path, one_thread):
     generate_dataset(tmp_path / "data", num_scenes=16, seed=0, split_fractions=(0.75, 0.25, 0.0))
-    L.seed_everything(0)
+    pl.seed_everything(0)
     dm = DrivingDataModule(source="scenes", root=str(tmp_path / "data"), task="imitation", batch_size=16,
                            num_workers=0, image_height=16, image_width=32, history_frames=1, window_stride=12,
                            scene_cache=16, cache_frames=True)
     planner = CameraPlanner(num_anchors=32, history_frames=1, channels=(8, 16), hidden_dim=64, status_frequencies=2)
     module = PlannerPretrainModule(planner, vocabulary=str(tmp_path / "vocab.npz"), lr=1e-2, kmeans_n_init=1)
-    trainer = L.Trainer(max_epochs=40, accelerator="cpu", logger=False, enable_checkpointing=False,
+    trainer = pl.Trainer(max_epochs=40, accelerator="cpu", logger=False, enable_checkpointing=False,
                         enable_progress_bar=False, enable_model_summary=False, num_sanity_val_steps=0,
                         check_val_every_n_epoch=40)
     trainer.fit(module, dm)

@@ -16,7 +16,7 @@ import math
 from collections.abc import Sequence
 from typing import Any
 
-import lightning as L
+import lightning.pytorch as pl
 import numpy as np
 import torch
 from lightning.pytorch.accelerators import CPUAccelerator
@@ -100,7 +100,7 @@ def draw_trajectories(
     return np.asarray(canvas)
 
 
-class AVFEModule(L.LightningModule):
+class AVFEModule(pl.LightningModule):
     """Trains the AVFE velocity field with ``L_AVFE = L_RF + lambda_geo m(sigma) L_geo`` (paper Sec. AVFE).
 
     Args:

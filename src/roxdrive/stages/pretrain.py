@@ -12,7 +12,7 @@ import warnings
 from pathlib import Path
 from typing import Any, Literal
 
-import lightning as L
+import lightning.pytorch as pl
 import torch
 from torch import Tensor
 
@@ -23,7 +23,7 @@ from roxdrive.planner import ConstantVelocityPlanner, Planner, parameter_groups
 from roxdrive.vocabulary import Vocabulary, VocabularyError, build_from_datamodule, load_vocabulary
 
 
-class PlannerPretrainModule(L.LightningModule):
+class PlannerPretrainModule(pl.LightningModule):
     """Imitation pre-training: ``imitation_loss`` on the expert future, open-loop metrics in validation.
 
     Args:
