@@ -87,8 +87,11 @@ def default_threads(cpu_count: int | None) -> int:
     return max(1, (cpu_count or 1) - 2)
 
 
-def main(argv: list[str] | None = None) -> RoXDriveCLI:
-    """Run the CLI on ``argv`` (the command line when None); ``OMP_NUM_THREADS`` overrides the thread count."""
+def main(argv: list[str] | None = None, run: bool = True) -> RoXDriveCLI:
+    """Run the CLI on ``argv`` (the command line when None); ``OMP_NUM_THREADS`` overrides the thread count.
+
+    ``run=False`` only builds model, data and trainer from ``argv`` (no subcommand; benchmarks and tests).
+    """
     if "OMP_NUM_THREADS" not in os.environ:
         torch.set_num_threads(default_threads(os.cpu_count()))
     return RoXDriveCLI(
@@ -101,6 +104,7 @@ def main(argv: list[str] | None = None) -> RoXDriveCLI:
         save_config_kwargs={"overwrite": True},
         parser_kwargs={"description": __doc__},
         args=argv,
+        run=run,
         auto_configure_optimizers=False,
         trainer_defaults={"callbacks": [StageTimer()]},
     )

@@ -25,6 +25,7 @@ import yaml
 
 from callbacks import StageTimer
 from datamodules import DrivingDataModule
+from roxdrive.avfe import InverseDynamicsVelocityField
 from roxdrive.stages.avfe import AVFEModule
 
 REPO = Path(__file__).resolve().parents[1]
@@ -44,7 +45,8 @@ def run(lambda_geo: float, args: argparse.Namespace) -> dict:
     model_kw.update(lambda_geo=lambda_geo, plot_windows=0)
     pl.seed_everything(args.seed, verbose=False)
     data = DrivingDataModule(**data_kw)
-    module = AVFEModule(**model_kw)
+    network = model_kw.pop("velocity_field", {}).get("init_args", {})
+    module = AVFEModule(InverseDynamicsVelocityField(**network), **model_kw)
     timer = StageTimer()
     trainer = pl.Trainer(accelerator="cpu", devices=1, max_steps=args.max_steps, max_epochs=-1, logger=False,
                         enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,

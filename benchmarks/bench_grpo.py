@@ -28,9 +28,7 @@ def main() -> None:
     parser.add_argument("--config", default="configs/grpo.yaml")
     parser.add_argument("--updates", type=int, default=5)
     args, overrides = parser.parse_known_args()
-    cli = train.RoXDriveCLI(pl.LightningModule, pl.LightningDataModule, subclass_mode_model=True,
-                            subclass_mode_data=True, seed_everything_default=0, run=False,
-                            args=["--config", args.config, *overrides], auto_configure_optimizers=False)
+    cli = train.main(["--config", args.config, *overrides], run=False)
     callbacks = [c for c in cli.trainer.callbacks if isinstance(c, (AVFEFilter, HardSceneQueue, StageTimer))]
     trainer = pl.Trainer(accelerator=cli.trainer.accelerator, devices=1, max_steps=args.updates, logger=False,
                         enable_checkpointing=False, enable_progress_bar=False, limit_val_batches=0,

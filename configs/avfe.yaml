@@ -11,8 +11,11 @@
 model:
   class_path: roxdrive.stages.avfe.AVFEModule
   init_args:                   # the objective keeps every paper default (lambda_geo 1e-3, gate, horizons, shift 10)
-    d_model: 64                # a small velocity field: ~1,000 steps fit the CPU budget
-    channels: [8, 16, 32, 64]
+    velocity_field:
+      class_path: roxdrive.avfe.InverseDynamicsVelocityField
+      init_args:
+        d_model: 64            # a small velocity field: ~1,000 steps fit the CPU budget
+        channels: [8, 16, 32, 64]
     lr: 2.0e-3
     warmup_steps: 50
     cpu_threads: 1             # one core trains, the other renders in the DataLoader worker

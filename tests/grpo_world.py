@@ -7,6 +7,7 @@ import torch
 from closed_loop_scenes import TINY_CAMERA, straight_scene
 
 from datamodules import DrivingDataModule
+from roxdrive.avfe import InverseDynamicsVelocityField
 from roxdrive.planner import CameraPlanner
 from roxdrive.scenes import write_index, write_scene
 from roxdrive.stages.avfe import AVFEModule
@@ -42,7 +43,7 @@ def planner_checkpoint(path: Path, seed: int = 0) -> str:
 def avfe_checkpoint(path: Path) -> str:
     """An AVFE-stage checkpoint of a tiny untrained AVFE (identity token statistics), stamped by its hook."""
     torch.manual_seed(0)
-    module = AVFEModule(d_model=8, num_layers=1, num_heads=2, ff_mult=1, channels=(4,))
+    module = AVFEModule(InverseDynamicsVelocityField(d_model=8, num_layers=1, num_heads=2, ff_mult=1, channels=(4,)))
     module.avfe.normalizer.set_statistics(torch.zeros(9), torch.ones(9))
     ckpt = {"state_dict": module.state_dict()}
     module.on_save_checkpoint(ckpt)

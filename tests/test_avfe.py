@@ -102,7 +102,7 @@ def test_token_normalizer_guards_near_constant_dimensions():
 # -------------------------------------------------------------------------------------------- objective
 def test_avfe_loss_on_hand_numbers():
     """L_AVFE with a velocity of known error, in metres after undoing the normalisation (worked by hand)."""
-    module = AVFEModule(lambda_geo=0.5)
+    module = AVFEModule(InverseDynamicsVelocityField(), lambda_geo=0.5)
     module.avfe.normalizer.set_statistics(torch.tensor([0.5, *IDENTITY_TOKEN[1:]]), torch.tensor([0.2, *[0.0] * 8]))
     tokens = straight_tokens(2, 12, 0.5)  # 1 s at 12 Hz: horizons 0.5 s (6 tokens) and 1 s (12) are inside
     a = module.avfe.normalizer.normalize(tokens)
@@ -124,7 +124,7 @@ def test_avfe_loss_on_hand_numbers():
 
 
 def test_geo_loss_gradient_reaches_velocity_through_phi_by_finite_differences():
-    module = AVFEModule(horizons_s=[0.25, 0.5])  # 3 and 6 tokens
+    module = AVFEModule(InverseDynamicsVelocityField(), horizons_s=[0.25, 0.5])  # 3 and 6 tokens
     module.avfe.normalizer.set_statistics(torch.tensor([0.5, *IDENTITY_TOKEN[1:]]),
                                           torch.tensor([0.3, 0.05, 0.01, 0.01, 0.05, 0.01, 0.05, 0.01, 0.01]))
     gen = torch.Generator().manual_seed(2)
@@ -156,7 +156,7 @@ def test_geo_loss_gradient_reaches_velocity_through_phi_by_finite_differences():
 
 def test_geo_term_reaches_the_network_parameters():
     torch.manual_seed(0)
-    module = AVFEModule(d_model=16, num_heads=2, num_layers=1, channels=[8, 8], horizons_s=[0.25])
+    module = AVFEModule(InverseDynamicsVelocityField(d_model=16, num_heads=2, num_layers=1, channels=[8, 8]), horizons_s=[0.25])
     module.avfe.normalizer.set_statistics(torch.tensor([0.5, *IDENTITY_TOKEN[1:]]), torch.full((9,), 0.1))
     frames = torch.rand(2, 4, 3, 8, 16)
     tokens = straight_tokens(2, 3, 0.5)
@@ -260,11 +260,11 @@ def test_short_training_beats_the_constant_velocity_baseline(arc_dataset):
     """3 s ADE on held-out speeds, against the constant-velocity baseline: the training set's mean token
     (its mean speed and yaw rate) repeated, the best guess that does not look at the frames."""
     pl.seed_everything(0)
-    module = AVFEModule(d_model=32, num_heads=2, num_layers=1, channels=[8, 16, 16], lr=3e-3, warmup_steps=10,
-                        horizons_s=[0.5, 1.0, 2.0], plot_windows=0, cpu_threads=1)
+    module = AVFEModule(InverseDynamicsVelocityField(d_model=32, num_heads=2, num_layers=1, channels=[8, 16, 16]),
+                        lr=3e-3, warmup_steps=10, horizons_s=[0.5, 1.0, 2.0], plot_windows=0, cpu_threads=1)
     trainer = pl.Trainer(max_steps=200, accelerator="cpu", logger=False, enable_checkpointing=False,
-                        enable_progress_bar=False, enable_model_summary=False, num_sanity_val_steps=0,
-                        check_val_every_n_epoch=1000)
+                         enable_progress_bar=False, enable_model_summary=False, num_sanity_val_steps=0,
+                         check_val_every_n_epoch=1000)
     data = arc_data(arc_dataset)
     threads = torch.get_num_threads()
     try:
@@ -319,8 +319,9 @@ def test_cli_fit_with_offline_wandb_then_validate_from_the_checkpoint(arc_datase
     tiny = ["--config", str(REPO / "configs/avfe.yaml"), "--data.init_args.source", "scenes",
             "--data.init_args.root", str(arc_dataset), "--data.init_args.image_height", "16",
             "--data.init_args.image_width", "32", "--data.init_args.num_workers", "0",
-            "--data.init_args.window_frames", "37", "--model.init_args.d_model", "16",
-            "--model.init_args.num_heads", "2", "--model.init_args.channels", "[8, 8]",
+            "--data.init_args.window_frames", "37", "--model.init_args.velocity_field.init_args.d_model", "16",
+            "--model.init_args.velocity_field.init_args.num_heads", "2",
+            "--model.init_args.velocity_field.init_args.channels", "[8, 8]",
             "--model.init_args.lambda_geo", "0.002", "--trainer.limit_val_batches", "2",
             "--trainer.log_every_n_steps", "1"]
     run_cli(["fit", *tiny, "--trainer.max_steps", "3", "--trainer.limit_train_batches", "3",
@@ -357,7 +358,7 @@ def test_cli_fit_with_offline_wandb_then_validate_from_the_checkpoint(arc_datase
 
 
 def test_wrong_stage_checkpoint_is_a_clear_error(tmp_path):
-    module = AVFEModule(d_model=16, num_heads=2, num_layers=1, channels=[8])
+    module = AVFEModule(InverseDynamicsVelocityField(d_model=16, num_heads=2, num_layers=1, channels=[8]))
     planner = tmp_path / "planner.ckpt"
     torch.save({STAGE_KEY: "pretrain", "state_dict": {}}, planner)
     with pytest.raises(CheckpointError, match=r"stage 'pretrain'.*python train.py fit --config configs/avfe.yaml"):

@@ -1,10 +1,12 @@
-"""train.py: config lookup, help, and every shipped YAML parsed against the code (configs cannot drift)."""
+"""train.py: config lookup, help, and every shipped YAML parsed against the code and instantiated (configs cannot
+drift, and their construction-time checks run)."""
 
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from lightning.pytorch import LightningDataModule, LightningModule
 
 import train
 
@@ -59,3 +61,39 @@ def test_default_threads_leave_two_cores_to_the_data_workers():
     from train import default_threads
 
     assert [default_threads(n) for n in (None, 1, 2, 3, 16)] == [1, 1, 1, 1, 14]
+
+
+def stage_fixtures(root: Path) -> dict[str, str]:
+    """A tiny planner checkpoint and its vocabulary file, for the configs' run-output paths."""
+    from grpo_world import anchors, planner_checkpoint
+
+    from roxdrive.vocabulary import save_vocabulary
+
+    vocabulary = save_vocabulary(root / "vocabulary.npz", anchors().numpy(), 12.0, "test", 0, 1)
+    return {"planner": planner_checkpoint(root / "pretrain.ckpt"), "vocabulary": str(vocabulary)}
+
+
+@pytest.mark.parametrize("config", STAGE_CONFIGS, ids=lambda p: str(p.relative_to(REPO / "configs")))
+def test_every_stage_config_builds_model_data_and_trainer(config, tmp_path, monkeypatch):
+    """Every stage config is instantiated as ``train.py`` would (no fit), so its construction-time checks run.
+    Run outputs the config reads (planner checkpoints, vocabularies) point at tiny fixtures, and the trainer runs
+    on one CPU; configs whose backbone needs an optional package are skipped without it."""
+    import yaml
+
+    text = config.read_text()
+    if "torchvision:" in text:
+        pytest.importorskip("torchvision")
+    if "timm:" in text:
+        pytest.importorskip("timm")
+    fixtures = stage_fixtures(tmp_path)
+    monkeypatch.chdir(tmp_path)
+    model = yaml.safe_load(text)["model"].get("init_args", {})
+    overrides = ["--trainer.accelerator", "cpu", "--trainer.devices", "1", "--trainer.strategy", "auto"]
+    for key in ("planner_checkpoint", "planner"):
+        if isinstance(model.get(key), str):  # a checkpoint path (the pretrain stage's planner is a class)
+            overrides += [f"--model.init_args.{key}", fixtures["planner"]]
+    if "vocabulary" in model and "planner_checkpoint" in model:
+        overrides += ["--model.init_args.vocabulary", fixtures["vocabulary"]]
+    cli = train.main(["--config", str(config), *overrides], run=False)
+    assert isinstance(cli.model, LightningModule) and isinstance(cli.datamodule, LightningDataModule)
+    assert any(type(c).__name__ == "StageTimer" for c in cli.trainer.callbacks)

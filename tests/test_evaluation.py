@@ -199,7 +199,7 @@ def test_eval_stage_runs_end_to_end(tmp_path, scenes, capsys):
                            num_workers=0, image_height=16, image_width=32, rollout_frames=48)
     module = ClosedLoopEvalModule(planner="constant_velocity", bev_images=2)
     trainer = pl.Trainer(accelerator="cpu", logger=CSVLogger(tmp_path / "runs"), enable_progress_bar=False,
-                        enable_checkpointing=False, enable_model_summary=False)
+                         enable_checkpointing=False, enable_model_summary=False)
     trainer.test(module, datamodule=dm)
     metrics = trainer.callback_metrics
     assert metrics["closed_loop/obj_collisions"].item() == 1.0 and metrics["closed_loop/episodes"].item() == 2.0

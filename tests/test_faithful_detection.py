@@ -11,7 +11,7 @@ import pytest
 import torch
 from closed_loop_scenes import TINY_CAMERA, straight_scene
 
-from roxdrive.avfe import AVFE
+from roxdrive.avfe import AVFE, InverseDynamicsVelocityField
 from roxdrive.faithfulness import faithfulness_score
 from roxdrive.flow import sample_sigma
 from roxdrive.geometry import ego_to_global_xyyaw, global_to_ego_xyyaw, xyyaw_to_tokens
@@ -59,7 +59,8 @@ def trained_avfe(scene):
         video = SceneRenderer(scene, TINY_CAMERA).front(poses.reshape(-1, 3), frames.reshape(-1))
         video = video.reshape(TRAIN_WINDOWS, FRAMES + 1, 3, TINY_CAMERA.height, TINY_CAMERA.width)
         tokens = xyyaw_to_tokens(local).float()  # (N, FRAMES, 9)
-        module = AVFEModule(d_model=32, num_layers=1, num_heads=2, channels=(8, 16, 16), horizons_s=(0.5, 1.0))
+        module = AVFEModule(InverseDynamicsVelocityField(d_model=32, num_layers=1, num_heads=2, channels=(8, 16, 16)),
+                            horizons_s=(0.5, 1.0))
         module.avfe.normalizer.set_statistics(tokens.flatten(0, 1).mean(0), tokens.flatten(0, 1).std(0))
         opt = torch.optim.AdamW(module.parameters(), lr=3e-3)
         schedule = torch.optim.lr_scheduler.OneCycleLR(opt, 3e-3, total_steps=TRAIN_STEPS, pct_start=0.1)

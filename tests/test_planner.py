@@ -405,8 +405,8 @@ def test_short_pretraining_beats_constant_velocity_and_round_trips(tmp_path, one
     planner = CameraPlanner(num_anchors=32, history_frames=1, channels=(8, 16), hidden_dim=64, status_frequencies=2)
     module = PlannerPretrainModule(planner, vocabulary=str(tmp_path / "vocab.npz"), lr=1e-2, kmeans_n_init=1)
     trainer = pl.Trainer(max_epochs=40, accelerator="cpu", logger=False, enable_checkpointing=False,
-                        enable_progress_bar=False, enable_model_summary=False, num_sanity_val_steps=0,
-                        check_val_every_n_epoch=40)
+                         enable_progress_bar=False, enable_model_summary=False, num_sanity_val_steps=0,
+                         check_val_every_n_epoch=40)
     trainer.fit(module, dm)
     metrics = {k: v.item() for k, v in trainer.callback_metrics.items()}
     # the vocabulary was built from the training split on first use: K anchors at the data rate and horizon

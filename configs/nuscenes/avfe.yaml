@@ -12,14 +12,17 @@
 model:
   class_path: roxdrive.stages.avfe.AVFEModule
   init_args:
-    backbone: torchvision:resnet50
-    pretrained: true
-    d_model: 512
-    num_layers: 8
-    num_heads: 8
-    ff_mult: 4
-    channels: [32, 64, 128, 256, 256]
-    dropout: 0.1
+    velocity_field:
+      class_path: roxdrive.avfe.InverseDynamicsVelocityField
+      init_args:
+        backbone: torchvision:resnet50
+        pretrained: true
+        d_model: 512
+        num_layers: 8
+        num_heads: 8
+        ff_mult: 4
+        channels: [32, 64, 128, 256, 256]
+        dropout: 0.1
     lambda_geo: 1.0e-3
     horizons_s: [0.5, 1.0, 2.0, 4.0, 6.0]
     lr: 1.0e-4

@@ -104,15 +104,8 @@ class AVFEModule(pl.LightningModule):
     """Trains the AVFE velocity field with ``L_AVFE = L_RF + lambda_geo m(sigma) L_geo`` (paper Sec. AVFE).
 
     Args:
-        d_model: token-feature / Transformer width (default 128).
-        num_layers: temporal Transformer layers (default 2).
-        num_heads: attention heads (default 4, divides ``d_model``).
-        ff_mult: Transformer feed-forward multiple (default 2).
-        channels: conv widths of the built-in frame and motion CNNs (default ``[16, 32, 64, 64]``).
-        backbone: per-frame encoder: ``null`` = built-in CNN, or ``torchvision:<model>`` / ``timm:<model>``
-            (needs ``pip install roxdrive[vision]``). The paper uses Cosmos3-Nano.
-        pretrained: ImageNet weights for a named backbone (default false).
-        dropout: Transformer dropout (default 0).
+        velocity_field: the network v_phi (subclass mode, ``class_path: roxdrive.avfe.InverseDynamicsVelocityField``
+            with its width, depth, CNN channels and per-frame backbone; the paper uses a Cosmos3-Nano backbone).
         std_floor: floor of the token-normalisation std; near-constant dims (z, roll, pitch) use it (1e-3).
         lambda_geo: weight of L_geo (paper 1e-3); 0 gives the paper's plain RF fine-tuning baseline.
         lambda_psi: heading weight inside L_geo (paper 5.0).
@@ -140,14 +133,7 @@ class AVFEModule(pl.LightningModule):
 
     def __init__(
         self,
-        d_model: int = 128,
-        num_layers: int = 2,
-        num_heads: int = 4,
-        ff_mult: int = 2,
-        channels: Sequence[int] = (16, 32, 64, 64),
-        backbone: str | None = None,
-        pretrained: bool = False,
-        dropout: float = 0.0,
+        velocity_field: InverseDynamicsVelocityField,
         std_floor: float = 1e-3,
         lambda_geo: float = 1e-3,
         lambda_psi: float = 5.0,
@@ -192,12 +178,13 @@ class AVFEModule(pl.LightningModule):
                 horizon_frames(horizons_s, frame_rate, 1)
             except ValueError as err:
                 problems.append(f"horizons_s={list(horizons_s)}: {err}")
+        if not isinstance(velocity_field, InverseDynamicsVelocityField):
+            problems.append(f"velocity_field: a roxdrive.avfe.InverseDynamicsVelocityField is needed, got "
+                            f"{type(velocity_field).__name__}")
         if problems:
             raise ValueError("AVFEModule: " + "; ".join(problems))
-        self.save_hyperparameters()
-        model = InverseDynamicsVelocityField(d_model, num_layers, num_heads, ff_mult, channels, backbone, pretrained,
-                                             dropout)
-        self.avfe = AVFE(model, TokenNormalizer(std_floor=std_floor), frame_rate=frame_rate, min_speed=min_speed)
+        self.save_hyperparameters(ignore=["velocity_field"])
+        self.avfe = AVFE(velocity_field, TokenNormalizer(std_floor=std_floor), frame_rate=frame_rate, min_speed=min_speed)
         self.val_metrics = nn.ModuleDict({
             "se3": DisplacementError(frame_rate),
             "se2": DisplacementError(frame_rate, se2=True, prefix="se2_"),
