@@ -1,5 +1,4 @@
-"""AVFEFilter: keep the action-faithful world-model rollouts (paper Algorithm 2, Eq. sr, appendix "More
-Implementation Details").
+"""AVFEFilter: keep the action-faithful world-model rollouts (paper Algorithm 2, Eq. 22, App. F).
 
 Eligibility (appendix: "AVFE is applied only when a rollout contains a world-model observation subsequently
 consumed by the policy and its ego speed remains above 0.6 m/s"): a rollout is AVFE-eligible iff
@@ -8,7 +7,7 @@ consumed by the policy and its ego speed remains above 0.6 m/s"): a rollout is A
   all came from logged frames cannot have been misled by the world model, and
 * its commanded ego speed stays above ``min_speed`` at every executed frame (speed = |p_t - p_{t-1}| *
   frame_rate on the commanded poses, ``roxdrive.faithfulness.low_speed_mask``): near standstill the relative
-  errors of Eq. sr are dominated by jitter.
+  errors of Eq. 22 are dominated by jitter.
 
 Ineligible rollouts are KEPT (the AVFE has no reliable verdict on them, so they are treated as faithful);
 eligible ones are kept iff ``S_g <= eta``. Sessions the world model failed are not scored and not judged here;

@@ -1,6 +1,6 @@
 """HardSceneQueue: scenes where no valid rollout succeeded, replayed with expert-guided revision (paper
-Sec. "Hard-Scene Revision", Eq. hard_revision_loss; Algorithm 1 lines "if no valid rollout ... add xi to
-D_hard"; appendix "More Implementation Details": queue size 4, revision every four updates, at most 10 steps
+Sec. 4.3 (hard-scene revision), Eq. 12; Algorithm 1 lines "if no valid rollout ... add xi to
+D_hard"; App. F: queue size 4, revision every four updates, at most 10 steps
 per hard scene, alpha 1.0, gradient clipping 30.0).
 
 Decisions taken here, once:

@@ -1,4 +1,4 @@
-# Stage 1: the Action-Vision Faithfulness Evaluator (paper Sec. "Action-Vision Faithfulness Evaluation", Eq. 3-6,
+# Stage 1: the Action-Vision Faithfulness Evaluator (paper Sec. 4.2, Eqs. 3, 5-7,
 # Algorithm 2): an inverse-dynamics Rectified-Flow velocity field over front-view windows, trained with
 #   L_AVFE = L_RF + lambda_geo * m(sigma) * L_geo   (paper defaults: lambda_geo 1e-3, gate [0.2, 0.7], shift 10)
 # on the embedded synthetic world (generated into data/synthetic on first use; no download).

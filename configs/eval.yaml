@@ -1,4 +1,4 @@
-# Closed-loop evaluation on the embedded benchmark (paper Sec. "Experiments": evaluation metrics, Tables 3-4):
+# Closed-loop evaluation on the embedded benchmark (paper Sec. 5: evaluation metrics, Tables 3-4):
 #   python train.py test --config configs/eval.yaml
 # Another planner: --model.init_args.planner runs/grpo/checkpoints/last.ckpt (a pretrain or grpo stage checkpoint)
 # or --model.init_args.planner constant_velocity (the baseline). Presets: configs/nuscenes/eval.yaml (2 x 24),

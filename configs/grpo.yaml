@@ -1,5 +1,5 @@
-# Stage 2: scene-level closed-loop GRPO with AVFE filtering and the hard-scene queue (paper Sec. "Scene-Level
-# Closed-Loop GRPO", Eqs. 7-13, Algorithms 1-2) on the embedded synthetic world. After the pretrain and AVFE stages:
+# Stage 2: scene-level closed-loop GRPO with AVFE filtering and the hard-scene queue (paper Sec. 4.3, Eqs.
+# 8-13, Algorithms 1-2) on the embedded synthetic world. After the pretrain and AVFE stages:
 #   python train.py fit --config configs/grpo.yaml                       # ~15 min on 2 CPU cores
 #   python train.py fit --config configs/grpo.yaml --ckpt_path runs/grpo/checkpoints/last.ckpt    # resume
 #   python train.py validate --config configs/grpo.yaml                  # closed-loop val of the pretrained planner

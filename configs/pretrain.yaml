@@ -1,5 +1,5 @@
 # Stage 0: imitation pre-training of the built-in camera planner on the embedded synthetic world
-# (paper Alg. 1 line 1; App. "More Implementation Details": anchor-selection + offset regression heads).
+# (paper Alg. 1 line 1; App. F: anchor-selection + offset regression heads).
 #   OMP_NUM_THREADS=1 python train.py fit --config configs/pretrain.yaml   # 4.6 min on 2 shared CPU cores
 #   (without OMP_NUM_THREADS=1 the main process's 2 intra-op threads fight the 2 loader workers: 12.8 min)
 #   python train.py validate --config configs/pretrain.yaml --ckpt_path runs/pretrain/checkpoints/last.ckpt

@@ -1,8 +1,8 @@
 """Stage 1, the AVFE: its objective, sampler and stage against independent computations, end to end.
 
-The pure math is tested in test_flow.py (RF target and loss by hand, the Eq. rf_action_error identity, a
+The pure math is tested in test_flow.py (RF target and loss by hand, the Eq. 6 identity, a
 gradcheck of L_geo through the clean estimate, the gate, the schedule's CDF, the Euler sampler with the true
-straight-line velocity) and test_faithfulness.py (Eq. sr on straight, turning and stopped trajectories). Here
+straight-line velocity) and test_faithfulness.py (Eq. 22 on straight, turning and stopped trajectories). Here
 the same quantities are checked where the stage composes them: in token units after the normaliser, through
 ``AVFEModule.avfe_loss`` and ``AVFE.estimate``, in a short training run, a CLI fit with the offline wandb logger,
 ``validate --ckpt_path`` and the checkpoint checks.

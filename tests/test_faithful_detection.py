@@ -1,4 +1,4 @@
-"""Unfaithful embedded world-model sessions are caught by Eq. sr on a trained AVFE's estimates, and the
+"""Unfaithful embedded world-model sessions are caught by Eq. 22 on a trained AVFE's estimates, and the
 action-following command (paper Table 2) runs on an AVFE checkpoint.
 
 A tiny AVFE is trained in-test (about 30-50 s on one CPU thread) on front videos rendered at random commanded
@@ -92,14 +92,14 @@ def test_unfaithful_sessions_detected_by_the_trained_avfe(scene, trained_avfe):
     with torch.no_grad():
         estimated = avfe.estimate_trajectory(result.sessions.front_video, generator=torch.Generator().manual_seed(0))
     row = action_following_row(estimated.double(), commanded, faithful)
-    # ranking faithful below unfaithful sessions by S_g (Eq. sr): chance is 0.5; this tiny AVFE reaches ~0.8
+    # ranking faithful below unfaithful sessions by S_g (Eq. 22): chance is 0.5; this tiny AVFE reaches ~0.8
     assert row["auroc"] > 0.7, row
     score = faithfulness_score(estimated.double(), commanded)
     kind = result.sessions.state["error_kind"]
     for k, name in enumerate(wm.error_kinds):  # the gross errors score above the typical faithful session
         if name in ("speed_scale", "lag", "freeze") and bool((kind == k).any()):
             assert score[kind == k].median() > score[kind == FAITHFUL].median(), name
-    # the ground-truth-error path: Eq. sr of the poses the frames actually show separates the two perfectly
+    # the ground-truth-error path: Eq. 22 of the poses the frames actually show separates the two perfectly
     # (a 1 s video of the mildest heading drift, 8 deg/s, scores about 0.4)
     start = sessions.start_xyyaw  # (n, 3)
     shown = torch.stack([wm.shown_poses(sessions, s, ego_to_global_xyyaw(commanded[s], start[s])) for s in range(n)])

@@ -1,4 +1,4 @@
-"""Tests of roxdrive.faithfulness (Eq. sr) on hand-made trajectories and against a plain-Python loop."""
+"""Tests of roxdrive.faithfulness (Eq. 22) on hand-made trajectories and against a plain-Python loop."""
 
 from __future__ import annotations
 
@@ -26,7 +26,7 @@ def arc(radius: float, speed: float) -> torch.Tensor:
 
 
 def score_loop(est: list[list[float]], cmd: list[list[float]]) -> float:
-    """Eq. sr written out with math: L_t from c_0 = (0, 0)."""
+    """Eq. 22 written out with math: L_t from c_0 = (0, 0)."""
     n = len(cmd)
     errors = [math.hypot(e[0] - c[0], e[1] - c[1]) for e, c in zip(est, cmd, strict=True)]
     lengths, total, prev = [], 0.0, (0.0, 0.0)

@@ -1,4 +1,4 @@
-"""Tests of roxdrive.flow: hand numbers, the Eq. rf_action_error identity, gradients, the schedule law."""
+"""Tests of roxdrive.flow: hand numbers, the Eq. 6 identity, gradients, the schedule law."""
 
 from __future__ import annotations
 
@@ -63,7 +63,7 @@ def test_geo_loss_gradient_through_clean_estimate_gradcheck() -> None:
 
 
 def test_geo_gradient_wrt_velocity_is_minus_sigma_times_action_gradient() -> None:
-    # Eq. supp_geo_gradient: d loss / d v = -sigma d loss / d a_hat, per sequence
+    # Eq. 21: d loss / d v = -sigma d loss / d a_hat, per sequence
     gen = torch.Generator().manual_seed(5)
     a = xyyaw_to_tokens(torch.cumsum(torch.randn(3, 9, 3, generator=gen, dtype=F64), dim=-2))
     a_sigma = a + torch.randn(a.shape, generator=gen, dtype=F64)

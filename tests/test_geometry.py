@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -38,7 +39,7 @@ def random_poses(shape: tuple[int, ...], generator: torch.Generator) -> torch.Te
 
 
 def se2_loop(planar: list[tuple[float, float, float]]) -> list[tuple[float, float, float]]:
-    """Eq. supp_se2_composition with math.cos/sin: p_h = sum R(psi_{l-1}) d_l, psi_h = sum theta_l."""
+    """Eq. 14 with math.cos/sin: p_h = sum R(psi_{l-1}) d_l, psi_h = sum theta_l."""
     x = y = psi = 0.0
     out = []
     for dx, dy, theta in planar:
@@ -245,3 +246,13 @@ def test_bad_shapes_raise_value_error() -> None:
         g.xyyaw_to_se3(torch.zeros(3, dtype=torch.int64))
     with pytest.raises(ValueError, match="traj"):
         g.se2_tokens_from_xyyaw(torch.zeros(1, 3))
+
+
+def test_wrap_angle_of_numpy_arrays_by_hand() -> None:
+    """The scene tools' NumPy path: float64 out, the same [-pi, pi) range and boundary as the tensor path."""
+    a = np.array([0.0, math.pi, -math.pi, 3 * math.pi / 2, -7.0, 2 * math.pi], dtype=np.float32)
+    w = g.wrap_angle(a)
+    assert isinstance(w, np.ndarray) and w.dtype == np.float64
+    expected = [0.0, -math.pi, -math.pi, -math.pi / 2, -7.0 + 2 * math.pi, 0.0]
+    np.testing.assert_allclose(w, expected, atol=1e-6)
+    np.testing.assert_allclose(w, g.wrap_angle(torch.from_numpy(a).double()).numpy(), atol=1e-12)

@@ -122,7 +122,7 @@ def test_total_loss_and_bad_arguments():
 
 
 def test_total_loss_gradient_matches_finite_differences_in_float64():
-    """Eq. total_loss through every term (GRPO, exact KL to a fixed reference, exact entropy) by gradcheck."""
+    """Eq. 4 through every term (GRPO, exact KL to a fixed reference, exact entropy) by gradcheck."""
     gen = torch.Generator().manual_seed(0)
     ref_logits = torch.randn(2, 3, 2, 4, dtype=torch.float64, generator=gen)  # (B, G, L, K)
     actions = torch.randint(0, 4, (2, 3, 2), generator=gen)

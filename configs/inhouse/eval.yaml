@@ -1,4 +1,4 @@
-# Closed-loop evaluation, in-house setting (paper Sec. "Experiments", Table 4): 10 actions x 8 frames = 80 frames,
+# Closed-loop evaluation, in-house setting (paper Sec. 5, Table 4): 10 actions x 8 frames = 80 frames,
 # greedy argmax, the in-house scorer (the vehicle's own box, centering column, clearance-gated progress), on an
 # in-house dataset in the canonical scene format (docs/scenes.md). After the in-house pretrain (or GRPO) stage:
 #   python train.py test --config configs/inhouse/eval.yaml

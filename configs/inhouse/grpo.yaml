@@ -1,5 +1,5 @@
-# Stage 2 on an in-house dataset in the canonical scene format (docs/scenes.md), cluster settings (paper App. "More
-# Implementation Details", in-house paragraph): global scene batch 10, G = 4 independent world-model sessions per
+# Stage 2 on an in-house dataset in the canonical scene format (docs/scenes.md), cluster settings (paper App.
+# F, in-house paragraph): global scene batch 10, G = 4 independent world-model sessions per
 # scene (sample mode), up to 80 future frames as 10 decision steps x 8 frames, beta 0.01, lambda 1e-3, alpha 1.0,
 # A_max 3.0, temperature 1.0, AdamW 1e-4 (no decay milestones given), gradient clipping 1.0, 2K updates (up to 20K
 # scenes), hard-scene queue of size 4 with at most 10 steps per hard scene, the centering reward with clearance-gated

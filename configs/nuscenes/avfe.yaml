@@ -1,5 +1,5 @@
-# Stage 1 on nuScenes, cluster settings: the AVFE (paper Sec. "Action-Vision Faithfulness Evaluation", Eq. 3-6;
-# App. "More Implementation Details": lambda_geo 1e-3, lambda_psi 5, gate [0.2, 0.7], H = {0.5, 1, 2, 4, 6} s,
+# Stage 1 on nuScenes, cluster settings: the AVFE (paper Sec. 4.2, Eqs. 3, 5-7;
+# App. F: lambda_geo 1e-3, lambda_psi 5, gate [0.2, 0.7], H = {0.5, 1, 2, 4, 6} s,
 # beta_p 1 m, beta_psi 0.1 rad, one sigma per sequence from a logit-normal schedule with shift 10).
 # Convert first (docs/nuscenes.md), then on a GPU node:
 #   python -m roxdrive.scenes convert-nuscenes --dataroot /data/nuscenes --version v1.0-trainval --out data/nuscenes_canonical

@@ -1,4 +1,4 @@
-# Closed-loop evaluation, nuScenes setting (paper Sec. "Experiments", Table 3): 2 decision steps x 24 frames = 4 s,
+# Closed-loop evaluation, nuScenes setting (paper Sec. 5, Table 3): 2 decision steps x 24 frames = 4 s,
 # greedy argmax, the nuScenes scorer (4.084 m x 1.85 m ego box shifted 0.5 m, clearance column), on the converted
 # nuScenes test split (docs/nuscenes.md). After the nuScenes pretrain (or GRPO) stage:
 #   python train.py test --config configs/nuscenes/eval.yaml

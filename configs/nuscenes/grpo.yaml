@@ -1,5 +1,5 @@
-# Stage 2 on nuScenes, cluster settings: scene-level closed-loop GRPO (paper Sec. "Scene-Level Closed-Loop GRPO",
-# Eqs. 7-13, Algorithms 1-2; App. "More Implementation Details", nuScenes paragraph): a 48-frame horizon of two
+# Stage 2 on nuScenes, cluster settings: scene-level closed-loop GRPO (paper Sec. 4.3,
+# Eqs. 8-13, Algorithms 1-2; App. F, nuScenes paragraph): a 48-frame horizon of two
 # 24-frame rollouts, the planner enumerating 6 first-stage candidates and expanding each non-terminal one into 6
 # more (a logical group of up to 6 x 6 = 36), global scene batch 4, gamma 0.99, beta 0.4, alpha 1.0, lambda 1e-3,
 # A_max 3.0, temperature 1.0, AdamW 1e-4 (heads; 0.1x elsewhere), weight decay 0.01, 3e-5 after 50 updates and

@@ -1,5 +1,5 @@
 # Stage 0 on nuScenes, cluster settings: imitation pre-training of the camera planner on converted nuScenes
-# (paper Alg. 1 line 1; App. "More Implementation Details": 3,394 anchors, anchor-selection + offset heads,
+# (paper Alg. 1 line 1; App. F: 3,394 anchors, anchor-selection + offset heads,
 # 20K iterations at batch size 32 for the in-house imitation checkpoints).
 # Convert first (docs/nuscenes.md), then on a GPU node:
 #   python -m roxdrive.scenes convert-nuscenes --dataroot /data/nuscenes --version v1.0-trainval --out data/nuscenes_canonical

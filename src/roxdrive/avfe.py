@@ -1,5 +1,5 @@
 """The Action-Vision Faithfulness Evaluator (AVFE): an inverse-dynamics Rectified-Flow velocity field over
-front-view frame windows (paper Sec. "Action-Vision Faithfulness Evaluation", Eq. rf_act; Algorithm 2).
+front-view frame windows (paper Sec. 4.2, Eq. 5; Algorithm 2).
 
 Shapes (legend in :mod:`roxdrive`): ``frames [B, T, 3, H, W]`` in [0, 1]; ``L = T - 1`` action tokens of 9
 numbers (3D translation + 6D rotation between frames ``k-1`` and ``k``, previous ego frame, see
@@ -168,7 +168,7 @@ def _feature_dim(module: nn.Module, size: tuple[int, int] = (224, 224)) -> int:
 
 
 class InverseDynamicsVelocityField(nn.Module):
-    """RF velocity field ``v_phi(a_sigma, sigma | I)`` of the AVFE (paper Eq. rf_act), in normalised token space.
+    """RF velocity field ``v_phi(a_sigma, sigma | I)`` of the AVFE (paper Eq. 5), in normalised token space.
 
     Per token ``l`` (frames ``l-1 -> l``) the context is ``fuse([f_{l-1}, f_l, f_l - f_{l-1}, m_l])`` with
     ``f`` the per-frame encoder features and ``m_l`` a motion CNN over ``[I_{l-1}, I_l - I_{l-1}]``. A
@@ -336,7 +336,7 @@ class AVFE(nn.Module):
         """Ego poses ``[B, T-1, 3]`` (x, y, yaw; m, rad) of frames ``1..T-1`` in the first frame's ego frame.
 
         Tokens from :meth:`estimate` are composed in SE(3) (Phi_h) and read as planar poses; with ``suppress``
-        the steps at or below ``min_speed`` are zeroed (appendix "More Implementation Details").
+        the steps at or below ``min_speed`` are zeroed (App. F).
         """
         positions, headings = compose_tokens(self.estimate(frames, steps, generator))
         traj = torch.cat([positions, headings.unsqueeze(-1)], dim=-1)  # (B, L, 3)

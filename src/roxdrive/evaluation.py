@@ -43,7 +43,7 @@ def episode_summary(record: RolloutRecord) -> dict[str, Tensor]:
     centering = mean of q_ctr over the steps where it is defined (NaN if none);
     is_safe = no terminal step; obj_collision / lane_violation = its terminal step had an object / boundary
     contact (a step with both counts in both); driving_score = ``scoring.driving_score`` of those means and
-    is_safe, i.e. DS = 1_safe (5 progress + 3 comfort + q_obj + q_lane) / 10 (paper Sec. "Experiments").
+    is_safe, i.e. DS = 1_safe (5 progress + 3 comfort + q_obj + q_lane) / 10 (paper Sec. 5).
     """
     valid = record.is_valid
     driven = valid.sum(-1)  # (B, G)
@@ -67,7 +67,7 @@ def episode_summary(record: RolloutRecord) -> dict[str, Tensor]:
 
 
 class ClosedLoopMetrics(Metric):
-    """The closed-loop table (paper Sec. "Experiments", Tables 3-4), summed over episodes and DDP ranks.
+    """The closed-loop table (paper Sec. 5, Tables 3-4), summed over episodes and DDP ranks.
 
     ``compute`` returns ``closed_loop/obj_collisions`` and ``closed_loop/lane_violations`` (episode counts),
     ``closed_loop/failures`` (episodes with either: one with both counts once),
@@ -158,7 +158,7 @@ def load_eval_planner(spec: str, horizon: int = 36) -> nn.Module:
 
 def episode_starts(scenes: list[Scene], start_frames: Tensor, per_scene: int, stride: int,
                    span: int) -> tuple[list[Scene], Tensor]:
-    """Closed-loop episodes (Sec. "Experiments"): ``per_scene`` per scene, ``stride`` frames apart from its start
+    """Closed-loop episodes (Sec. 5): ``per_scene`` per scene, ``stride`` frames apart from its start
     frame, those whose ``span`` frames fit in the scene; returns the episodes' scenes and start frames ``[E]``."""
     episodes = [(scene, start + k * stride) for scene, start in zip(scenes, torch.as_tensor(start_frames).tolist(),
                                                                     strict=True)

@@ -1,5 +1,4 @@
-"""Action-vision faithfulness score of a world-model rollout (paper Eq. sr, appendix "Analysis of
-Geometry-Aware Auxiliary Supervision", and appendix "More Implementation Details").
+"""Action-vision faithfulness score of a world-model rollout (paper Eq. 22, App. D, and App. F).
 
 The AVFE's estimated ego trajectory is compared with the commanded (conditioning) trajectory at T
 matched timestamps (default T = 48, 4 s at 12 Hz). Both are planar ``(x, y, yaw)`` poses in the same frame
@@ -19,6 +18,7 @@ from typing import TYPE_CHECKING, NamedTuple, Protocol
 import torch
 from torch import Tensor
 
+from roxdrive.checks import check_tensor
 from roxdrive.geometry import wrap_angle
 
 if TYPE_CHECKING:
@@ -26,7 +26,7 @@ if TYPE_CHECKING:
 
 
 class FaithfulnessTerms(NamedTuple):
-    """Terms of Eq. sr, each ``[...]``: raw errors, the travel lengths and the score."""
+    """Terms of Eq. 22, each ``[...]``: raw errors, the travel lengths and the score."""
 
     ade: Tensor  #: mean displacement error (m)
     fde: Tensor  #: final displacement error (m)
@@ -34,15 +34,6 @@ class FaithfulnessTerms(NamedTuple):
     mean_length: Tensor  #: L_bar of the commanded trajectory (m)
     final_length: Tensor  #: L_T of the commanded trajectory (m)
     score: Tensor  #: S = max of the three normalised errors (dimensionless)
-
-
-def _check_traj(traj: Tensor, name: str) -> None:
-    if not isinstance(traj, Tensor) or not traj.is_floating_point():
-        raise ValueError(f"{name} must be a floating-point torch.Tensor")
-    if traj.dim() < 2 or traj.shape[-1] != 3 or traj.shape[-2] < 1:
-        raise ValueError(f"{name} must have shape [..., T, 3] with T >= 1, got {tuple(traj.shape)}")
-    if not torch.isfinite(traj).all():
-        raise ValueError(f"{name} contains NaN or infinite values")
 
 
 def _origin(origin: Tensor | None, traj: Tensor) -> Tensor:
@@ -71,7 +62,7 @@ def faithfulness_terms(
     yaw_scale_deg: float = 10.0,
     min_length: float = 1.0,
 ) -> FaithfulnessTerms:
-    """All terms of the normalised discrepancy score S (Eq. sr).
+    """All terms of the normalised discrepancy score S (Eq. 22).
 
     ``S = max(ADE / (ade_coef max(L_bar, min_length)), FDE / (fde_coef max(L_T, min_length)),
     e_yaw / yaw_scale_deg)``; defaults are the paper's (0.10, 0.15, 10 deg, 1 m).
@@ -84,8 +75,8 @@ def faithfulness_terms(
     Raises:
         ValueError: mismatched shapes, or NaN / infinite inputs.
     """
-    _check_traj(estimated, "estimated")
-    _check_traj(commanded, "commanded")
+    check_tensor(estimated, "estimated", (3,), min_dims=2, min_len=1, finite=True)
+    check_tensor(commanded, "commanded", (3,), min_dims=2, min_len=1, finite=True)
     if estimated.shape != commanded.shape:
         raise ValueError(
             f"estimated {tuple(estimated.shape)} and commanded {tuple(commanded.shape)} must match"
@@ -107,7 +98,8 @@ def faithfulness_terms(
 
 
 def faithfulness_score(estimated: Tensor, commanded: Tensor, origin: Tensor | None = None) -> Tensor:
-    """Normalised discrepancy score S_g of Eq. sr, ``[..., T, 3] x 2 -> [...]``; see :func:`faithfulness_terms`."""
+    """Normalised discrepancy score S_g of Eq. 22, ``[..., T, 3] x 2 -> [...]``; see
+    :func:`faithfulness_terms`."""
     return faithfulness_terms(estimated, commanded, origin).score
 
 
@@ -120,7 +112,7 @@ def low_speed_mask(
     traj: Tensor, frame_rate: float = 12.0, min_speed: float = 0.6, origin: Tensor | None = None
 ) -> Tensor:
     """Steps whose speed ``|p_t - p_{t-1}| * frame_rate <= min_speed`` (m/s), bool ``[..., T]``; ``p_0 = origin``."""
-    _check_traj(traj, "traj")
+    check_tensor(traj, "traj", (3,), min_dims=2, min_len=1, finite=True)
     if not frame_rate > 0:
         raise ValueError(f"frame_rate must be > 0, got {frame_rate}")
     step, _ = _steps(traj, origin)
@@ -130,7 +122,7 @@ def low_speed_mask(
 def suppress_low_speed(
     traj: Tensor, frame_rate: float = 12.0, min_speed: float = 0.6, origin: Tensor | None = None
 ) -> Tensor:
-    """Zero the motion of low-speed steps (appendix "More Implementation Details": speeds at or below
+    """Zero the motion of low-speed steps (App. F: speeds at or below
     0.6 m/s are set to zero to suppress low-speed jitter).
 
     At every step flagged by :func:`low_speed_mask` the step's displacement and yaw change are set to zero,
@@ -162,12 +154,12 @@ class FilterResult(NamedTuple):
 
     is_faithful: Tensor  #: bool: kept by the filter (ineligible, or eligible with S_g <= eta)
     is_eligible: Tensor  #: bool: AVFE-eligible (see the module docstring)
-    score: Tensor  #: float: S_g of Eq. sr; NaN where not eligible
+    score: Tensor  #: float: S_g of Eq. 22; NaN where not eligible
 
 
 def avfe_eligible(consumed_generated: Tensor, commanded: Tensor, frames_executed: Tensor, frame_rate: float = 12.0,
                   min_speed: float = 0.6) -> Tensor:
-    """AVFE eligibility of S rollouts (appendix "More Implementation Details").
+    """AVFE eligibility of S rollouts (App. F).
 
     Args:
         consumed_generated: ``[S]`` bool, the policy consumed a generated frame.
@@ -195,7 +187,7 @@ def avfe_eligible(consumed_generated: Tensor, commanded: Tensor, frames_executed
 
 def judged_frames(frames_executed: Tensor, is_terminal: Tensor, terminal_index: Tensor, chunk_frames: int) -> Tensor:
     """Generated frames ``[B, G]`` the AVFE judges: all executed ones, or for a terminal rollout those up to and
-    including its first terminal point (Sec. "Dense Safety-Aware Scoring": a terminal rollout "is stopped
+    including its first terminal point (Sec. 4.3 (dense safety-aware scoring): a terminal rollout "is stopped
     immediately").
 
     Args:

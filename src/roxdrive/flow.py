@@ -1,5 +1,5 @@
-"""Rectified-Flow math of the Action-Vision Faithfulness Evaluator (paper Sec. AVFE, Eqs. rf_act,
-rf_action_error, traj_loss; appendix "Analysis of Geometry-Aware Auxiliary Supervision" and
+"""Rectified-Flow math of the Action-Vision Faithfulness Evaluator (paper Sec. 4.2, Eq. 5,
+rf_action_error, traj_loss; App. D and
 "More Implementation Details").
 
 Noise convention: ``sigma = 0`` is clean data, ``sigma = 1`` is pure Gaussian noise; the straight path is
@@ -40,7 +40,7 @@ def _per_sequence(sigma: Tensor, like: Tensor) -> Tensor:
 
 
 def rf_interpolate(a: Tensor, eps: Tensor, sigma: Tensor) -> Tensor:
-    """Noised actions ``a_sigma = (1 - sigma) a + sigma eps`` (Eq. rf_act).
+    """Noised actions ``a_sigma = (1 - sigma) a + sigma eps`` (Eq. 5).
 
     ``a, eps``: ``[B, ...]``; ``sigma``: ``[B]`` (one level per sequence) or broadcastable, e.g. ``[B, 1, 1]``.
     """
@@ -51,17 +51,17 @@ def rf_interpolate(a: Tensor, eps: Tensor, sigma: Tensor) -> Tensor:
 
 
 def rf_target(a: Tensor, eps: Tensor) -> Tensor:
-    """Target RF velocity ``v* = eps - a`` (Eq. rf_act), same shape as ``a``."""
+    """Target RF velocity ``v* = eps - a`` (Eq. 5), same shape as ``a``."""
     if a.shape != eps.shape:
         raise ValueError(f"a and eps must have the same shape, got {tuple(a.shape)} and {tuple(eps.shape)}")
     return eps - a
 
 
 def rf_loss(v_pred: Tensor, v_target: Tensor, mask: Tensor | None = None) -> Tensor:
-    """RF objective ``||v_phi - v*||^2`` (Eq. rf_act) as a scalar mean squared error.
+    """RF objective ``||v_phi - v*||^2`` (Eq. 5) as a scalar mean squared error.
 
     The squared error is averaged over every (sequence, token, dimension) entry, i.e. the squared L2
-    of Eq. rf_act divided by the token dimension D and by the number of (valid) tokens.
+    of Eq. 5 divided by the token dimension D and by the number of (valid) tokens.
 
     Args:
         v_pred, v_target: ``[..., L, D]`` predicted and target velocities.
@@ -83,9 +83,9 @@ def rf_loss(v_pred: Tensor, v_target: Tensor, mask: Tensor | None = None) -> Ten
 
 
 def clean_estimate(a_sigma: Tensor, sigma: Tensor, v_pred: Tensor) -> Tensor:
-    """Clean action estimate ``a_hat = a_sigma - sigma v_pred`` (paper Sec. AVFE, before Eq. rf_action_error).
+    """Clean action estimate ``a_hat = a_sigma - sigma v_pred`` (paper Sec. 4.2, before Eq. 6).
 
-    Its error obeys Eq. rf_action_error: ``a_hat - a = -sigma (v_pred - v*)``. ``sigma``: ``[B]`` or broadcastable.
+    Its error obeys Eq. 6: ``a_hat - a = -sigma (v_pred - v*)``. ``sigma``: ``[B]`` or broadcastable.
     """
     if a_sigma.shape != v_pred.shape:
         raise ValueError(f"a_sigma {tuple(a_sigma.shape)} and v_pred {tuple(v_pred.shape)} must match")
@@ -99,8 +99,8 @@ def sample_sigma(
     device: torch.device | str | None = None,
     dtype: torch.dtype = torch.float32,
 ) -> Tensor:
-    """One RF noise level per sequence from a shifted logit-normal schedule (appendix "More Implementation
-    Details": shift 10, no extra high-noise sampling).
+    """One RF noise level per sequence from a shifted logit-normal schedule (App. F: shift 10, no extra
+    high-noise sampling).
 
     ``u ~ N(0, 1)``, ``s = sigmoid(u)`` (logit-normal on (0, 1)), then the SD3 / Flux timestep shift
     ``sigma = shift s / (1 + (shift - 1) s)``. ``shift = 1`` is the plain logit-normal; ``shift > 1`` moves
@@ -120,7 +120,8 @@ def sample_sigma(
 
 
 def geo_gate(sigma: Tensor, low: float = 0.2, high: float = 0.7) -> Tensor:
-    """Noise gate ``m(sigma) = 1[low <= sigma <= high]`` of L_geo (paper Sec. AVFE), as ``sigma``'s float dtype.
+    """Noise gate ``m(sigma) = 1[low <= sigma <= high]`` of L_geo (paper Sec. 4.2), as ``sigma``'s float
+    dtype.
 
     Only L_geo is gated; the RF loss uses every sampled sigma.
     """
@@ -138,7 +139,7 @@ def geo_loss(
     lambda_psi: float = 5.0,
     se2: bool = False,
 ) -> Tensor:
-    """Geometry-aware multi-horizon trajectory loss L_geo (Eq. traj_loss), per sequence.
+    """Geometry-aware multi-horizon trajectory loss L_geo (Eq. 7), per sequence.
 
     ``L_geo = sum_{h in H} [ sum_{x,y} SmoothL1_{beta_p}(p_hat_h - p_h) + lambda_psi SmoothL1_{beta_psi}(wrap(psi_hat_h - psi_h)) ]``
     with ``(p_h, psi_h) = Phi_h(a_{1:h})`` from :func:`roxdrive.geometry.compose_tokens` (differentiable).
@@ -151,7 +152,7 @@ def geo_loss(
         beta_p: position Smooth-L1 transition (m), paper 1.0.
         beta_psi: heading Smooth-L1 transition (rad), paper 0.1.
         lambda_psi: heading weight, paper 5.0.
-        se2: compose in strict SE(2) (Eq. supp_se2_composition) instead of full SE(3).
+        se2: compose in strict SE(2) (Eq. 14) instead of full SE(3).
 
     Returns:
         ``[...]`` loss per sequence (not gated: multiply by :func:`geo_gate` of the sequence's sigma).

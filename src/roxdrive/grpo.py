@@ -1,5 +1,4 @@
-"""Scene-level closed-loop GRPO math (paper Sec. "Scene-Level Closed-Loop GRPO", Eqs. advantage,
-rollout_logprob, cl_grpo_loss, regularization, total_loss; appendix Eq. sr note on |G| <= 1).
+"""Scene-level closed-loop GRPO math (paper Sec. 4.3, Eqs. 9-11, 13, 4; Eq. 22 note on |G| <= 1).
 
 Shapes follow the project legend: B scenes, G sessions (rollouts) per scene, L decision steps, K candidates.
 Masks: ``valid [B, G, L]`` marks the decision steps T_g a rollout took before its terminal event or the
@@ -17,37 +16,24 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from roxdrive.checks import check_mask, check_tensor
 from roxdrive.scenes import Scene
 from roxdrive.scoring import progress_score
 
 
-def _check_mask(mask: Tensor, name: str, shape: torch.Size) -> None:
-    if not isinstance(mask, Tensor) or mask.dtype != torch.bool:
-        raise ValueError(f"{name} must be a bool torch.Tensor")
-    if mask.shape != shape:
-        raise ValueError(f"{name} must have shape {list(shape)}, got {list(mask.shape)}")
-
-
-def _check_float(x: Tensor, name: str, min_dims: int) -> None:
-    if not isinstance(x, Tensor) or not x.is_floating_point():
-        raise ValueError(f"{name} must be a floating-point torch.Tensor")
-    if x.dim() < min_dims:
-        raise ValueError(f"{name} must have at least {min_dims} dims, got shape {list(x.shape)}")
-
-
 def discounted_returns(rewards: Tensor, valid: Tensor, gamma: float = 0.99) -> Tensor:
-    """Discounted return ``R_g = sum_{l in T_g} gamma^l r_{l,g}`` (Sec. "Closed-Loop GRPO").
+    """Discounted return ``R_g = sum_{l in T_g} gamma^l r_{l,g}`` (Sec. 4.3).
 
     Args:
-        rewards: ``[..., L]`` step rewards (Eq. dense_reward; c_fail on the terminal step).
+        rewards: ``[..., L]`` step rewards (Eq. 8; c_fail on the terminal step).
         valid: ``[..., L]`` bool, the steps T_g taken; rewards elsewhere are ignored (may be NaN).
         gamma: discount per decision step, in (0, 1] (paper 0.99).
 
     Returns:
         ``[...]`` returns, in reward units.
     """
-    _check_float(rewards, "rewards", 1)
-    _check_mask(valid, "valid", rewards.shape)
+    check_tensor(rewards, "rewards", min_dims=1)
+    check_mask(valid, "valid", rewards.shape)
     if not 0.0 < gamma <= 1.0:
         raise ValueError(f"gamma must lie in (0, 1], got {gamma}")
     discount = gamma ** torch.arange(rewards.shape[-1], dtype=rewards.dtype, device=rewards.device)  # (L,)
@@ -59,30 +45,30 @@ class GroupAdvantages(NamedTuple):
 
     advantage: Tensor  #: [B, G] A_g; 0 for dropped rollouts and for zero-std or skipped groups
     is_zero_std_group: Tensor  #: [B] bool, >= 2 kept rollouts whose returns are all equal (no signal)
-    is_skipped_group: Tensor  #: [B] bool, at most one kept rollout (the scene is skipped, Eq. sr note)
+    is_skipped_group: Tensor  #: [B] bool, at most one kept rollout (the scene is skipped, Eq. 22 note)
 
 
 def group_advantages(
     returns: Tensor, keep: Tensor, a_max: float = 3.0, eps: float = 1e-12, zero_std_tol: float = 1e-6
 ) -> GroupAdvantages:
-    """Scene-relative advantage ``A_g = clip((R_g - mu_R) / (sigma_R + eps), -A_max, A_max)`` (Eq. advantage).
+    """Scene-relative advantage ``A_g = clip((R_g - mu_R) / (sigma_R + eps), -A_max, A_max)`` (Eq. 9).
 
     ``mu_R`` and the population std ``sigma_R`` run over the kept group G* of each scene only. Two edge
     cases get zero advantages: a group whose kept returns are all equal (``sigma_R <= zero_std_tol``, so
     float round-off divided by eps cannot turn into +-A_max noise), and a group with ``|G*| <= 1`` (skipped,
-    appendix Eq. sr note). Rollouts outside G* get 0.
+    Eq. 22 note). Rollouts outside G* get 0.
 
     Args:
         returns: ``[B, G]`` discounted returns R_g.
         keep: ``[B, G]`` bool, membership of G*.
         a_max: clipping threshold A_max (paper 3.0), > 0.
-        eps: the epsilon of Eq. advantage (appendix "More Implementation Details": 1e-12), >= 0.
+        eps: the epsilon of Eq. 9 (App. F: 1e-12), >= 0.
         zero_std_tol: a kept group with ``sigma_R`` at or below this (reward units) counts as all-equal.
     """
-    _check_float(returns, "returns", 2)
+    check_tensor(returns, "returns", min_dims=2)
     if returns.dim() != 2:
         raise ValueError(f"returns must have shape [B, G], got {list(returns.shape)}")
-    _check_mask(keep, "keep", returns.shape)
+    check_mask(keep, "keep", returns.shape)
     if not a_max > 0:
         raise ValueError(f"a_max must be > 0, got {a_max}")
     if eps < 0 or zero_std_tol < 0:
@@ -103,7 +89,7 @@ def group_advantages(
 
 def selected_logprob(logits: Tensor, index: Tensor) -> Tensor:
     """``log pi(k | s) = log softmax(z)_k`` of the sampled candidate: ``[..., K], [...] long -> [...]``."""
-    _check_float(logits, "logits", 1)
+    check_tensor(logits, "logits", min_dims=1)
     if index.dtype != torch.long or index.shape != logits.shape[:-1]:
         raise ValueError(f"index must be a long tensor of shape {list(logits.shape[:-1])}, got "
                          f"{index.dtype} {list(index.shape)}")
@@ -114,14 +100,14 @@ def selected_logprob(logits: Tensor, index: Tensor) -> Tensor:
 
 def masked_step_mean(values: Tensor, valid: Tensor) -> Tensor:
     """Mean over the valid steps ``(1/|T_g|) sum_{l in T_g} v_l``: ``[..., L] -> [...]``; 0 where none is valid."""
-    _check_float(values, "values", 1)
-    _check_mask(valid, "valid", values.shape)
+    check_tensor(values, "values", min_dims=1)
+    check_mask(valid, "valid", values.shape)
     total = torch.where(valid, values, torch.zeros_like(values)).sum(-1)
     return total / valid.sum(-1).clamp(min=1).to(values.dtype)
 
 
 def rollout_logprob(logp_steps: Tensor, valid: Tensor) -> Tensor:
-    """Rollout log-probability ``l_g = (1/|T_g|) sum_{l in T_g} log pi(k_{l,g} | s_{l,g})`` (Eq. rollout_logprob).
+    """Rollout log-probability ``l_g = (1/|T_g|) sum_{l in T_g} log pi(k_{l,g} | s_{l,g})`` (Eq. 10).
 
     ``logp_steps [..., L]`` log-probs of the sampled candidates, ``valid [..., L]`` bool -> ``[...]``
     (0 for a rollout without a valid step; such a rollout is never kept).
@@ -134,8 +120,8 @@ def group_mean(values: Tensor, keep: Tensor) -> Tensor:
     ``|G*| >= 2`` (the skipped ones contribute nothing). ``values [B, G]``, ``keep [B, G]`` -> scalar; an exact
     (differentiable) zero when every scene is skipped.
     """
-    _check_float(values, "values", 2)
-    _check_mask(keep, "keep", values.shape)
+    check_tensor(values, "values", min_dims=2)
+    check_mask(keep, "keep", values.shape)
     count = keep.sum(-1)  # (B,)
     is_used = count >= 2  # (B,)
     per_scene = torch.where(keep, values, torch.zeros_like(values)).sum(-1) / count.clamp(min=1)  # (B,)
@@ -145,7 +131,7 @@ def group_mean(values: Tensor, keep: Tensor) -> Tensor:
 
 
 def cl_grpo_loss(advantage: Tensor, mean_logp: Tensor, keep: Tensor) -> Tensor:
-    """Closed-loop GRPO loss ``L = -(1/|G*|) sum_{g in G*} A_g l_g(theta)`` per scene (Eq. cl_grpo_loss),
+    """Closed-loop GRPO loss ``L = -(1/|G*|) sum_{g in G*} A_g l_g(theta)`` per scene (Eq. 11),
     averaged over the scenes that are not skipped (``|G*| >= 2``).
 
     Args:
@@ -153,17 +139,17 @@ def cl_grpo_loss(advantage: Tensor, mean_logp: Tensor, keep: Tensor) -> Tensor:
         mean_logp: ``[B, G]`` l_g(theta) from :func:`rollout_logprob`, carrying the policy's gradient.
         keep: ``[B, G]`` bool membership of G*.
     """
-    _check_float(advantage, "advantage", 2)
+    check_tensor(advantage, "advantage", min_dims=2)
     if advantage.shape != mean_logp.shape:
         raise ValueError(f"advantage {list(advantage.shape)} and mean_logp {list(mean_logp.shape)} must match")
     return -group_mean(advantage.detach() * mean_logp, keep)
 
 
 def categorical_kl(logits_p: Tensor, logits_q: Tensor) -> Tensor:
-    """Exact ``KL(p || q) = sum_k p_k (log p_k - log q_k)`` of two categoricals given by logits (Eq.
-    regularization, p = pi_theta, q = pi_ref): ``[..., K] x 2 -> [...]`` nats, >= 0.
+    """Exact ``KL(p || q) = sum_k p_k (log p_k - log q_k)`` of two categoricals given by logits (Eq. 13, p =
+    pi_theta, q = pi_ref): ``[..., K] x 2 -> [...]`` nats, >= 0.
     """
-    _check_float(logits_p, "logits_p", 1)
+    check_tensor(logits_p, "logits_p", min_dims=1)
     if logits_p.shape != logits_q.shape:
         raise ValueError(f"logits_p {list(logits_p.shape)} and logits_q {list(logits_q.shape)} must match")
     log_p, log_q = torch.log_softmax(logits_p, -1), torch.log_softmax(logits_q, -1)
@@ -171,16 +157,16 @@ def categorical_kl(logits_p: Tensor, logits_q: Tensor) -> Tensor:
 
 
 def categorical_entropy(logits: Tensor) -> Tensor:
-    """Exact entropy ``Ent(p) = -sum_k p_k log p_k`` of a categorical given by logits (Eq. regularization):
+    """Exact entropy ``Ent(p) = -sum_k p_k log p_k`` of a categorical given by logits (Eq. 13):
     ``[..., K] -> [...]`` nats, in [0, log K].
     """
-    _check_float(logits, "logits", 1)
+    check_tensor(logits, "logits", min_dims=1)
     log_p = torch.log_softmax(logits, -1)
     return -(log_p.exp() * log_p).sum(-1)
 
 
 def regularization(per_step: Tensor, valid: Tensor, keep: Tensor) -> Tensor:
-    """Step-then-rollout average of Eq. regularization: ``(1/|G*|) sum_{g in G*} (1/|T_g|) sum_{l in T_g} v``
+    """Step-then-rollout average of Eq. 13: ``(1/|G*|) sum_{g in G*} (1/|T_g|) sum_{l in T_g} v``
     per scene, then the mean over non-skipped scenes. ``per_step [B, G, L]`` (KL or entropy of each state),
     ``valid [B, G, L]``, ``keep [B, G]`` -> scalar. L_kl's ``E_{l,g}`` uses the same average as L_ae.
     """
@@ -188,9 +174,9 @@ def regularization(per_step: Tensor, valid: Tensor, keep: Tensor) -> Tensor:
 
 
 def total_loss(cl_grpo: Tensor, kl: Tensor, entropy: Tensor, beta: float = 0.4, lam: float = 1e-3) -> Tensor:
-    """RL part of the objective ``L_cl-grpo + beta L_kl - lambda L_ae`` (Eq. total_loss; paper beta 0.4 on
+    """RL part of the objective ``L_cl-grpo + beta L_kl - lambda L_ae`` (Eq. 4; paper beta 0.4 on
     nuScenes, 0.01 in-house, lambda 1e-3). The ``alpha L_hard`` term joins in the optimizer step with its own
-    gradient clipping (30 vs 10, appendix "More Implementation Details"; ``GRPOModule.update``).
+    gradient clipping (30 vs 10, App. F; ``GRPOModule.update``).
     """
     if beta < 0 or lam < 0:
         raise ValueError(f"beta and lam must be >= 0, got {beta}, {lam}")
@@ -203,7 +189,7 @@ def rollout_progress(scenes: list[Scene], executed: Tensor, start_xyyaw: Tensor,
     """Raw progress of every rollout and of the logged expert over the same frames (safety-progress criterion).
 
     Per valid step, the rollout's raw ``q_prog`` is ``scoring.progress_score`` of its executed chunk (the
-    ungated Sec. 3.3 term: projected displacement toward the logged ego position at the chunk's end, over
+    ungated Sec. 4.3 term: projected displacement toward the logged ego position at the chunk's end, over
     ``e_max``), and the expert's is the same score of the log's own motion from the step's scene frame.
 
     Args:

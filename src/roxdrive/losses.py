@@ -1,5 +1,5 @@
-"""Imitation losses over a trajectory vocabulary (paper Eq. hard_revision_loss, L_hard; the same form
-is the open-loop pre-training loss, App. "More Implementation Details").
+"""Imitation losses over a trajectory vocabulary (paper Eq. 12, L_hard; the same form
+is the open-loop pre-training loss, App. F).
 
 All trajectories are ``(x, y, yaw)`` in the ego frame (x forward, y left; metres, radians).
 """
@@ -10,15 +10,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from roxdrive.checks import check_tensor
 from roxdrive.geometry import wrap_angle
-
-
-def _check_traj(x: Tensor, name: str, min_dims: int) -> None:
-    if not isinstance(x, Tensor) or not x.is_floating_point():
-        raise ValueError(f"{name} must be a floating-point torch.Tensor")
-    if x.dim() < min_dims or x.shape[-1] != 3:
-        raise ValueError(f"{name} must have shape [{'..., ' * (min_dims - 2)}n, 3] with at least {min_dims} dims, "
-                         f"got {tuple(x.shape)}")
 
 
 def average_displacement(candidates: Tensor, expert: Tensor) -> Tensor:
@@ -27,8 +20,8 @@ def average_displacement(candidates: Tensor, expert: Tensor) -> Tensor:
     ``candidates [..., K, n, 3]`` and ``expert [..., n, 3]`` (leading dims broadcast, e.g. anchors
     ``[K, n, 3]`` against experts ``[B, n, 3]``); returns ``[..., K]``. Yaw is ignored.
     """
-    _check_traj(candidates, "candidates", 3)
-    _check_traj(expert, "expert", 2)
+    check_tensor(candidates, "candidates", (3,), min_dims=3)
+    check_tensor(expert, "expert", (3,), min_dims=2)
     if candidates.shape[-2] != expert.shape[-2]:
         raise ValueError(f"candidates have {candidates.shape[-2]} points but expert has {expert.shape[-2]}")
     diff = candidates[..., :2] - expert[..., None, :, :2]  # (..., K, n, 2)
@@ -36,7 +29,7 @@ def average_displacement(candidates: Tensor, expert: Tensor) -> Tensor:
 
 
 def expert_matched_index(candidates: Tensor, expert: Tensor) -> Tensor:
-    """Index k^GT of the candidate nearest to the expert by average displacement (paper Eq. hard_revision_loss).
+    """Index k^GT of the candidate nearest to the expert by average displacement (paper Eq. 12).
 
     ``candidates [..., K, n, 3]`` (vocabulary anchors ``[K, n, 3]`` or per-sample ``[B, K, n, 3]``),
     ``expert [..., n, 3]``; returns ``[...]`` long (the broadcast leading dims). Ties go to the lowest index.
@@ -49,8 +42,8 @@ def trajectory_l1(trajectory: Tensor, expert: Tensor) -> Tensor:
 
     The yaw difference is wrapped to [-pi, pi) first, so headings either side of +-pi are close.
     """
-    _check_traj(trajectory, "trajectory", 2)
-    _check_traj(expert, "expert", 2)
+    check_tensor(trajectory, "trajectory", (3,), min_dims=2)
+    check_tensor(expert, "expert", (3,), min_dims=2)
     diff = trajectory - expert  # (..., n, 3)
     diff = torch.cat([diff[..., :2], wrap_angle(diff[..., 2:])], dim=-1)
     return diff.abs().sum(dim=(-2, -1))
@@ -59,7 +52,7 @@ def trajectory_l1(trajectory: Tensor, expert: Tensor) -> Tensor:
 def imitation_loss(logits: Tensor, trajectories: Tensor, expert: Tensor, anchors: Tensor | None = None,
                    classification_weight: float = 1.0,
                    regression_weight: float = 1.0) -> tuple[Tensor, dict[str, Tensor]]:
-    """Cross-entropy to the expert-matched candidate plus L1 of its refined trajectory (Eq. hard_revision_loss).
+    """Cross-entropy to the expert-matched candidate plus L1 of its refined trajectory (Eq. 12).
 
     ``L = mean_b [ -z_b^{k*} + logsumexp_k z_b^k + ||a_b^{k*} - a_b^GT||_1 ]`` with ``k*`` from
     ``expert_matched_index``. The match uses the fixed vocabulary ``anchors`` when given (the target class
@@ -80,8 +73,8 @@ def imitation_loss(logits: Tensor, trajectories: Tensor, expert: Tensor, anchors
         batch means before weighting) and ``matched_index [B]``. The L1 is summed over the n points and
         the 3 coordinates (the paper's ``||.||_1``) and averaged over the batch, like the cross-entropy.
     """
-    _check_traj(trajectories, "trajectories", 4)
-    _check_traj(expert, "expert", 3)
+    check_tensor(trajectories, "trajectories", (3,), min_dims=4)
+    check_tensor(expert, "expert", (3,), min_dims=3)
     b, k = trajectories.shape[:2]
     if logits.shape != (b, k):
         raise ValueError(f"logits must have shape [B, K] = [{b}, {k}] to match trajectories, got {tuple(logits.shape)}")

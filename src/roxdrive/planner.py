@@ -1,8 +1,8 @@
 """The planner contract of RoXDrive and the planners that ship with it.
 
-A planner maps an observation to K scored candidate trajectories (paper Sec. "Dense Safety-Aware Scoring",
-first paragraph: the policy pi_theta(k | s) is a distribution over trajectory candidates; App. "More
-Implementation Details": an anchor-selection head over a fixed anchor vocabulary plus an offset regression
+A planner maps an observation to K scored candidate trajectories (paper Sec. 4.3 (dense safety-aware scoring),
+first paragraph: the policy pi_theta(k | s) is a distribution over trajectory candidates; App. F: an
+anchor-selection head over a fixed anchor vocabulary plus an offset regression
 head). ``Planner.forward(obs) -> PlannerOutput(trajectories [B, K, n, 3], logits [B, K])``:
 
 * ``obs`` is a ``roxdrive.batches.Observation`` or anything with its fields (an ``ImitationBatch``
@@ -358,7 +358,7 @@ class ModulePlanner(Planner):
 
 def parameter_groups(planner: Planner, lr: float, backbone_lr_scale: float = 0.1,
                      weight_decay: float = 0.0) -> list[dict[str, Any]]:
-    """Optimizer groups: the heads at ``lr``, the rest at ``backbone_lr_scale * lr`` (paper App. "More
-    Implementation Details": classification/regression layers at the base rate, other layers at 0.1x)."""
+    """Optimizer groups: the heads at ``lr``, the rest at ``backbone_lr_scale * lr`` (paper App. F:
+    classification/regression layers at the base rate, other layers at 0.1x)."""
     groups = [(planner.head_parameters(), lr), (planner.backbone_parameters(), backbone_lr_scale * lr)]
     return [{"params": p, "lr": r, "weight_decay": weight_decay} for p, r in groups if p]

@@ -38,11 +38,11 @@ from roxdrive.evaluation import (
     load_eval_planner,
 )
 from roxdrive.faithfulness import faithfulness_score, is_faithful
-from roxdrive.geometry import global_to_ego_xyyaw, wrap_angle
+from roxdrive.geometry import box_corners, global_to_ego_xyyaw, wrap_angle
 from roxdrive.render import CATEGORY_COLORS, CameraConfig, SceneRenderer
 from roxdrive.rollout import RolloutRecord, device_of
 from roxdrive.scenes import Scene
-from roxdrive.scoring import ScorerConfig, box_corners
+from roxdrive.scoring import ScorerConfig
 from roxdrive.world_model import EmbeddedWorldModel, WorldModel
 
 # -------------------------------------------------------------------------------------------- tables
@@ -233,7 +233,7 @@ def action_following_row(estimated: Tensor, commanded: Tensor, faithful: Tensor 
     """Table 2 row (means over videos) from AVFE estimates and commanded trajectories ``[B, T, 3]``.
 
     ``videos`` counts the videos. With both faithful and unfaithful videos (``faithful [B]``), adds the
-    faithfulness-filter diagnostics of Eq. sr: ``unfaithful`` (their count), AUROC of the score S for telling
+    faithfulness-filter diagnostics of Eq. 22: ``unfaithful`` (their count), AUROC of the score S for telling
     unfaithful from faithful videos, the kept share of faithful videos and the rejected share of unfaithful ones
     at ``eta``.
     """

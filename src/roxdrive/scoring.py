@@ -1,5 +1,5 @@
-"""Dense safety-aware scoring of executed trajectories (paper Sec. 3.3 Eq. dense_reward; appendix "More
-Details of Reward Terms"; Sec. 4 "Evaluation Metrics" for the Driving Score).
+"""Dense safety-aware scoring of executed trajectories (paper Sec. 4.3 Eq. 8; App. E; Sec. 5 (evaluation
+metrics) for the Driving Score).
 
 All geometry is in the scene's global frame (metres); yaw is counter-clockwise from +x. A trajectory of n
 points starting at scene frame ``f`` has its point i (0-based) at scene frame ``f + 1 + i``; frames past the
@@ -36,6 +36,7 @@ from typing import Literal
 import numpy as np
 import shapely
 
+from roxdrive.geometry import box_corners
 from roxdrive.scenes import EVERY_FRAME_CATEGORIES, Scene, SceneError, validate_arrays
 
 #: the expert endpoint counts as "at the start" (no progress direction) within this distance (m).
@@ -55,7 +56,7 @@ class ScorerConfig:
             clearance, since nothing farther changes the score.
         e_max: progress (m) that earns q_prog = 1.
         dv_max: speed change (m/s) per step that drives q_comf to 0 when sustained over all n steps.
-        w_prog: weight of q_prog in Eq. dense_reward.
+        w_prog: weight of q_prog in Eq. 8.
         w_comf: weight of q_comf.
         w_clear: weight of the quality term: clearance mean(q_obj, q_lane) on nuScenes, centering q_ctr
             in-house.
@@ -159,32 +160,10 @@ class RewardTerms:
 
 
 def phi(d: np.ndarray | float, delta_minus: float, delta_plus: float) -> np.ndarray:
-    """Clearance score clip((d - delta-) / (delta+ - delta-), 0, 1) (Sec. 3.3); ``d [...]`` m -> ``[...]``."""
+    """Clearance score clip((d - delta-) / (delta+ - delta-), 0, 1) (Sec. 4.3); ``d [...]`` m -> ``[...]``."""
     if not delta_plus > delta_minus:
         raise ValueError(f"delta_plus must exceed delta_minus, got {delta_plus} <= {delta_minus}")
     return np.clip((np.asarray(d, dtype=np.float64) - delta_minus) / (delta_plus - delta_minus), 0.0, 1.0)
-
-
-def box_corners(xyyaw: np.ndarray, length, width, shift: float = 0.0) -> np.ndarray:
-    """Corners ``[..., 4, 2]`` (front-left, rear-left, rear-right, front-right) of oriented boxes.
-
-    ``xyyaw [..., 3]`` x, y (m) and yaw (rad) in any common frame; ``length`` / ``width`` (m) broadcast to
-    ``[...]``; the box centre sits ``shift`` metres ahead of (x, y) along the heading.
-    """
-    xyyaw = np.asarray(xyyaw, dtype=np.float64)
-    if xyyaw.shape[-1:] != (3,):
-        raise ValueError(f"xyyaw must have shape [..., 3], got {list(xyyaw.shape)}")
-    length = np.broadcast_to(np.asarray(length, dtype=np.float64), xyyaw.shape[:-1])
-    width = np.broadcast_to(np.asarray(width, dtype=np.float64), xyyaw.shape[:-1])
-    if not (np.all(length > 0) and np.all(width > 0)):
-        raise ValueError("length and width must be positive")
-    half = np.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])  # (4, 2) front-left first, CCW
-    local = half * np.stack([length, width], axis=-1)[..., None, :] / 2  # (..., 4, 2)
-    local[..., 0] += shift
-    cos, sin = np.cos(xyyaw[..., 2:3]), np.sin(xyyaw[..., 2:3])  # (..., 1)
-    x = xyyaw[..., None, 0] + cos * local[..., 0] - sin * local[..., 1]
-    y = xyyaw[..., None, 1] + sin * local[..., 0] + cos * local[..., 1]
-    return np.stack([x, y], axis=-1)
 
 
 def box_polygons(xyyaw: np.ndarray, length, width, shift: float = 0.0) -> np.ndarray:
@@ -221,7 +200,7 @@ def clearance(queries: np.ndarray, tree: shapely.STRtree | None,
 
 def progress_score(final_xy: np.ndarray, start_xy: np.ndarray, expert_xy: np.ndarray,
                    e_max: float) -> np.ndarray:
-    """Raw progress q_prog = clip(e_prog / e_max, 0, 1) (Sec. 3.3), ungated.
+    """Raw progress q_prog = clip(e_prog / e_max, 0, 1) (Sec. 4.3), ungated.
 
     ``final_xy``, ``start_xy``, ``expert_xy`` ``[..., 2]`` global metres: the trajectory's last point, its
     start and the logged ego position at the same horizon. e_prog is the projection of final - start on the
@@ -239,7 +218,7 @@ def progress_score(final_xy: np.ndarray, start_xy: np.ndarray, expert_xy: np.nda
 
 def comfort_score(xy: np.ndarray, start_xy: np.ndarray, start_speed: np.ndarray, frame_rate: float,
                   dv_max: float) -> np.ndarray:
-    """Comfort q_comf = clip(1 - sum_i |v_i - v_{i-1}| / (n dv_max), 0, 1) (Sec. 3.3).
+    """Comfort q_comf = clip(1 - sum_i |v_i - v_{i-1}| / (n dv_max), 0, 1) (Sec. 4.3).
 
     ``xy [..., n, 2]`` trajectory points (m) one frame apart at ``frame_rate`` Hz, ``start_xy [..., 2]`` the
     point before them, ``start_speed [...]`` (m/s) is v_0; v_i is the speed between consecutive points.
@@ -257,7 +236,7 @@ def comfort_score(xy: np.ndarray, start_xy: np.ndarray, start_speed: np.ndarray,
 
 def centering_score(d_left: np.ndarray, d_right: np.ndarray, is_valid: np.ndarray,
                     eps: float = 1e-12) -> np.ndarray:
-    """Lane centering q_ctr = mean_i (1 - |d_l - d_r| / (d_l + d_r + eps)) over valid points (Sec. 3.3).
+    """Lane centering q_ctr = mean_i (1 - |d_l - d_r| / (d_l + d_r + eps)) over valid points (Sec. 4.3).
 
     ``d_left``, ``d_right`` ``[..., n]`` distances (m) from the ego centre to its lane's left / right
     boundary; ``is_valid [..., n]`` marks the points that count. Returns ``[...]``, NaN where none is valid.
@@ -270,7 +249,7 @@ def centering_score(d_left: np.ndarray, d_right: np.ndarray, is_valid: np.ndarra
 
 
 def dense_reward(q: np.ndarray, w: np.ndarray, is_terminal: np.ndarray, c_fail: float) -> np.ndarray:
-    """Step reward of Eq. dense_reward: c_fail if terminal, else sum_m w_m q_m / sum_m w_m over valid terms.
+    """Step reward of Eq. 8: c_fail if terminal, else sum_m w_m q_m / sum_m w_m over valid terms.
 
     ``q [..., m]`` term scores in [0, 1], NaN where a term is unavailable (dropped, the rest renormalised);
     ``w [m]`` non-negative weights; ``is_terminal [...]``. A step with no valid (positive-weight) term gets 0.
@@ -288,7 +267,7 @@ def dense_reward(q: np.ndarray, w: np.ndarray, is_terminal: np.ndarray, c_fail: 
 
 def driving_score(q_prog: np.ndarray, q_comf: np.ndarray, q_obj: np.ndarray, q_lane: np.ndarray,
                   is_safe: np.ndarray) -> np.ndarray:
-    """Driving Score DS = 1_safe (5 q_prog + 3 q_comf + q_obj + q_lane) / 10 (Sec. 4 "Evaluation Metrics").
+    """Driving Score DS = 1_safe (5 q_prog + 3 q_comf + q_obj + q_lane) / 10 (Sec. 5 (evaluation metrics)).
 
     All arguments broadcast to a common ``[...]``; ``is_safe`` is True where there was no collision or lane
     violation. Returns ``[...]``.
@@ -307,7 +286,7 @@ def _polylines(scene: Scene, layer: str) -> np.ndarray:
 
 
 class SceneScorer:
-    """Scores executed trajectories against one scene's agents and map (Eq. dense_reward).
+    """Scores executed trajectories against one scene's agents and map (Eq. 8).
 
     Construction validates the scene and precomputes the polygons of the agents checked at each frame (valid
     ``EVERY_FRAME_CATEGORIES`` agents always, other valid agents at their keyframes) in one STRtree per frame,
@@ -396,7 +375,7 @@ class SceneScorer:
 
     def score(self, traj: np.ndarray, start_frame: int | np.ndarray, start_xyyaw: np.ndarray,
               start_speed: np.ndarray) -> RewardTerms:
-        """Reward terms of M executed trajectories (Eq. dense_reward).
+        """Reward terms of M executed trajectories (Eq. 8).
 
         Args:
             traj: ``[M, n, 3]`` global x, y (m), yaw (rad); point i is at scene frame ``start_frame + 1 + i``

@@ -1,6 +1,6 @@
 """Trajectory vocabulary: K anchor trajectories clustered from the expert futures of the training split.
 
-The planner's candidates are these anchors plus predicted offsets (paper App. "More Implementation Details":
+The planner's candidates are these anchors plus predicted offsets (paper App. F:
 an anchor-selection head over a fixed anchor set, 3,394 anchors in the in-house run, and an offset
 regression head). Anchors are k-means centroids (scikit-learn ``KMeans``) of the flattened
 ``(x, y, yaw)`` sequences of every imitation window's expert future, ego frame, at the data rate.
@@ -50,7 +50,7 @@ class Vocabulary:
 
 
 def cluster_trajectories(futures: np.ndarray, k: int, seed: int = 0, n_init: int = 4) -> np.ndarray:
-    """k-means anchors of expert futures (paper App. "More Implementation Details", anchor vocabulary).
+    """k-means anchors of expert futures (paper App. F, anchor vocabulary).
 
     Args:
         futures: ``[N, n, 3]`` expert futures (x, y m; yaw rad), ego frame of each window's current frame.

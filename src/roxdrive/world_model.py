@@ -1,8 +1,8 @@
 """World models: the protocol, world-model sessions, and the embedded log-replay world model.
 
-Paper Sec. "Preliminaries" (a frozen, action-conditioned, chunk-wise causal video world model: chunk k is
-generated from the history H^(k) = [observed frames, generated chunks < k] and the action a^(k)) and appendix
-"More Discussions on Video Diffusion World Model" (G independent sessions per scene from the same initial
+Paper Sec. 3 (a frozen, action-conditioned, chunk-wise causal video world model: chunk k is
+generated from the history H^(k) = [observed frames, generated chunks < k] and the action a^(k)) and App. B
+(G independent sessions per scene from the same initial
 state; each session advances with its own actions).
 
 * ``WorldModel`` is the protocol every world model satisfies: ``frame_rate``, ``chunk_frames``, ``cameras``,
@@ -148,7 +148,7 @@ class StepResult:
 
 @runtime_checkable
 class WorldModel(Protocol):
-    """A frozen, batched, chunk-wise causal world model (paper Sec. "Preliminaries").
+    """A frozen, batched, chunk-wise causal world model (paper Sec. 3).
 
     ``frame_rate`` (Hz) of the frames and actions it exchanges with the framework (the data rate, 12 Hz),
     ``chunk_frames`` frames generated (and ego poses executed) per ``step``, ``cameras`` the camera names of the
@@ -204,7 +204,7 @@ def se2_steps_to_tokens(steps: Tensor) -> Tensor:
 
 def compose_se2_steps(start: Tensor, steps: Tensor) -> Tensor:
     """Compose planar relative motions onto a start pose: ``start [..., 3]``, ``steps [..., L, 3]`` ->
-    poses ``[..., L, 3]`` in the frame of ``start`` (paper Eq. supp_se2_composition, then mapped from the start's
+    poses ``[..., L, 3]`` in the frame of ``start`` (paper Eq. 14, then mapped from the start's
     ego frame with ``ego_to_global_xyyaw``)."""
     positions, headings = compose_tokens(se2_steps_to_tokens(steps), se2=True)
     return ego_to_global_xyyaw(torch.cat([positions, headings.unsqueeze(-1)], dim=-1), start)

@@ -19,6 +19,7 @@ from torch import Tensor
 from torchmetrics import Metric
 from torchmetrics.utilities import rank_zero_warn
 
+from roxdrive.checks import check_tensor
 from roxdrive.flow import horizon_frames
 from roxdrive.geometry import compose_tokens, tokens_to_poses
 
@@ -26,14 +27,13 @@ from roxdrive.geometry import compose_tokens, tokens_to_poses
 def _check_pair(pred_tokens: Tensor, true_tokens: Tensor) -> None:
     if pred_tokens.shape != true_tokens.shape:
         raise ValueError(f"pred_tokens {tuple(pred_tokens.shape)} and true_tokens {tuple(true_tokens.shape)} must match")
-    if pred_tokens.dim() < 2 or pred_tokens.shape[-1] != 9 or pred_tokens.shape[-2] < 1:
-        raise ValueError(f"tokens must have shape [..., L, 9] with L >= 1, got {tuple(pred_tokens.shape)}")
+    check_tensor(pred_tokens, "tokens", (9,), min_dims=2, min_len=1)
 
 
 def displacement_errors(pred_tokens: Tensor, true_tokens: Tensor, se2: bool = False) -> Tensor:
     """Position error after each token, ``[..., L, 9] x 2 -> [..., L]`` (m, first-frame ego frame).
 
-    ``|p_hat_h - p_h|`` with positions from Phi_h; ``se2`` composes in strict SE(2) (Eq. supp_se2_composition).
+    ``|p_hat_h - p_h|`` with positions from Phi_h; ``se2`` composes in strict SE(2) (Eq. 14).
     """
     _check_pair(pred_tokens, true_tokens)
     pred, _ = compose_tokens(pred_tokens, se2=se2)

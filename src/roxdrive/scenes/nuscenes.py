@@ -1,4 +1,4 @@
-"""nuScenes v1.0 (official on-disk layout) -> canonical scenes at 12 Hz (paper Sec. "Experiments": datasets).
+"""nuScenes v1.0 (official on-disk layout) -> canonical scenes at 12 Hz (paper Sec. 5: datasets).
 
 Reads the v1.0 JSON tables and the map expansion directly (no nuscenes-devkit). Per scene:
 
@@ -39,6 +39,7 @@ import numpy as np
 import shapely
 from tqdm import tqdm
 
+from roxdrive.geometry import wrap_angle
 from roxdrive.scenes import Polylines, Scene, driving_commands, write_index, write_scene
 
 FRAME_RATE = 12.0
@@ -139,11 +140,6 @@ def pose_matrix(translation: np.ndarray, rotation: np.ndarray) -> np.ndarray:
     out[..., :3, 3] = translation
     out[..., 3, 3] = 1.0
     return out
-
-
-def wrap_angle(a: np.ndarray) -> np.ndarray:
-    """Angles (rad) wrapped to [-pi, pi)."""
-    return (np.asarray(a, dtype=np.float64) + np.pi) % (2 * np.pi) - np.pi
 
 
 def quaternion_yaw(q: np.ndarray) -> np.ndarray:

@@ -1,7 +1,8 @@
 """Embedded synthetic driving world: procedural roads, traffic and a rule-based expert (the default data source).
 
 A newcomer's first command needs no download: ``python -m roxdrive.scenes synth --out DIR --scenes 64``. The scene
-mix follows the paper's evaluation emphasis (Sec. 4 "Datasets": constrained road geometries, vulnerable road users
+mix follows the paper's evaluation emphasis (Sec. 5 (datasets): constrained road geometries, vulnerable road
+users
 and dense interactions).
 
 Conventions (all stored in the canonical ``Scene`` format, global frame, metres, right-hand traffic):
@@ -43,6 +44,7 @@ import numpy as np
 import shapely
 from shapely.ops import substring
 
+from roxdrive.geometry import box_corners, wrap_angle
 from roxdrive.scenes import (
     SPLITS,
     Polylines,
@@ -189,20 +191,9 @@ def _offset(points: np.ndarray, d: float) -> np.ndarray:
     return points + d * np.stack([-tangent[:, 1], tangent[:, 0]], axis=-1)
 
 
-def _box_corners(xy: np.ndarray, yaw: np.ndarray, length: float, width: float) -> np.ndarray:
-    """Corners ``[..., 4, 2]`` of boxes centred at ``xy [..., 2]`` with heading ``yaw [...]`` (rad)."""
-    local = np.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]]) * [length / 2, width / 2]  # (4, 2)
-    c, s = np.cos(yaw)[..., None], np.sin(yaw)[..., None]  # (..., 1)
-    return np.stack([xy[..., None, 0] + c * local[:, 0] - s * local[:, 1],
-                     xy[..., None, 1] + s * local[:, 0] + c * local[:, 1]], axis=-1)
-
-
 def _box_polygons(xy: np.ndarray, yaw: np.ndarray, length: float, width: float) -> np.ndarray:
-    return shapely.polygons(_box_corners(xy, yaw, length, width))
-
-
-def _wrap(yaw: np.ndarray) -> np.ndarray:
-    return (np.asarray(yaw) + np.pi) % (2 * np.pi) - np.pi
+    xyyaw = np.concatenate([xy, np.asarray(yaw)[..., None]], axis=-1)  # (..., 3)
+    return shapely.polygons(box_corners(xyyaw, length, width))
 
 
 def _reference(length: float, knots_s: Sequence[float], knots_k: Sequence[float]) -> np.ndarray:
@@ -686,7 +677,7 @@ class _Builder:
             return xy @ rot.T + shift
 
         ego = self.ego
-        yaw = _wrap(ego.yaw + theta)
+        yaw = wrap_angle(ego.yaw + theta)
         pose = np.tile(np.eye(4), (T, 1, 1))
         pose[:, 0, 0], pose[:, 0, 1], pose[:, 1, 0], pose[:, 1, 1] = np.cos(yaw), -np.sin(yaw), np.sin(yaw), np.cos(yaw)
         pose[:, :2, 3] = to_global(ego.xy)
@@ -695,7 +686,7 @@ class _Builder:
         for a, tr in enumerate(tracks):
             agent_pose[a, :, :2] = to_global(tr.xy)
             agent_pose[a, :, 2] = tr.size[2] / 2
-            agent_pose[a, :, 3] = _wrap(tr.yaw + theta)
+            agent_pose[a, :, 3] = wrap_angle(tr.yaw + theta)
         keyframe = np.arange(T) % max(int(round(self.rate / 2.0)), 1) == 0
         lanes = self.road.lanes
         layers = {

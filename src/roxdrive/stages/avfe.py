@@ -1,5 +1,4 @@
-"""Stage 1: train the Action-Vision Faithfulness Evaluator (paper Sec. "Action-Vision Faithfulness
-Evaluation", Eq. avfe_objective; Algorithm 1 line 2).
+"""Stage 1: train the Action-Vision Faithfulness Evaluator (paper Sec. 4.2, Eq. 3; Algorithm 1 line 2).
 
 ``python train.py fit --config configs/avfe.yaml`` trains on ``task: inverse_dynamics`` windows
 (:class:`roxdrive.batches.InverseDynamicsBatch`) with
@@ -101,7 +100,7 @@ def draw_trajectories(
 
 
 class AVFEModule(pl.LightningModule):
-    """Trains the AVFE velocity field with ``L_AVFE = L_RF + lambda_geo m(sigma) L_geo`` (paper Sec. AVFE).
+    """Trains the AVFE velocity field with ``L_AVFE = L_RF + lambda_geo m(sigma) L_geo`` (paper Sec. 4.2).
 
     Args:
         velocity_field: the network v_phi (subclass mode, ``class_path: roxdrive.avfe.InverseDynamicsVelocityField``
@@ -231,7 +230,7 @@ class AVFEModule(pl.LightningModule):
 
     # --------------------------------------------------------------------------------------- training
     def avfe_loss(self, frames: Tensor, tokens: Tensor, eps: Tensor, sigma: Tensor) -> dict[str, Tensor]:
-        """Eq. avfe_objective for ``frames [B, T, 3, H, W]``, ``tokens [B, L, 9]`` (token units), given noise
+        """Eq. 3 for ``frames [B, T, 3, H, W]``, ``tokens [B, L, 9]`` (token units), given noise
         ``eps [B, L, 9]`` (normalised units) and ``sigma [B]``; returns every term (scalars)."""
         hp = self.hparams
         a = self.avfe.normalizer.normalize(tokens)  # (B, L, 9)

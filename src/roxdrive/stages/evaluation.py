@@ -1,4 +1,4 @@
-"""Closed-loop evaluation stage: ``python train.py test --config configs/eval.yaml`` (paper Sec. "Experiments":
+"""Closed-loop evaluation stage: ``python train.py test --config configs/eval.yaml`` (paper Sec. 5:
 evaluation metrics, Tables 3-4).
 
 ``ClosedLoopEvalModule.test_step`` runs a ``ClosedLoopEvaluator`` on each ``ClosedLoopBatch``; at the end of the

@@ -1,13 +1,12 @@
-"""Stage 2: scene-level closed-loop GRPO on world-model rollouts (paper Sec. "Method Overview", Sec.
-"Scene-Level Closed-Loop GRPO" Eqs. dense_reward-regularization, Eq. total_loss, Algorithms 1-2, appendix
-"More Implementation Details").
+"""Stage 2: scene-level closed-loop GRPO on world-model rollouts (paper Sec. 4.1, Sec. 4.3 Eqs. 8-13, Eq. 4,
+Algorithms 1-2, App. F).
 
 ``python train.py fit --config configs/grpo.yaml`` trains a copy pi_theta of the pretrained planner against a
 frozen world model. Every ``training_step`` is one iteration of Algorithm 1 and ONE optimizer step: rollout ->
 score -> AVFE filter -> returns -> group advantages -> hard-scene admission -> losses -> update -> log. Every
 ``HardSceneQueue.every_n_updates`` updates the update also minimises alpha L_hard on the queued scenes: the
 RL gradient is clipped to ``gradient_clip`` (10) and the revision gradient to the queue's (30) before they
-are summed into the one AdamW step of Eq. total_loss (Algorithm 1 lines 19-20), so ``trainer.global_step``,
+are summed into the one AdamW step of Eq. 4 (Algorithm 1 lines 19-20), so ``trainer.global_step``,
 ``trainer.max_steps`` and the learning-rate schedule all count RL updates. The AVFE filter and the queue are
 callbacks (``callbacks.AVFEFilter``, ``callbacks.HardSceneQueue``) found in ``trainer.callbacks`` by type;
 without the filter every rollout is kept ("RL w. All Rollouts"), without the queue there is no revision.
@@ -113,7 +112,7 @@ class GRPOModule(pl.LightningModule):
         scorer_preset, scorer_overrides: ``ScorerConfig.nuscenes`` or ``.inhouse`` and field overrides (the
             reward-term ablations: ``use_collision``, ``use_lane``, ``use_quality``).
         gamma: discount per decision step (paper 0.99).
-        a_max: advantage clipping A_max (3.0); eps: Eq. advantage's epsilon (1e-12); zero_std_tol: a kept
+        a_max: advantage clipping A_max (3.0); eps: Eq. 9's epsilon (1e-12); zero_std_tol: a kept
             group whose return std is at or below this counts as all-equal (zero advantages, not round-off
             noise divided by eps).
         beta: KL weight (nuScenes 0.4, in-house 0.01); lam: entropy weight lambda (1e-3).
@@ -372,7 +371,7 @@ class GRPOModule(pl.LightningModule):
                 **{f"revision/{k}": v for k, v in parts.items() if k != "matched_index"}}
 
     def update(self, rl_loss: Tensor, revision: dict[str, Tensor] | None) -> dict[str, Tensor]:
-        """One AdamW step on Eq. total_loss: the RL gradient clipped to ``gradient_clip``, plus (when due) the
+        """One AdamW step on Eq. 4: the RL gradient clipped to ``gradient_clip``, plus (when due) the
         gradient of ``alpha L_hard`` clipped to the queue's ``gradient_clip``; then the schedule advances."""
         optimizer = self.optimizers()
         params = [p for p in self.policy.parameters() if p.requires_grad]

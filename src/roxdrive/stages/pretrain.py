@@ -1,8 +1,8 @@
 """Stage 0: open-loop imitation pre-training of a planner over a trajectory vocabulary (paper Alg. 1 line 1,
-"pre-train pi_theta on D in the open-loop manner"; App. "More Implementation Details").
+"pre-train pi_theta on D in the open-loop manner"; App. F).
 
 ``python train.py fit --config configs/pretrain.yaml`` builds the vocabulary from the training split when its
-file does not exist, trains with ``imitation_loss`` (the form of Eq. hard_revision_loss) and writes a
+file does not exist, trains with ``imitation_loss`` (the form of Eq. 12) and writes a
 ``pretrain``-stamped checkpoint whose planner ``roxdrive.checkpoints.load_planner`` rebuilds.
 """
 
