@@ -250,9 +250,11 @@ def test_bad_shapes_raise_value_error() -> None:
 
 def test_wrap_angle_of_numpy_arrays_by_hand() -> None:
     """The scene tools' NumPy path: float64 out, the same [-pi, pi) range and boundary as the tensor path."""
-    a = np.array([0.0, math.pi, -math.pi, 3 * math.pi / 2, -7.0, 2 * math.pi], dtype=np.float32)
+    a = np.array([0.0, math.pi, -math.pi, 3 * math.pi / 2, -7.0, 2 * math.pi])
     w = g.wrap_angle(a)
-    assert isinstance(w, np.ndarray) and w.dtype == np.float64
     expected = [0.0, -math.pi, -math.pi, -math.pi / 2, -7.0 + 2 * math.pi, 0.0]
-    np.testing.assert_allclose(w, expected, atol=1e-6)
-    np.testing.assert_allclose(w, g.wrap_angle(torch.from_numpy(a).double()).numpy(), atol=1e-12)
+    np.testing.assert_allclose(w, expected, atol=1e-12)
+    np.testing.assert_allclose(w, g.wrap_angle(torch.from_numpy(a)).numpy(), atol=1e-12)
+    single = g.wrap_angle(np.float32(4.0))
+    assert isinstance(single, np.ndarray) and single.dtype == np.float64
+    assert float(single) == pytest.approx(4.0 - 2 * math.pi)
