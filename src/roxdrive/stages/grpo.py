@@ -7,20 +7,17 @@ score -> AVFE filter -> returns -> group advantages -> hard-scene admission -> l
 ``HardSceneQueue.every_n_updates`` updates the update also minimises alpha L_hard on the queued scenes: the
 RL gradient is clipped to ``gradient_clip`` (10) and the revision gradient to the queue's (30) before they
 are summed into the one AdamW step of Eq. 4 (Algorithm 1 lines 19-20), so ``trainer.global_step``,
-``trainer.max_steps`` and the learning-rate schedule all count RL updates. The AVFE filter and the queue are
-callbacks (``callbacks.AVFEFilter``, ``callbacks.HardSceneQueue``) found in ``trainer.callbacks`` by type;
-without the filter every rollout is kept ("RL w. All Rollouts"), without the queue there is no revision.
+``trainer.max_steps`` and the learning-rate schedule all count RL updates.
 
-Group modes (``group_mode``):
-
-* ``sample`` (in-house): G independent sessions per scene, each step's candidate drawn from
-  softmax(z / temperature) (``roxdrive.evaluation.rollout``).
-* ``tree`` (nuScenes): at every decision step each live session enumerates ``group_size`` distinct candidates,
-  drawn without replacement from softmax(z / temperature) (Gumbel top-k), and each non-terminal branch is
-  expanded again, giving a logical group of up to ``group_size ** steps`` trajectories (6 x 6 = 36). A branch
-  that ends early is ONE member of the group (its duplicate leaves are masked by ``is_absent``). Branching
-  forks world-model sessions, so the world model's session state must live in ``Sessions`` (true of every
-  ``SessionWorldModel``).
+The rollouts come from ``roxdrive.rollout.group_rollout`` (``group_mode``: ``sample``, G independent sampled
+sessions per scene, in-house; ``tree``, ``group_size`` branches per decision step expanded to up to
+``group_size ** steps`` leaves, nuScenes 6 x 6 = 36, a branch that ends early being ONE member of the group);
+the math and the hard-scene admission rule are ``roxdrive.grpo``'s, the filter rule ``roxdrive.faithfulness``'s.
+The AVFE filter and the queue are callbacks (``callbacks.AVFEFilter``, ``callbacks.HardSceneQueue``) that
+attach themselves in their ``setup`` to ``avfe_filter`` (a ``roxdrive.faithfulness.RolloutFilter``) and
+``hard_queue`` (a ``roxdrive.grpo.HardSceneReplay``); without the filter every rollout is kept ("RL w. All
+Rollouts"), without the queue there is no revision. The step's sections are timed with ``self.timer`` (logged
+as ``time/*``); ``callbacks.StageTimer`` adds the loop's time and prints the run's summary.
 
 All G sessions of a scene are opened, rolled out and scored on the rank that drew the scene, so a group's
 statistics never cross ranks; under DDP only gradients are averaged.
