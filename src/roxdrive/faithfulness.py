@@ -104,14 +104,16 @@ def faithfulness_score(estimated: Tensor, commanded: Tensor, origin: Tensor | No
 
 
 def is_faithful(score: Tensor, eta: float = 0.75) -> Tensor:
-    """Rollout retention mask ``S_g <= eta`` (paper: eta = 0.75), bool ``[...]``."""
+    """Rollout retention mask ``S_g <= eta`` (paper: eta = 0.75), bool ``[...]`` (Eq. 22 threshold, Algorithm
+    2)."""
     return score <= eta
 
 
 def low_speed_mask(
     traj: Tensor, frame_rate: float = 12.0, min_speed: float = 0.6, origin: Tensor | None = None
 ) -> Tensor:
-    """Steps whose speed ``|p_t - p_{t-1}| * frame_rate <= min_speed`` (m/s), bool ``[..., T]``; ``p_0 = origin``."""
+    """Steps whose speed ``|p_t - p_{t-1}| * frame_rate <= min_speed`` (m/s), bool ``[..., T]``; ``p_0 =
+    origin`` (App. F low-speed suppression)."""
     check_tensor(traj, "traj", (3,), min_dims=2, min_len=1, finite=True)
     if not frame_rate > 0:
         raise ValueError(f"frame_rate must be > 0, got {frame_rate}")
@@ -153,7 +155,7 @@ class FilterResult(NamedTuple):
     """Per-rollout verdicts, each ``[B, G]``."""
 
     is_faithful: Tensor  #: bool: kept by the filter (ineligible, or eligible with S_g <= eta)
-    is_eligible: Tensor  #: bool: AVFE-eligible (see the module docstring)
+    is_eligible: Tensor  #: bool: AVFE-eligible (``avfe_eligible``)
     score: Tensor  #: float: S_g of Eq. 22; NaN where not eligible
 
 

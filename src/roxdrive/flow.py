@@ -227,7 +227,8 @@ def euler_sample(
     dtype: torch.dtype = torch.float32,
     noise: Tensor | None = None,
 ) -> Tensor:
-    """Integrate the RF ODE ``d a / d sigma = v(a, sigma)`` from sigma = 1 (noise) to 0 with Euler steps.
+    """Integrate the RF ODE ``d a / d sigma = v(a, sigma)`` from sigma = 1 (noise) to 0 with Euler steps (the
+    RF ODE of Eq. 5; Algorithm 2).
 
     Uniform grid ``sigma_i = 1 - i / steps``; update ``a <- a - (sigma_i - sigma_{i+1}) v(a, sigma_i)``.
     ``velocity_fn(a_sigma [B, ...], sigma [B]) -> [B, ...]`` is never called at sigma = 0.

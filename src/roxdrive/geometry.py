@@ -174,7 +174,8 @@ def poses_to_tokens(poses: Tensor) -> Tensor:
 
 
 def tokens_to_poses(tokens: Tensor, initial: Tensor | None = None) -> Tensor:
-    """Compose action tokens into absolute poses: ``T_k = T_{k-1} [[R_rel, t_rel], [0, 1]]``.
+    """Compose action tokens into absolute poses: ``T_k = T_{k-1} [[R_rel, t_rel], [0, 1]]`` (Phi_h of Sec.
+    4.2, composed inside Eq. 7).
 
     Args:
         tokens: ``[..., L, 9]`` action tokens (see :func:`poses_to_tokens`), ``L >= 1``.
@@ -235,7 +236,8 @@ def compose_tokens(tokens: Tensor, se2: bool = False) -> tuple[Tensor, Tensor]:
 
 
 def se2_tokens_from_xyyaw(traj: Tensor) -> Tensor:
-    """Planar relative motions of a trajectory: ``[..., T, 3] -> [..., T-1, 3]`` = (dx, dy, dtheta).
+    """Planar relative motions of a trajectory: ``[..., T, 3] -> [..., T-1, 3]`` = (dx, dy, dtheta) (the
+    relative motions of Eq. 14).
 
     ``(dx, dy) = R(yaw_{k-1})^T (p_k - p_{k-1})`` in the previous pose's frame (m) and
     ``dtheta = wrap(yaw_k - yaw_{k-1})``; equals ``project_tokens_se2(xyyaw_to_tokens(traj))``.
@@ -250,7 +252,8 @@ def se2_tokens_from_xyyaw(traj: Tensor) -> Tensor:
 
 
 def xyyaw_to_tokens(traj: Tensor) -> Tensor:
-    """9-number action tokens of a planar trajectory ``[..., T, 3]`` (z = 0, roll = pitch = 0): ``[..., T-1, 9]``."""
+    """9-number action tokens of a planar trajectory ``[..., T, 3]`` (z = 0, roll = pitch = 0): ``[..., T-1,
+    9]`` (the action tokens of Eq. 5)."""
     check_tensor(traj, "traj", (3,), min_dims=2, min_len=2)
     return poses_to_tokens(xyyaw_to_se3(traj))
 

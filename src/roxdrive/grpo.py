@@ -88,7 +88,8 @@ def group_advantages(
 
 
 def selected_logprob(logits: Tensor, index: Tensor) -> Tensor:
-    """``log pi(k | s) = log softmax(z)_k`` of the sampled candidate: ``[..., K], [...] long -> [...]``."""
+    """``log pi(k | s) = log softmax(z)_k`` of the sampled candidate: ``[..., K], [...] long -> [...]`` (the
+    log pi of Eq. 10)."""
     check_tensor(logits, "logits", min_dims=1)
     if index.dtype != torch.long or index.shape != logits.shape[:-1]:
         raise ValueError(f"index must be a long tensor of shape {list(logits.shape[:-1])}, got "
@@ -99,7 +100,8 @@ def selected_logprob(logits: Tensor, index: Tensor) -> Tensor:
 
 
 def masked_step_mean(values: Tensor, valid: Tensor) -> Tensor:
-    """Mean over the valid steps ``(1/|T_g|) sum_{l in T_g} v_l``: ``[..., L] -> [...]``; 0 where none is valid."""
+    """Mean over the valid steps ``(1/|T_g|) sum_{l in T_g} v_l``: ``[..., L] -> [...]``; 0 where none is
+    valid (the 1/|T_g| average of Eqs. 10 and 13)."""
     check_tensor(values, "values", min_dims=1)
     check_mask(valid, "valid", values.shape)
     total = torch.where(valid, values, torch.zeros_like(values)).sum(-1)
@@ -116,7 +118,8 @@ def rollout_logprob(logp_steps: Tensor, valid: Tensor) -> Tensor:
 
 
 def group_mean(values: Tensor, keep: Tensor) -> Tensor:
-    """``E_xi[(1/|G*|) sum_{g in G*} v_g]``: mean over each scene's kept rollouts, then over the scenes with
+    """``E_xi[(1/|G*|) sum_{g in G*} v_g]`` (the average of Eqs. 11 and 13): mean over each scene's kept
+    rollouts, then over the scenes with
     ``|G*| >= 2`` (the skipped ones contribute nothing). ``values [B, G]``, ``keep [B, G]`` -> scalar; an exact
     (differentiable) zero when every scene is skipped.
     """
@@ -225,7 +228,8 @@ def rollout_progress(scenes: list[Scene], executed: Tensor, start_xyyaw: Tensor,
 
 def is_hard_scene(is_terminal: Tensor, achieved: Tensor, expert: Tensor, ran: Tensor,
                   min_progress_ratio: float = 0.5) -> Tensor:
-    """Admission rule: no rollout that ran meets the safety-progress criterion (see the module docstring).
+    """Admission rule: no rollout that ran meets the safety-progress criterion (Algorithm 1 lines 16-18; the
+    criterion's decisions are documented in ``callbacks.hard_scene_queue``).
 
     Args:
         is_terminal: ``[B, G]`` bool, the rollout hit a terminal event (raw collision or boundary contact).

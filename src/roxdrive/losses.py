@@ -15,7 +15,8 @@ from roxdrive.geometry import wrap_angle
 
 
 def average_displacement(candidates: Tensor, expert: Tensor) -> Tensor:
-    """Mean over the n points of the (x, y) Euclidean distance (m) between each candidate and the expert.
+    """Mean over the n points of the (x, y) Euclidean distance (m) between each candidate and the expert (the
+    anchor matching of Eq. 12).
 
     ``candidates [..., K, n, 3]`` and ``expert [..., n, 3]`` (leading dims broadcast, e.g. anchors
     ``[K, n, 3]`` against experts ``[B, n, 3]``); returns ``[..., K]``. Yaw is ignored.
@@ -38,7 +39,8 @@ def expert_matched_index(candidates: Tensor, expert: Tensor) -> Tensor:
 
 
 def trajectory_l1(trajectory: Tensor, expert: Tensor) -> Tensor:
-    """``||a - a_GT||_1`` summed over the n points and the 3 coordinates: ``[..., n, 3] -> [...]``.
+    """``||a - a_GT||_1`` summed over the n points and the 3 coordinates: ``[..., n, 3] -> [...]`` (the L1
+    term of Eq. 12).
 
     The yaw difference is wrapped to [-pi, pi) first, so headings either side of +-pi are close.
     """

@@ -175,7 +175,8 @@ def box_polygons(xyyaw: np.ndarray, length, width, shift: float = 0.0) -> np.nda
 
 def clearance(queries: np.ndarray, tree: shapely.STRtree | None,
               max_distance: float) -> tuple[np.ndarray, np.ndarray]:
-    """Contact and capped clearance of each query geometry to the geometries of ``tree``.
+    """Contact and capped clearance of each query geometry to the geometries of ``tree`` (d_obj and d_lane of
+    Eq. 8; App. E).
 
     ``queries [N]`` shapely geometries; ``tree`` an STRtree of targets (``None``: no targets). Returns
     ``is_contact [N]`` (the query intersects some target; touching counts) and ``distance [N]`` =
