@@ -173,3 +173,27 @@ def test_queues_of_a_ddp_run_are_dealt_to_the_ranks_of_the_resumed_run():
     assert [rank_entries(saved, r, 2) for r in range(2)] == saved  # same world size: each rank its own queue
     assert rank_entries(saved, 0, 1) == [["a", 8], ["b", 8], ["c", 8]]
     assert [rank_entries(saved, r, 3) for r in range(3)] == [[["a", 8]], [["b", 8]], [["c", 8]]]
+
+
+def test_callbacks_attach_to_the_grpo_module_and_refuse_other_modules():
+    """The callbacks fill the GRPO module's ``avfe_filter`` / ``hard_queue`` in setup and clear them in teardown; a
+    module without those attributes (another stage) is a clear error."""
+    import lightning.pytorch as pl
+
+    class Host(pl.LightningModule):
+        def __init__(self):
+            super().__init__()
+            self.avfe_filter, self.hard_queue = None, None
+
+    host, trainer = Host(), pl.Trainer(logger=False, accelerator="cpu")
+    avfe_filter, queue = AVFEFilter.from_estimator(lambda clip, **_: clip), HardSceneQueue()
+    avfe_filter.setup(trainer, host, "fit")
+    queue.setup(trainer, host, "fit")
+    assert host.avfe_filter is avfe_filter and host.hard_queue is queue
+    avfe_filter.teardown(trainer, host, "fit")
+    queue.teardown(trainer, host, "fit")
+    assert host.avfe_filter is None and host.hard_queue is None
+    with pytest.raises(ValueError, match="callback of the GRPO stage"):
+        avfe_filter.setup(trainer, pl.LightningModule(), "fit")
+    with pytest.raises(ValueError, match="callback of the GRPO stage"):
+        queue.setup(trainer, pl.LightningModule(), "fit")
