@@ -2,7 +2,8 @@
 
 ``dataroot/<version>/*.json`` (the v1.0 tables), ``samples/`` and ``sweeps/`` camera JPEGs and
 ``maps/expansion/<location>.json``. Per scene: ``keyframes`` samples, one every 6th CAM_FRONT frame
-(12 Hz with +/-3 ms jitter), sweeps in between and ``LEAD`` sweeps before the first keyframe, six
+(12 Hz with +/-3 ms jitter; a sample's own timestamp, the LIDAR_TOP one, is ``SAMPLE_OFFSET_US`` after its
+CAM_FRONT keyframe: +20 ms for even k, -14 ms for odd k), sweeps in between and ``LEAD`` sweeps before the first keyframe, six
 cameras at fixed offsets from CAM_FRONT (CAM_BACK misses one sweep), a LIDAR_TOP keyframe per sample,
 and instances that enter and leave. The ego drives at ``SPEED`` along +x (``straight``) or on a circle
 of ``TURN_RADIUS`` (``left`` / ``right``); annotation centres and yaws are given per keyframe ``k``.
@@ -23,6 +24,8 @@ SPEED = 5.0  # m/s
 TURN_RADIUS = 20.0  # m
 LEAD = 2  # CAM_FRONT sweeps before the first keyframe (dropped by the converter)
 KEY_EVERY = 6
+#: sample timestamp minus its CAM_FRONT keyframe timestamp (us), by keyframe parity: the clocks differ both ways.
+SAMPLE_OFFSET_US = (20000, -14000)
 CAMERA_OFFSET_US = {"CAM_FRONT": 0, "CAM_FRONT_LEFT": -8000, "CAM_FRONT_RIGHT": 8000, "CAM_BACK": 25000,
                     "CAM_BACK_LEFT": 17000, "CAM_BACK_RIGHT": -17000}
 CAMERA_YAW = {"CAM_FRONT": 0.0, "CAM_FRONT_LEFT": 0.96, "CAM_FRONT_RIGHT": -0.96, "CAM_BACK": math.pi,
@@ -59,6 +62,7 @@ class FixtureScene:
     tracks: list[Track]
     cam_us: dict[str, list[int]] = field(default_factory=dict)  # channel -> timestamps (all frames)
     cam_files: dict[str, list[str]] = field(default_factory=dict)
+    sample_us: list[int] = field(default_factory=list)  # keyframe k -> the sample's timestamp
     dropped_back: int = -1  # CAM_FRONT frame index whose CAM_BACK sweep is missing
 
     def key_frame_index(self, k: int) -> int:
@@ -168,8 +172,9 @@ def build_nuscenes(root: str | Path, version: str = "v1.0-mini", keyframes: int 
         front = [t0 + round(i * 1e6 / 12) + int(rng.integers(-3000, 3001)) for i in range(n_frames)]
         key_us = front[LEAD]
         samples = [f"{sc.name}-sample-{k}" for k in range(keyframes)]
+        sc.sample_us = [front[LEAD + KEY_EVERY * k] + SAMPLE_OFFSET_US[k % 2] for k in range(keyframes)]
         for k, tok in enumerate(samples):
-            t["sample"].append(dict(token=tok, timestamp=front[LEAD + KEY_EVERY * k] + 20000,
+            t["sample"].append(dict(token=tok, timestamp=sc.sample_us[k],
                                     prev=samples[k - 1] if k else "", next=samples[k + 1] if k < keyframes - 1 else "",
                                     scene_token=f"st-{sc.name}"))
         t["scene"].append(dict(token=f"st-{sc.name}", log_token=f"log-{sc.name}", nbr_samples=keyframes,
@@ -215,7 +220,7 @@ def build_nuscenes(root: str | Path, version: str = "v1.0-mini", keyframes: int 
                                            translation=[0.94, 0.0, 1.84], rotation=[0.7071, 0, 0, -0.7071],
                                            camera_intrinsic=[]))
         for k, tok in enumerate(samples):
-            ts = front[LEAD + KEY_EVERY * k] + 20000
+            ts = sc.sample_us[k]
             add_sd("LIDAR_TOP", k, ts, True, tok, f"samples/LIDAR_TOP/n015-{sc.name}__LIDAR_TOP__{ts}.pcd.bin")
         for tr in sc.tracks:
             anns = [f"ann-{tr.token}-{k}" for k in tr.keyframes]

@@ -15,6 +15,7 @@ from nuscenes_fixture import (
     INTRINSIC,
     KEY_EVERY,
     LEAD,
+    SAMPLE_OFFSET_US,
     SPEED,
     TURN_RADIUS,
     build_nuscenes,
@@ -31,6 +32,7 @@ from roxdrive.scenes.nuscenes import (
     arcline_to_polyline,
     canonical_category,
     convert,
+    interpolate_track,
     nearest_indices,
     official_split,
     quaternion_to_matrix,
@@ -97,6 +99,30 @@ def test_yaw_and_slerp_across_the_seam():
     yaw = quaternion_yaw(slerp(q(math.pi - 0.1)[None], q(-math.pi + 0.1)[None], f))
     np.testing.assert_allclose(_wrap(yaw - (math.pi - 0.1 + 0.2 * f)), 0, atol=1e-12)
     assert np.all((yaw >= -math.pi) & (yaw < math.pi))
+
+
+def test_interpolate_track_on_the_sample_clock_hand_numbers():
+    """Annotations at sample times 0.12 s / 0.30 s on frames 1 / 4; frames at their own (camera) times."""
+    def q(yaw):
+        return [math.cos(yaw / 2), 0, 0, math.sin(yaw / 2)]
+
+    t = np.array([0.0, 0.10, 0.20, 0.305, 0.33, 0.5])
+    pose, valid = interpolate_track([0.12, 0.30], [1, 4], [[0, 0, 0], [9, 18, 3]],
+                                    [q(math.pi - 0.1), q(-math.pi + 0.1)], t)
+    assert valid.tolist() == [False, True, True, True, True, False]  # first..last annotated frame
+    np.testing.assert_allclose(pose[[0, 5]], 0)
+    f = (0.20 - 0.12) / 0.18  # frame 2: 4/9 of the way on the sample clock
+    np.testing.assert_allclose(pose[2, :3], [9 * f, 18 * f, 3 * f], atol=1e-12)
+    assert _wrap(pose[2, 3] - (math.pi - 0.1 + 0.2 * f)) == pytest.approx(0, abs=1e-12)
+    # frame 1's camera time is before its sample, frame 4's after: both carry their annotation unchanged
+    np.testing.assert_allclose(pose[1], [0, 0, 0, math.pi - 0.1], atol=1e-12)
+    np.testing.assert_allclose(pose[4], [9, 18, 3, -math.pi + 0.1], atol=1e-12)
+    np.testing.assert_allclose(pose[3], pose[4], atol=1e-12)  # a sweep past the next sample time: clamped
+    single, ok = interpolate_track([0.2], [2], [[1, 2, 3]], [q(0.5)], t)
+    assert ok.tolist() == [False, False, True, False, False, False]
+    np.testing.assert_allclose(single[2], [1, 2, 3, 0.5], atol=1e-12)
+    with pytest.raises(ValueError, match="knot_frame"):
+        interpolate_track([0.1, 0.2], [3, 1], [[0, 0, 0]] * 2, [q(0)] * 2, t)
 
 
 def test_nearest_indices_brute_force():
@@ -189,14 +215,19 @@ def test_timeline_ego_and_cameras(converted):
 def test_interpolated_box_across_the_yaw_seam(converted):
     fx, out, _ = converted
     scene = _scene(out, "scene-0061")
-    front = np.array(fx.scenes["scene-0061"].cam_us["CAM_FRONT"][LEAD:], dtype=np.int64)
+    sc = fx.scenes["scene-0061"]
+    front = np.array(sc.cam_us["CAM_FRONT"][LEAD:], dtype=np.int64)
     a = scene.agent_id.tolist().index("0061-seam")
     k0, k1 = 3 * KEY_EVERY, 4 * KEY_EVERY  # frames of keyframes 3 and 4
+    s0, s1 = sc.sample_us[3], sc.sample_us[4]  # their samples: 14 ms before / 20 ms after the camera
+    assert (s0 - front[k0], s1 - front[k1]) == (SAMPLE_OFFSET_US[1], SAMPLE_OFFSET_US[0]) == (-14000, 20000)
     for j in (k0 + 2, k0 + 4):
-        f = (front[j] - front[k0]) / (front[k1] - front[k0])  # real (jittered) timestamps
+        f = (front[j] - s0) / (s1 - s0)  # the frame's camera time on the sample clock
         # keyframe 3: centre (36, -2.5, 1), yaw pi - 0.1; keyframe 4: centre (38, -2, 1), yaw -pi + 0.1
         np.testing.assert_allclose(scene.agent_pose[a, j, :3], [36 + 2 * f, -2.5 + 0.5 * f, 1.0], atol=1e-9)
         assert _wrap(scene.agent_pose[a, j, 3] - (math.pi - 0.1 + 0.2 * f)) == pytest.approx(0, abs=1e-9)
+        camera_clock = (front[j] - front[k0]) / (front[k1] - front[k0])  # the knots put on the camera clock
+        assert abs(2 * (f - camera_clock)) > 5e-3  # ... would be off by more than 5 mm
     assert scene.agent_pose[a, k0 + 2, 3] > 3.0 and scene.agent_pose[a, k0 + 4, 3] < -3.0
     np.testing.assert_allclose(scene.agent_size[a], [7.0, 2.5, 3.0])  # nuScenes (w, l, h) -> (l, w, h)
     assert scene.agent_category[a] == "truck"
@@ -216,6 +247,11 @@ def test_keyframes_validity_and_categories(converted):
             np.testing.assert_allclose(scene.agent_pose[a, t, :3], tr.centre(k), atol=1e-9)
     ped = ids.index("0061-ped")  # enters at keyframe 2 and leaves after keyframe 5
     assert not scene.agent_valid[ped, : 2 * KEY_EVERY].any() and not scene.agent_valid[ped, 5 * KEY_EVERY + 1 :].any()
+    # ... and is valid exactly on both, though the first camera time is before its sample and the last after
+    sc = fx.scenes["scene-0061"]
+    front = sc.cam_us["CAM_FRONT"][LEAD:]
+    assert front[2 * KEY_EVERY] < sc.sample_us[2] and front[5 * KEY_EVERY] > sc.sample_us[5]
+    assert scene.agent_valid[ped, 2 * KEY_EVERY] and scene.agent_valid[ped, 5 * KEY_EVERY]
     assert dict(zip(ids, scene.agent_category.tolist(), strict=True)) == {
         "0061-car": "car", "0061-seam": "truck", "0061-ped": "pedestrian", "0061-cone": "cone",
         "0061-police": "other"}

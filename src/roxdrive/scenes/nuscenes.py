@@ -7,10 +7,13 @@ Reads the v1.0 JSON tables and the map expansion directly (no nuscenes-devkit). 
   timestamps are seconds since the first frame. The other five cameras are matched to each frame by
   nearest timestamp. Images stay in the dataroot: ``out/samples`` and ``out/sweeps`` are symlinks to
   the dataroot's folders and ``camera_image`` holds the nuScenes ``filename`` (valid relative to both).
-* **agents** (track id = ``instance_token``): an annotation is placed at the CAM_FRONT keyframe of its
-  sample; between two annotations the box centre is interpolated linearly and the rotation by slerp at
-  the frames' real timestamps (``agent_keyframe`` marks the annotated frames); outside an instance's
-  first..last annotation ``agent_valid`` is False (no extrapolation) and the pose is zero.
+* **agents** (track id = ``instance_token``): an annotation belongs to its ``sample`` and holds at the
+  sample's ``timestamp`` (the sample clock), which differs from its CAM_FRONT keyframe's timestamp (the
+  camera clock) by up to tens of milliseconds. As in the devkit's ``NuScenes.get_boxes``, each frame
+  between two annotations takes the box interpolated at its own camera timestamp on the sample clock
+  (centre linear, rotation slerped, the time clamped into the pair's interval), and an annotated frame
+  takes its annotation unchanged (``agent_keyframe`` marks those frames). ``agent_valid`` is True from an
+  instance's first to its last annotated frame (no extrapolation) and the pose is zero elsewhere.
 * **map** (``maps/expansion/<location>.json``), cropped to ``map_radius_m`` around the ego path:
   ``boundary`` = exteriors and interiors of the drivable surface (default: the union of the
   ``road_segment`` and ``lane`` polygons; ``surface="drivable_area"`` uses the drivable-area polygons),
@@ -171,27 +174,35 @@ def slerp(q0: np.ndarray, q1: np.ndarray, f: np.ndarray) -> np.ndarray:
     return out / np.linalg.norm(out, axis=-1, keepdims=True)
 
 
-def interpolate_track(knot_t: np.ndarray, centre: np.ndarray, rotation: np.ndarray, t: np.ndarray
-                      ) -> tuple[np.ndarray, np.ndarray]:
-    """Box poses of one instance at times ``t`` from its annotated keyframes (global frame).
+def interpolate_track(knot_t: np.ndarray, knot_frame: np.ndarray, centre: np.ndarray, rotation: np.ndarray,
+                      t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Box poses of one instance at the frames ``t`` from its annotations (global frame; devkit ``get_boxes``).
 
-    ``knot_t [K]`` strictly increasing annotation times (s), ``centre [K, 3]`` box centres (m),
-    ``rotation [K, 4]`` quaternions (w, x, y, z), ``t [T]`` frame times (s). Between two knots the centre
-    is linear and the rotation slerped in time; frames outside ``[knot_t[0], knot_t[-1]]`` are invalid.
+    ``knot_t [K]`` strictly increasing annotation times on the sample clock (s), ``knot_frame [K]`` strictly
+    increasing indices into ``t`` of the annotated frames, ``centre [K, 3]`` box centres (m), ``rotation [K, 4]``
+    quaternions (w, x, y, z), ``t [T]`` frame times on the camera clock (s, same origin as ``knot_t``).
+    Frame ``knot_frame[k]`` gets annotation ``k`` unchanged; a frame between ``knot_frame[k]`` and
+    ``knot_frame[k + 1]`` gets the centre linear and the rotation slerped at ``t`` in ``[knot_t[k], knot_t[k + 1]]``
+    (``t`` clamped into it); frames before ``knot_frame[0]`` or after ``knot_frame[-1]`` are invalid.
     Returns ``pose [T, 4]`` (x, y, z, yaw; zeros where invalid) and ``valid [T]`` bool.
     """
     knot_t, t = np.asarray(knot_t, dtype=np.float64), np.asarray(t, dtype=np.float64)
+    knot_frame = np.asarray(knot_frame, dtype=np.int64)
     centre, rotation = np.asarray(centre, dtype=np.float64), np.asarray(rotation, dtype=np.float64)
     if np.any(np.diff(knot_t) <= 0):
         raise ValueError("knot_t: annotation times must be strictly increasing")
-    valid = (t >= knot_t[0]) & (t <= knot_t[-1])
+    if np.any(np.diff(knot_frame) <= 0) or knot_frame[0] < 0 or knot_frame[-1] >= len(t):
+        raise ValueError(f"knot_frame: annotated frames must be strictly increasing indices into {len(t)} frames")
+    frame = np.arange(len(t))
+    valid = (frame >= knot_frame[0]) & (frame <= knot_frame[-1])
     pose = np.zeros((len(t), 4))
     if len(knot_t) == 1:
         pose[valid] = np.concatenate([centre[0], quaternion_yaw(rotation[0])[None]])
         return pose, valid
-    tv = t[valid]
-    k = np.clip(np.searchsorted(knot_t, tv, side="right") - 1, 0, len(knot_t) - 2)  # segment [k, k+1]
-    f = (tv - knot_t[k]) / (knot_t[k + 1] - knot_t[k])
+    fv = frame[valid]
+    k = np.clip(np.searchsorted(knot_frame, fv, side="right") - 1, 0, len(knot_t) - 2)  # segment [k, k+1]
+    f = np.clip((t[fv] - knot_t[k]) / (knot_t[k + 1] - knot_t[k]), 0.0, 1.0)
+    f = np.where(fv == knot_frame[k], 0.0, np.where(fv == knot_frame[k + 1], 1.0, f))  # annotated: unchanged
     pose[valid, :3] = centre[k] + f[:, None] * (centre[k + 1] - centre[k])
     pose[valid, 3] = quaternion_yaw(slerp(rotation[k], rotation[k + 1], f))
     return pose, valid
@@ -394,6 +405,7 @@ class SceneSource:
     agent_id: list[str]  # A instance tokens
     agent_category: list[str]  # A nuScenes category names
     agent_frames: list[np.ndarray]  # A x [K] frame indices of the annotations
+    agent_us: list[np.ndarray]  # A x [K] int64 sample timestamps of the annotations (microseconds)
     agent_translation: list[np.ndarray]  # A x [K, 3]
     agent_rotation: list[np.ndarray]  # A x [K, 4]
     agent_size_wlh: list[np.ndarray]  # A x [K, 3]
@@ -409,6 +421,7 @@ def scene_sources(tables: dict[str, list[dict]], dataroot: str | os.PathLike, ve
         channel_of = {s["token"]: s["channel"] for s in tables["sensor"]}
         calib = {c["token"]: c for c in tables["calibrated_sensor"]}
         sample_scene = {s["token"]: s["scene_token"] for s in tables["sample"]}
+        sample_us = {s["token"]: s["timestamp"] for s in tables["sample"]}
         location = {g["token"]: g["location"] for g in tables["log"]}
         category = {c["token"]: c["name"] for c in tables["category"]}
         instance_cat = {i["token"]: category[i["category_token"]] for i in tables["instance"]}
@@ -474,6 +487,7 @@ def scene_sources(tables: dict[str, list[dict]], dataroot: str | os.PathLike, ve
             camera_hw=np.array([[r["height"], r["width"]] for _, r in cal], dtype=np.int64).reshape(-1, 2),
             agent_id=[a[0] for a in agents], agent_category=[a[1] for a in agents],
             agent_frames=[np.array([frame_of_sample[x["sample_token"]] for x in a[2]]) for a in agents],
+            agent_us=[np.array([sample_us[x["sample_token"]] for x in a[2]], dtype=np.int64) for a in agents],
             agent_translation=[np.array([x["translation"] for x in a[2]], dtype=np.float64) for a in agents],
             agent_rotation=[np.array([x["rotation"] for x in a[2]], dtype=np.float64) for a in agents],
             agent_size_wlh=[np.array([x["size"] for x in a[2]], dtype=np.float64) for a in agents],
@@ -490,15 +504,19 @@ def build_scene(src: SceneSource, dataroot: str | os.PathLike, map_radius_m: flo
         if not (root / src.camera_file[c, t]).is_file():
             raise NuScenesError(f"{src.sample_data_file}: sample_data {src.camera_token[c, t]} points at a missing "
                                 f"image {root / src.camera_file[c, t]}")
-    t = (src.frame_us - src.frame_us[0]) / 1e6  # [T] s since the first frame
+    t = (src.frame_us - src.frame_us[0]) / 1e6  # [T] camera clock: s since the first frame
     ego_pose = pose_matrix(src.ego_translation, src.ego_rotation)  # [T, 4, 4] ego-to-global
     T, A = len(t), len(src.agent_id)
     agent_pose, agent_valid = np.zeros((A, T, 4)), np.zeros((A, T), dtype=bool)
     agent_keyframe, agent_size = np.zeros((A, T), dtype=bool), np.zeros((A, 3), dtype=np.float32)
     for a in range(A):
         frames = src.agent_frames[a]
-        agent_pose[a], agent_valid[a] = interpolate_track(t[frames], src.agent_translation[a],
-                                                          src.agent_rotation[a], t)
+        knot_t = (src.agent_us[a] - src.frame_us[0]) / 1e6  # [K] sample clock, same origin as t
+        try:
+            agent_pose[a], agent_valid[a] = interpolate_track(knot_t, frames, src.agent_translation[a],
+                                                              src.agent_rotation[a], t)
+        except ValueError as err:
+            raise NuScenesError(f"{src.sample_data_file}: scene {src.name}: instance {src.agent_id[a]}: {err}") from err
         agent_keyframe[a, frames] = True
         agent_size[a] = np.median(src.agent_size_wlh[a][:, [1, 0, 2]], axis=0)  # (w, l, h) -> (l, w, h)
     scene = Scene(
