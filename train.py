@@ -4,19 +4,29 @@ A ``--config`` value that is not a file in the working directory is looked up in
 ``configs/`` folder, with or without ``.yaml``: ``--config avfe.yaml``, ``--config avfe`` and
 ``--config configs/avfe.yaml`` name the same file. Seeding is on by default (``--seed_everything``),
 and the resolved config is saved beside every run (``config.yaml`` in the logger's folder, and in
-the wandb run's config).
+the wandb run's config). A fit or validate ends with a short summary (``callbacks.RunSummary``). A bad
+argument or input prints ``error: <message>`` and the argument it names, and exits 2; ``--debug`` (or
+``ROXDRIVE_DEBUG=1``) shows the traceback instead. Checkpoints load with ``weights_only=True``
+(``roxdrive.checkpoints.SafeCheckpointIO``).
 """
 
 from __future__ import annotations
 
+import logging
 import os
 import sys
 from pathlib import Path
+from typing import Any
 
 import torch
 from lightning.pytorch import LightningDataModule, LightningModule, Trainer
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI, SaveConfigCallback
 from lightning.pytorch.loggers import WandbLogger
+from lightning.pytorch.plugins.io import TorchCheckpointIO
+
+from callbacks.run_summary import RunSummary
+from roxdrive.checkpoints import SafeCheckpointIO
+from roxdrive.errors import debug_requested, readable_errors
 
 CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 
@@ -61,8 +71,32 @@ CONFIG_HELP = ("Path to a YAML or JSON config file; repeat to compose (later fil
                ".yaml): --config avfe.yaml, --config avfe and --config configs/avfe.yaml name the same file.")
 
 
+def config_options(config: Any) -> dict[str, Any]:
+    """``--key: value`` of every leaf of a parsed LightningCLI config's subcommand (what ``blame`` searches)."""
+    sub = config.get("subcommand") if config is not None else None
+    branch = config[sub] if sub else config
+    return {f"--{k}": v for k, v in branch.items()} if branch is not None else {}
+
+
+def quiet_wandb(logger: WandbLogger) -> None:
+    """Start a wandb run without its two spurious warnings: Lightning passes ``anonymous=None``, which wandb
+    >= 0.19 reports as "The anonymous setting has no effect"; and wandb looks for the git root from the run
+    folder, "git root runs/avfe does not exist" when that folder is not made yet (made here)."""
+    if logger._wandb_init.get("anonymous") is None:
+        logger._wandb_init.pop("anonymous", None)
+    if logger.save_dir:
+        Path(logger.save_dir).mkdir(parents=True, exist_ok=True)
+
+
 class RoXDriveCLI(LightningCLI):
-    """LightningCLI with model and data in subclass mode and the config lookup of ``resolve_config_args``."""
+    """LightningCLI with model and data in subclass mode and the config lookup of ``resolve_config_args``.
+
+    ``options`` (a dict) receives ``config_options`` of the parsed config, for the error report of ``main``.
+    """
+
+    def __init__(self, *args, options: dict[str, Any] | None = None, **kwargs):
+        self.options = {} if options is None else options
+        super().__init__(*args, **kwargs)
 
     def init_parser(self, **kwargs) -> LightningArgumentParser:
         parser = super().init_parser(**kwargs)
@@ -77,6 +111,17 @@ class RoXDriveCLI(LightningCLI):
             self.config = parser.parse_args(resolve_config_args(list(sys.argv[1:] if args is None else args)))
         else:
             super().parse_arguments(parser, args)
+        self.options.update(config_options(self.config))
+
+    def instantiate_trainer(self, **kwargs: Any) -> Trainer:
+        """The trainer, loading checkpoints through ``SafeCheckpointIO`` and with quiet wandb loggers."""
+        trainer = super().instantiate_trainer(**kwargs)
+        if type(trainer.strategy.checkpoint_io) is TorchCheckpointIO:  # a user-configured CheckpointIO stays
+            trainer.strategy.checkpoint_io = SafeCheckpointIO()
+        for logger in trainer.loggers:
+            if isinstance(logger, WandbLogger):
+                quiet_wandb(logger)
+        return trainer
 
 
 def default_threads(cpu_count: int | None) -> int:
@@ -86,21 +131,32 @@ def default_threads(cpu_count: int | None) -> int:
 
 
 def main(argv: list[str] | None = None) -> RoXDriveCLI:
-    """Run the CLI on ``argv`` (the command line when None); ``OMP_NUM_THREADS`` overrides the thread count."""
+    """Run the CLI on ``argv`` (the command line when None); ``OMP_NUM_THREADS`` overrides the thread count.
+
+    A project error (``roxdrive.errors.project_error``) exits 2 after ``error: <message>``; ``--debug`` anywhere
+    in ``argv`` or ``ROXDRIVE_DEBUG=1`` lets it propagate with its traceback.
+    """
+    debug, argv = debug_requested(list(sys.argv[1:] if argv is None else argv))
     if "OMP_NUM_THREADS" not in os.environ:
         torch.set_num_threads(default_threads(os.cpu_count()))
-    return RoXDriveCLI(
-        LightningModule,
-        LightningDataModule,
-        subclass_mode_model=True,
-        subclass_mode_data=True,
-        seed_everything_default=0,
-        save_config_callback=RunConfigSaver,
-        save_config_kwargs={"overwrite": True},
-        parser_kwargs={"description": __doc__},
-        args=argv,
-        auto_configure_optimizers=False,
-    )
+    # "Seed set to 0" would precede an error report; the seed is in the saved config and the run summary
+    logging.getLogger("lightning.fabric.utilities.seed").setLevel(logging.WARNING)
+    options: dict[str, Any] = {}
+    with readable_errors(debug, options):
+        return RoXDriveCLI(
+            LightningModule,
+            LightningDataModule,
+            subclass_mode_model=True,
+            subclass_mode_data=True,
+            seed_everything_default=0,
+            save_config_callback=RunConfigSaver,
+            save_config_kwargs={"overwrite": True},
+            trainer_defaults={"callbacks": [RunSummary()]},
+            parser_kwargs={"description": __doc__},
+            args=argv,
+            auto_configure_optimizers=False,
+            options=options,
+        )
 
 
 if __name__ == "__main__":

@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import csv
 import math
+import sys
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -33,6 +34,7 @@ from torch import Tensor, nn
 from torchmetrics import Metric
 
 from datamodules.batches import Observation
+from roxdrive.errors import DEBUG_ENV, argparse_options, debug_requested, readable_errors
 from roxdrive.faithfulness import faithfulness_score, is_faithful
 from roxdrive.geometry import global_to_ego_xyyaw, wrap_angle
 from roxdrive.render import CATEGORY_COLORS, CameraConfig, SceneRenderer
@@ -722,6 +724,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     """``python -m roxdrive.evaluation {action-following, closed-loop} [options]`` (paper Tables 2 and 3-4)."""
     parser = argparse.ArgumentParser(prog="python -m roxdrive.evaluation", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--debug", action="store_true", help=f"show the traceback of an error (or {DEBUG_ENV}=1)")
     data = argparse.ArgumentParser(add_help=False)
     data.add_argument("--source", default="synthetic", help="DataModule source (synthetic | scenes | nuscenes)")
     data.add_argument("--root", default="data/synthetic", help="dataset folder")
@@ -750,8 +753,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     cl.add_argument("--unfaithful-prob", type=float, default=0.0, help="the embedded world model's error rate")
     cl.add_argument("--episodes-per-scene", type=int, default=1, help="episodes per scene (the GRPO validation: 16)")
     cl.add_argument("--episode-stride", type=int, default=12, help="frames between a scene's episode starts")
+    debug, argv = debug_requested(list(sys.argv[1:] if argv is None else argv))
     args = parser.parse_args(argv)
-    (_action_following_main if args.command == "action-following" else _closed_loop_main)(args)
+    with readable_errors(debug, argparse_options(args)):
+        (_action_following_main if args.command == "action-following" else _closed_loop_main)(args)
 
 
 if __name__ == "__main__":

@@ -30,6 +30,8 @@ import torch
 import yaml
 from sklearn.cluster import KMeans
 
+from roxdrive.errors import DEBUG_ENV, argparse_options, debug_requested, readable_errors
+
 
 class VocabularyError(ValueError):
     """A vocabulary file is missing, malformed, or does not match the data (frame rate, horizon, K)."""
@@ -158,6 +160,7 @@ def build_from_datamodule(dm, k: int, out: str | os.PathLike, seed: int = 0, n_i
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m roxdrive.vocabulary", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--debug", action="store_true", help=f"show the traceback of an error (or {DEBUG_ENV}=1)")
     sub = parser.add_subparsers(dest="command", required=True)
     build = sub.add_parser("build", help="cluster the training split's expert futures into K anchors")
     build.add_argument("--data", required=True, help="stage YAML, DataModule YAML, or dataset folder")
@@ -165,9 +168,11 @@ def main(argv: list[str] | None = None) -> int:
     build.add_argument("--out", required=True, help="output .npz file")
     build.add_argument("--seed", type=int, default=0, help="k-means seed (default 0)")
     build.add_argument("--n-init", type=int, default=4, help="k-means restarts (default 4)")
+    debug, argv = debug_requested(list(sys.argv[1:] if argv is None else argv))
     args = parser.parse_args(argv)
-    vocab = build_from_datamodule(datamodule_from(args.data), k=args.k, out=args.out, seed=args.seed,
-                                  n_init=args.n_init)
+    with readable_errors(debug, argparse_options(args)):
+        vocab = build_from_datamodule(datamodule_from(args.data), k=args.k, out=args.out, seed=args.seed,
+                                      n_init=args.n_init)
     print(f"wrote {args.out}: K={vocab.k} anchors of {vocab.horizon_frames} points at {vocab.frame_rate} Hz "
           f"from {vocab.source} (seed {vocab.seed})")
     return 0

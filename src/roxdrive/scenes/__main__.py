@@ -6,6 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from roxdrive.errors import DEBUG_ENV, argparse_options, debug_requested, readable_errors
 from roxdrive.scenes import SceneIndex, validate_dir, write_index
 
 
@@ -43,6 +44,7 @@ def _convert_nuscenes(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m roxdrive.scenes", description=__doc__)
+    parser.add_argument("--debug", action="store_true", help=f"show the traceback of an error (or {DEBUG_ENV}=1)")
     sub = parser.add_subparsers(dest="cmd", required=True)
     p = sub.add_parser("validate", help="check every scene file of a dataset folder; exit 1 on any problem")
     p.add_argument("dir")
@@ -65,12 +67,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--command-threshold", type=float, default=2.0,
                    help="lateral offset (m) 3 s ahead beyond which the driving command is left/right")
     p.set_defaults(fn=_convert_nuscenes)
+    debug, argv = debug_requested(list(sys.argv[1:] if argv is None else argv))
     args = parser.parse_args(argv)
-    try:
+    with readable_errors(debug, argparse_options(args, positional=("dir",))):  # SceneError, NuScenesError, ...
         return args.fn(args)
-    except ValueError as err:  # SceneError, NuScenesError and bad arguments carry a message naming the file
-        print(f"error: {err}", file=sys.stderr)
-        return 1
 
 
 if __name__ == "__main__":

@@ -138,6 +138,12 @@ class AVFEModule(L.LightningModule):
             the DataLoader worker that renders frames; oversubscribed cores spin-wait and run several times slower.
     """
 
+    #: the end-of-run summary (``callbacks.RunSummary``): (metric, unit, baseline metric, baseline name); the first
+    #: is the progress bar's headline.
+    summary_stage = "avfe"
+    summary_metrics = (("val/ade_3s", "m", "val/mean_token_ade_3s", "mean-token baseline"),
+                       ("val/se2_ade_3s", "m", None, ""), ("val/rot_mean_deg", "deg", None, ""))
+
     def __init__(
         self,
         d_model: int = 128,
@@ -286,7 +292,11 @@ class AVFEModule(L.LightningModule):
         for metric in self.val_metrics.values():
             values.update(metric.compute())
             metric.reset()
-        self.log_dict({f"val/{k}": v for k, v in values.items()})
+        logged = {f"val/{k}": v for k, v in values.items()}
+        headline = self.summary_metrics[0][0]
+        if headline in logged:
+            self.log(headline, logged.pop(headline), prog_bar=True)
+        self.log_dict(logged)
         if self._plot is not None and not self.trainer.sanity_checking and isinstance(self.logger, WandbLogger):
             pred, true = self._plot
             fde = np.linalg.norm(pred[:, -1] - true[:, -1], axis=-1)

@@ -217,6 +217,13 @@ def _numpy_state() -> list:
     return [kind, keys.tolist(), int(pos), int(has_gauss), float(cached)]
 
 
+def _python_state() -> list:
+    """Python's global RNG state as lists (checkpoints load with ``weights_only=True``); ``random.setstate``
+    takes it back as ``(version, tuple(internal), gauss)``."""
+    version, internal, gauss = random.getstate()
+    return [version, list(internal), gauss]
+
+
 def _fraction(flag: Tensor, mask: Tensor) -> Tensor:
     """Share of ``flag`` among the entries in ``mask`` (NaN when the mask is empty)."""
     count = mask.sum()
@@ -273,6 +280,14 @@ class GRPOModule(L.LightningModule):
     runs ``ClosedLoopEvaluator`` (greedy, one session per scene) on the closed-loop validation split and logs
     ``closed_loop/*``: collisions, lane violations, progress, comfort, clearance, driving score.
     """
+
+    #: the end-of-run summary (``callbacks.RunSummary``): (metric, unit, baseline metric, baseline name); the first
+    #: is the progress bar's headline. The pretrained planner's table on the same episodes: ``summary_note``.
+    summary_stage = "grpo"
+    summary_metrics = (("closed_loop/failures", "episodes", None, ""), ("closed_loop/driving_score", "", None, ""),
+                       ("closed_loop/episodes", "", None, ""))
+    summary_note = ("the pretrained planner on the same episodes: python train.py validate --config "
+                    "configs/grpo.yaml (no --ckpt_path)")
 
     def __init__(self, planner_checkpoint: str = "runs/pretrain/checkpoints/last.ckpt", vocabulary: str | None = None,
                  world_model: SessionWorldModel | None = None, val_world_model: SessionWorldModel | None = None,
@@ -666,7 +681,10 @@ class GRPOModule(L.LightningModule):
 
     def on_validation_epoch_end(self) -> None:
         """Log the closed-loop table (already summed over ranks by ``ClosedLoopMetrics``)."""
-        self.log_dict({k: v.float() for k, v in self.evaluator.metrics.compute().items()}, sync_dist=False)
+        values = {k: v.float() for k, v in self.evaluator.metrics.compute().items()}
+        headline = self.summary_metrics[0][0]
+        self.log(headline, values.pop(headline), prog_bar=True, sync_dist=False)
+        self.log_dict(values, sync_dist=False)
 
     # ---------------------------------------------------------------------------------- optimisation
     def lr_multiplier(self, update: int) -> float:
@@ -710,7 +728,7 @@ class GRPOModule(L.LightningModule):
         checkpoint["roxdrive_grpo"] = {
             "updates": self.updates, "generator": self.generator.get_state(),
             "world_model_generator": getattr(self.world_model, "generator", torch.Generator()).get_state(),
-            "torch": torch.get_rng_state(), "numpy": _numpy_state(), "python": random.getstate()}
+            "torch": torch.get_rng_state(), "numpy": _numpy_state(), "python": _python_state()}
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         """Resume (``--ckpt_path``): refuse another stage's checkpoint or another vocabulary, restore the counter."""
@@ -738,5 +756,6 @@ class GRPOModule(L.LightningModule):
         torch.set_rng_state(state["torch"])
         kind, keys, pos, has_gauss, cached = state["numpy"]
         np.random.set_state((kind, np.asarray(keys, dtype=np.uint32), pos, has_gauss, cached))
-        random.setstate(state["python"])
+        version, internal, gauss = state["python"]
+        random.setstate((version, tuple(internal), gauss))
         self._resume_state = None

@@ -125,6 +125,12 @@ class PlannerPretrainModule(L.LightningModule):
         log_baseline: also log the constant-velocity baseline's metrics as ``val/cv_<metric>``.
     """
 
+    #: the end-of-run summary (``callbacks.RunSummary``): (metric, unit, baseline metric, baseline name); the first
+    #: is the progress bar's headline.
+    summary_stage = "pretrain"
+    summary_metrics = tuple((f"val/{k}", unit, f"val/cv_{k}", "constant velocity")
+                            for k, unit in (("l2_3s", "m"), ("l2_1s", "m"), ("l2_2s", "m"), ("collision_rate_2s", "")))
+
     def __init__(self, planner: Planner, vocabulary: str = "runs/pretrain/vocabulary.npz", kmeans_seed: int = 0,
                  kmeans_n_init: int = 4, lr: float = 1e-3, backbone_lr_scale: float = 1.0, weight_decay: float = 0.01,
                  warmup_fraction: float = 0.05, final_lr_divisor: float = 100.0, classification_weight: float = 1.0,
@@ -218,6 +224,9 @@ class PlannerPretrainModule(L.LightningModule):
         if self.baseline_metrics is not None:
             values.update({f"val/cv_{k}": v for k, v in self.baseline_metrics.compute().items()})
             self.baseline_metrics.reset()
+        headline = self.summary_metrics[0][0]
+        if headline in values:
+            self.log(headline, values.pop(headline), prog_bar=True)
         self.log_dict(values)
 
     # --------------------------------------------------------------------------------------- plumbing
