@@ -10,7 +10,8 @@
 # val/trajectories images), see docs/avfe.md. The paper's cluster settings are in configs/nuscenes/avfe.yaml.
 model:
   class_path: roxdrive.stages.avfe.AVFEModule
-  init_args:                   # the objective keeps every paper default (lambda_geo 1e-3, gate, horizons, shift 10)
+  init_args:                   # the objective keeps the paper defaults (lambda_geo 1e-3, gate, shift 10) ...
+    horizons_s: [0.5, 1.0, 2.0, 4.0]  # ... and the paper's L_geo horizons that fit the 4 s window (6 s needs 73 frames)
     d_model: 64                # a small velocity field: ~1,000 steps fit the CPU budget
     channels: [8, 16, 32, 64]
     lr: 2.0e-3
@@ -40,6 +41,6 @@ trainer:
     init_args: {project: roxdrive, name: avfe, save_dir: runs/avfe, offline: true}
   callbacks:
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
-      init_args: {dirpath: runs/avfe/checkpoints, save_last: true, enable_version_counter: false, save_top_k: 1, monitor: val/ade_3s, mode: min}
+      init_args: {dirpath: runs/avfe/checkpoints, save_last: true, enable_version_counter: false, save_top_k: 0}  # last.ckpt only
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor
       init_args: {logging_interval: step}

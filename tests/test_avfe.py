@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import struct
 import subprocess
 import sys
@@ -26,7 +27,7 @@ from torch import nn
 
 from datamodules import DrivingDataModule
 from roxdrive.avfe import AVFE, InverseDynamicsVelocityField, TokenNormalizer
-from roxdrive.checkpoints import STAGE_KEY, CheckpointError
+from roxdrive.checkpoints import STAGE_KEY, CheckpointError, load_checkpoint_file
 from roxdrive.flow import geo_gate, sample_sigma
 from roxdrive.geometry import compose_tokens, xyyaw_to_tokens
 from roxdrive.scenes import write_index, write_scene
@@ -323,10 +324,17 @@ def test_cli_fit_with_offline_wandb_then_validate_from_the_checkpoint(arc_datase
             "--model.init_args.num_heads", "2", "--model.init_args.channels", "[8, 8]",
             "--model.init_args.lambda_geo", "0.002", "--trainer.limit_val_batches", "2",
             "--trainer.log_every_n_steps", "1"]
-    run_cli(["fit", *tiny, "--trainer.max_steps", "3", "--trainer.limit_train_batches", "3",
-             "--trainer.num_sanity_val_steps", "0"], tmp_path)
+    fit = run_cli(["fit", *tiny, "--trainer.max_steps", "3", "--trainer.limit_train_batches", "3",
+                   "--trainer.num_sanity_val_steps", "0"], tmp_path)
     ckpt = tmp_path / "runs/avfe/checkpoints/last.ckpt"
-    assert ckpt.is_file()
+    assert [p.name for p in ckpt.parent.iterdir()] == ["last.ckpt"]  # one checkpoint file
+    # the run says what it produced: metrics beside their baseline, the checkpoint, the next command
+    summary = fit.stdout[fit.stdout.index("avfe fit summary:"):].splitlines()
+    assert re.fullmatch(r"  val/ade_3s [\d.e+-]+ m \(mean-token baseline [\d.e+-]+ m\)", summary[1]), summary
+    assert "  checkpoint: runs/avfe/checkpoints/last.ckpt" in summary and "  seed: 0" in summary
+    assert "  next: python train.py fit --config configs/pretrain.yaml" in summary
+    for noise in ("anonymous setting", "git root", "Seed set"):  # a fresh run's start is quiet
+        assert noise not in fit.stdout + fit.stderr
     (run_file,) = tmp_path.glob("runs/avfe/wandb/offline-run-*/run-*.wandb")
     records = read_wandb_records(run_file)
     config = {u.key: json.loads(u.value_json) for r in records if r.HasField("config") for u in r.config.update}
@@ -344,10 +352,15 @@ def test_cli_fit_with_offline_wandb_then_validate_from_the_checkpoint(arc_datase
         assert key in logged, f"{key} missing from the wandb run; logged: {sorted(logged)}"
         assert math.isfinite(float(json.loads(logged[key][-1])))
     assert any(k.startswith("val/trajectories") for k in logged)
+    run_summary = {u.key: json.loads(u.value_json) for r in records if r.HasField("summary") for u in r.summary.update}
+    assert run_summary["summary/text"].splitlines() == summary[: len(run_summary["summary/text"].splitlines())]
+    assert run_summary["summary/checkpoint"] == "runs/avfe/checkpoints/last.ckpt"
+    assert math.isfinite(run_summary["summary/val/mean_token_ade_3s"])
 
-    out = run_cli(["validate", *tiny, "--ckpt_path", str(ckpt)], tmp_path).stdout
+    out = run_cli(["validate", *tiny, "--ckpt_path", str(ckpt)], tmp_path).stdout  # weights_only=True load
     for key in ("val/ade_3s", "val/se2_ade_3s", "val/rot_mean_deg", "val/rot_final_deg"):
         assert key in out, out
+    assert "avfe validate summary:" in out and f"  checkpoint: {ckpt}" in out and "next:" not in out
 
     avfe = AVFE.from_checkpoint(ckpt)
     assert avfe.image_size == (16, 32) and bool(avfe.normalizer.fitted)
@@ -365,7 +378,7 @@ def test_wrong_stage_checkpoint_is_a_clear_error(tmp_path):
     with pytest.raises(CheckpointError, match="does not exist.*configs/avfe.yaml"):
         AVFE.from_checkpoint(tmp_path / "missing.ckpt")
     with pytest.raises(CheckpointError, match="stage 'pretrain'"):
-        module.on_load_checkpoint(torch.load(planner, weights_only=False))
+        module.on_load_checkpoint(load_checkpoint_file(planner))
     unstamped = tmp_path / "plain.ckpt"
     torch.save({"state_dict": {}}, unstamped)
     with pytest.raises(CheckpointError, match="stage None"):

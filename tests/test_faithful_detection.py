@@ -123,7 +123,10 @@ def test_action_following_command_prints_table_2(tmp_path, trained_avfe, capsys)
     assert rows["GT video"].endswith("| 3 |")  # one logged video per scene, G world-model sessions per scene
     assert rows["embedded p=0"].endswith("| 6 |") and rows["embedded p=1"].endswith("| 6 |")
     assert (tmp_path / "out" / "action_following.csv").is_file()
-    with pytest.raises(ValueError, match="avfe"):  # a planner checkpoint is refused with the command to run
-        torch.save({"roxdrive_stage": "pretrain"}, tmp_path / "planner.ckpt")
+    torch.save({"roxdrive_stage": "pretrain"}, tmp_path / "planner.ckpt")
+    with pytest.raises(SystemExit) as refused:  # a planner checkpoint is refused with the command to run
         main(["action-following", "--avfe", str(tmp_path / "planner.ckpt"), "--source", "scenes",
               "--root", str(tmp_path / "data")])
+    assert refused.value.code == 2
+    first = capsys.readouterr().err.splitlines()[0]
+    assert first.startswith("error: checkpoint ") and "configs/avfe.yaml" in first

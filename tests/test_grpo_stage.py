@@ -11,7 +11,7 @@ from grpo_world import CHUNK, STEPS, N, anchors, datamodule, make_world
 from lightning.pytorch.callbacks import Callback, ModelCheckpoint
 
 from callbacks import AVFEFilter, HardScene, HardSceneQueue
-from roxdrive.checkpoints import CheckpointError
+from roxdrive.checkpoints import CheckpointError, SafeCheckpointIO, load_checkpoint_file
 from roxdrive.planner import CameraPlanner
 from roxdrive.scoring import ScorerConfig
 from roxdrive.stages.grpo import GRPOModule, Timer, tree_rollout
@@ -53,7 +53,7 @@ def test_wrong_stage_and_mismatched_vocabulary_checkpoints_are_clear_errors(worl
         grpo_module(world, vocabulary=str(other))
     module = grpo_module(world)
     with pytest.raises(CheckpointError, match="stage 'pretrain'.*configs/grpo.yaml"):  # --ckpt_path <pretrain>
-        module.on_load_checkpoint(torch.load(world["planner"], weights_only=False))
+        module.on_load_checkpoint(load_checkpoint_file(world["planner"]))
     avfe_filter = AVFEFilter(checkpoint=world["planner"])
     with pytest.raises(CheckpointError, match="configs/avfe.yaml"):
         avfe_filter.setup(L.Trainer(logger=False), module, "fit")
@@ -115,7 +115,7 @@ def test_fit_trains_only_the_policy_revises_validates_and_checkpoints(world, tmp
     assert {"closed_loop/obj_collisions", "closed_loop/lane_violations", "closed_loop/driving_score"} <= validation.keys()
     assert validation["closed_loop/episodes"] == 2  # v_car from frames 8 and 38; 68 + 12 runs past its 80 frames
 
-    saved = torch.load(tmp_path / "ckpt" / "last.ckpt", weights_only=False)
+    saved = load_checkpoint_file(tmp_path / "ckpt" / "last.ckpt")
     assert saved["roxdrive_stage"] == "grpo" and saved["roxdrive_grpo"]["updates"] == 2
     assert not [k for k in saved["state_dict"] if not k.startswith("policy.")]  # no pi_ref, no world model
     reloaded = load_planner(tmp_path / "ckpt" / "last.ckpt")  # what configs/eval.yaml does
@@ -207,14 +207,15 @@ def test_kill_and_resume_restores_queue_counter_optimizer_and_rng(world, tmp_pat
     with pytest.raises(RuntimeError, match="killed"):
         trainer(tmp_path, 5, [queue, ckpt, Crash(after=3)]).fit(grpo_module(world), datamodule(world))
     last = tmp_path / "ckpt" / "last.ckpt"
-    saved = torch.load(last, weights_only=False)
+    saved = load_checkpoint_file(last)  # plain types only: weights_only=True
     assert saved["roxdrive_grpo"]["updates"] == 3
     saved_queue = [HardScene(sid, start) for sid, start in saved["callbacks"]["HardSceneQueue"]["queues"][0]]
     assert HardScene("t_free", 38) in saved_queue and saved_queue == list(queue.queue)
 
     resumed_queue, probe = HardSceneQueue(every_n_updates=100), ResumeProbe()
     module = grpo_module(world)
-    trainer(tmp_path, 4, [resumed_queue, probe]).fit(module, datamodule(world), ckpt_path=str(last))
+    resumed = trainer(tmp_path, 4, [resumed_queue, probe], plugins=[SafeCheckpointIO()])  # as train.py loads
+    resumed.fit(module, datamodule(world), ckpt_path=str(last))
     assert (probe.updates, probe.global_step, probe.schedule_steps) == (3, 3, 3)
     assert probe.adam_steps == {3.0}
     assert torch.equal(probe.generator, saved["roxdrive_grpo"]["generator"])

@@ -9,7 +9,6 @@ the same for Lightning's own loads (``--ckpt_path`` resume, ``validate`` / ``tes
 from __future__ import annotations
 
 import os
-import pickle
 import re
 from collections.abc import Mapping
 from pathlib import Path
@@ -74,13 +73,15 @@ def load_checkpoint_file(path: str | os.PathLike) -> Any:
     """
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as err:
+    except Exception as err:  # torch raises many types for a corrupt file, UnpicklingError for a refused one
         found = re.search(r"Unsupported global: GLOBAL (\S+)", str(err))
-        what = f"the global {found.group(1)}" if found else "an object that is not a tensor or plain Python value"
-        raise CheckpointError(f"checkpoint {path} holds {what}, which could run code while loading; RoXDrive loads "
-                              "only checkpoints of plain types (weights_only=True) and refuses this one") from err
-    except Exception as err:  # torch raises many types for a corrupt file
-        raise CheckpointError(f"checkpoint {path} is unreadable ({type(err).__name__}: {err})") from err
+        if found is not None:  # any code a pickle runs is reached through a global
+            raise CheckpointError(f"checkpoint {path} holds the global {found.group(1)}, which could run code while "
+                                  "loading; RoXDrive loads only checkpoints of plain types (weights_only=True) and "
+                                  "refuses this one") from err
+        reason = re.search(r"WeightsUnpickler error:\s*(.+)", str(err))
+        detail = reason.group(1).strip() if reason else f"{type(err).__name__}: {err}"
+        raise CheckpointError(f"checkpoint {path} is unreadable ({detail})") from err
 
 
 class SafeCheckpointIO(TorchCheckpointIO):
