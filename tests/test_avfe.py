@@ -331,7 +331,7 @@ def test_cli_fit_with_offline_wandb_then_validate_from_the_checkpoint(arc_datase
     # the run says what it produced: metrics beside their baseline, the checkpoint, the next command
     summary = fit.stdout[fit.stdout.index("avfe fit summary:"):].splitlines()
     assert re.fullmatch(r"  val/ade_3s [\d.e+-]+ m \(mean-token baseline [\d.e+-]+ m\)", summary[1]), summary
-    assert "  checkpoint: runs/avfe/checkpoints/last.ckpt" in summary and "  seed: 0" in summary
+    assert f"  checkpoint: {ckpt}" in summary and "  seed: 0" in summary
     assert "  next: python train.py fit --config configs/pretrain.yaml" in summary
     for noise in ("anonymous setting", "git root", "Seed set"):  # a fresh run's start is quiet
         assert noise not in fit.stdout + fit.stderr
@@ -354,7 +354,7 @@ def test_cli_fit_with_offline_wandb_then_validate_from_the_checkpoint(arc_datase
     assert any(k.startswith("val/trajectories") for k in logged)
     run_summary = {u.key: json.loads(u.value_json) for r in records if r.HasField("summary") for u in r.summary.update}
     assert run_summary["summary/text"].splitlines() == summary[: len(run_summary["summary/text"].splitlines())]
-    assert run_summary["summary/checkpoint"] == "runs/avfe/checkpoints/last.ckpt"
+    assert run_summary["summary/checkpoint"] == str(ckpt)
     assert math.isfinite(run_summary["summary/val/mean_token_ade_3s"])
 
     out = run_cli(["validate", *tiny, "--ckpt_path", str(ckpt)], tmp_path).stdout  # weights_only=True load
