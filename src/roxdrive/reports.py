@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import csv
 import math
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -30,6 +31,7 @@ from PIL import Image, ImageDraw
 from torch import Tensor
 
 from roxdrive.batches import DATAMODULE, build_datamodule
+from roxdrive.errors import DEBUG_ENV, argparse_options, debug_requested, readable_errors
 from roxdrive.evaluation import (
     CONSTANT_VELOCITY,
     PRESETS,
@@ -340,6 +342,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     """``python -m roxdrive.evaluation {action-following, closed-loop} [options]`` (paper Tables 2 and 3-4)."""
     parser = argparse.ArgumentParser(prog="python -m roxdrive.evaluation", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--debug", action="store_true", help=f"show the traceback of an error (or {DEBUG_ENV}=1)")
     data = argparse.ArgumentParser(add_help=False)
     data.add_argument("--datamodule", default=DATAMODULE, help="class path of the DataModule the data come from")
     data.add_argument("--source", default="synthetic", help="DataModule source (synthetic | scenes | nuscenes)")
@@ -369,8 +372,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     cl.add_argument("--unfaithful-prob", type=float, default=0.0, help="the embedded world model's error rate")
     cl.add_argument("--episodes-per-scene", type=int, default=1, help="episodes per scene (the GRPO validation: 16)")
     cl.add_argument("--episode-stride", type=int, default=12, help="frames between a scene's episode starts")
+    debug, argv = debug_requested(list(sys.argv[1:] if argv is None else argv))
     args = parser.parse_args(argv)
-    (_action_following_main if args.command == "action-following" else _closed_loop_main)(args)
+    with readable_errors(debug, argparse_options(args)):
+        (_action_following_main if args.command == "action-following" else _closed_loop_main)(args)
 
 
 if __name__ == "__main__":
