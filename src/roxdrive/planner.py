@@ -163,14 +163,9 @@ class Planner(HyperparametersMixin, nn.Module, ABC):
         return {"class_path": f"{cls.__module__}.{cls.__qualname__}", "init_args": init_args}
 
 
-class CameraPlanner(Planner):
-    """A small camera planner, TransFuser-like in spirit: frames + ego status -> feature -> the two heads.
-
-    The history frames of every camera are stacked on channels (early fusion) and encoded by a CNN (a
-    4 x 4 stride-4 patchify stem, then stride-2 3 x 3 stages) pooled to a 4 x 8 grid (so it keeps where
-    things are). The ego status (speed, acceleration, one-hot driving command) joins through an MLP; speed and
-    acceleration also enter as sinusoidal features ``sin / cos(2^j pi x / 2)``, j < ``status_frequencies``,
-    so that the fine speed differences that separate neighbouring anchors are one layer away.
+class AnchorHeadPlanner(Planner):
+    """A planner that encodes each observation into a scene feature ``f [B, d]`` read by the paper's two heads
+    (App. "More Implementation Details": an anchor-selection head and an offset regression head):
 
     * Anchor-selection head (one logit per anchor): ``z_k = w_k . f - ADE(p, anchor_k) / tau``, a free linear
       score of the scene feature ``f`` plus a soft nearest-anchor prior: ``p [n, 2]`` is a coarse path
@@ -180,6 +175,57 @@ class CameraPlanner(Planner):
       (``anchor - (p, 0)``, so the embedding says how the anchor departs from what the scene suggests), and a
       per-anchor query ``MLP(GELU(LN(f + anchor embedding)))`` regresses n x 3 offsets added to the anchor
       (zero-initialized, so training starts from the vocabulary).
+
+    Subclasses call ``build_heads(d, temperature)`` in ``__init__`` and return ``heads(f)`` from ``forward``.
+    """
+
+    def build_heads(self, hidden_dim: int, temperature: float) -> None:
+        """Create the two heads on a ``hidden_dim``-wide scene feature; ``temperature`` is the initial tau (m)."""
+        if hidden_dim < 1 or not temperature > 0:
+            raise ValueError(f"{type(self).__name__}: the heads need hidden_dim={hidden_dim} >= 1 and "
+                             f"temperature={temperature} > 0")
+        num_anchors, horizon = self.num_anchors, self.horizon
+        self.classification_head = nn.Linear(hidden_dim, num_anchors)
+        self.path_head = nn.Linear(hidden_dim, horizon * 2)
+        self.log_temperature = nn.Parameter(torch.tensor(math.log(temperature)))
+        self.anchor_input = nn.Linear(horizon * 3, hidden_dim)
+        self.anchor_encoder = nn.Sequential(nn.LayerNorm(hidden_dim), nn.GELU(), nn.Linear(hidden_dim, hidden_dim))
+        self.query_norm = nn.LayerNorm(hidden_dim)
+        self.query = nn.Sequential(nn.Linear(hidden_dim, hidden_dim), nn.GELU())
+        self.regression_head = nn.Linear(hidden_dim, horizon * 3)
+        nn.init.zeros_(self.regression_head.weight)
+        nn.init.zeros_(self.regression_head.bias)
+
+    def heads(self, scene: Tensor) -> PlannerOutput:
+        """The K candidates and logits of scene features ``scene [B, d]``."""
+        b = scene.shape[0]
+        anchors = self.anchors()  # (K, n, 3)
+        path = self.path_head(scene).view(b, 1, self.horizon, 2)  # (B, 1, n, 2)
+        prior = torch.linalg.vector_norm(anchors[None, ..., :2] - path, dim=-1).mean(-1)  # (B, K) ADE in m
+        logits = self.classification_head(scene) - prior / self.log_temperature.exp()  # (B, K)
+        # anchor_input(anchor - (p, 0)), computed as anchor_input(anchor) - W (p, 0): O((B + K) n d), not O(B K n d)
+        relative_path = F.pad(path[:, 0], (0, 1)).flatten(1)  # (B, n*3), yaw channel 0
+        embedded = self.anchor_input(anchors.flatten(1))[None] - F.linear(relative_path, self.anchor_input.weight)[:, None]
+        anchor = self.anchor_encoder(embedded)  # (B, K, d)
+        query = self.query(F.gelu(self.query_norm(scene[:, None] + anchor)))  # (B, K, d)
+        offsets = self.regression_head(query).view(b, self.num_anchors, self.horizon, 3)  # (B, K, n, 3)
+        return PlannerOutput(trajectories=self.refine(offsets), logits=logits)
+
+    def head_parameters(self) -> list[nn.Parameter]:
+        return [*self.classification_head.parameters(), *self.path_head.parameters(), self.log_temperature,
+                *self.regression_head.parameters()]
+
+
+class CameraPlanner(AnchorHeadPlanner):
+    """A small camera planner, TransFuser-like in spirit: frames + ego status -> feature -> the two heads.
+
+    The history frames of every camera are stacked on channels (early fusion) and encoded by a CNN (a
+    4 x 4 stride-4 patchify stem, then stride-2 3 x 3 stages) pooled to a 4 x 8 grid (so it keeps where
+    things are). The ego status (speed, acceleration, one-hot driving command) joins through an MLP; speed and
+    acceleration also enter as sinusoidal features ``sin / cos(2^j pi x / 2)``, j < ``status_frequencies``,
+    so that the fine speed differences that separate neighbouring anchors are one layer away.
+
+    The heads are ``AnchorHeadPlanner``'s on the fused scene feature.
 
     Args:
         num_anchors: K (the vocabulary file must hold K anchors).
@@ -218,43 +264,18 @@ class CameraPlanner(Planner):
         self.register_buffer("status_freqs", 2.0 ** torch.arange(status_frequencies) * math.pi / 2, persistent=False)
         self.status_encoder = nn.Sequential(nn.Linear(2 + NUM_COMMANDS + 4 * status_frequencies, hidden_dim), nn.GELU())
         self.fusion = nn.Sequential(nn.Linear(2 * hidden_dim, hidden_dim), nn.GELU(), nn.Linear(hidden_dim, hidden_dim))
-        self.classification_head = nn.Linear(hidden_dim, num_anchors)
-        self.path_head = nn.Linear(hidden_dim, horizon * 2)
-        self.log_temperature = nn.Parameter(torch.tensor(math.log(temperature)))
-        self.anchor_input = nn.Linear(horizon * 3, hidden_dim)
-        self.anchor_encoder = nn.Sequential(nn.LayerNorm(hidden_dim), nn.GELU(), nn.Linear(hidden_dim, hidden_dim))
-        self.query_norm = nn.LayerNorm(hidden_dim)
-        self.query = nn.Sequential(nn.Linear(hidden_dim, hidden_dim), nn.GELU())
-        self.regression_head = nn.Linear(hidden_dim, horizon * 3)
-        nn.init.zeros_(self.regression_head.weight)
-        nn.init.zeros_(self.regression_head.bias)
+        self.build_heads(hidden_dim, temperature)
 
     def forward(self, obs: Any) -> PlannerOutput:
         frames = obs.frames
         if frames.dim() != 6 or frames.shape[1] != self.history_frames or frames.shape[2] != self.cameras:
             raise ValueError(f"obs.frames must have shape [B, T_h={self.history_frames}, C={self.cameras}, 3, H, W], "
                              f"got {tuple(frames.shape)}")
-        b = frames.shape[0]
         image = self.image_encoder(frames.flatten(1, 3) - 0.5)  # (B, d)
         status = _status_features(obs, self.speed_scale, self.accel_scale)  # (B, 5)
         phase = status[:, :2, None] * self.status_freqs  # (B, 2, F)
         status = torch.cat([status, phase.sin().flatten(1), phase.cos().flatten(1)], dim=-1)  # (B, 5 + 4F)
-        scene = self.fusion(torch.cat([image, self.status_encoder(status)], dim=-1))  # (B, d)
-        anchors = self.anchors()  # (K, n, 3)
-        path = self.path_head(scene).view(b, 1, self.horizon, 2)  # (B, 1, n, 2)
-        prior = torch.linalg.vector_norm(anchors[None, ..., :2] - path, dim=-1).mean(-1)  # (B, K) ADE in m
-        logits = self.classification_head(scene) - prior / self.log_temperature.exp()  # (B, K)
-        # anchor_input(anchor - (p, 0)), computed as anchor_input(anchor) - W (p, 0): O((B + K) n d), not O(B K n d)
-        relative_path = F.pad(path[:, 0], (0, 1)).flatten(1)  # (B, n*3), yaw channel 0
-        embedded = self.anchor_input(anchors.flatten(1))[None] - F.linear(relative_path, self.anchor_input.weight)[:, None]
-        anchor = self.anchor_encoder(embedded)  # (B, K, d)
-        query = self.query(F.gelu(self.query_norm(scene[:, None] + anchor)))  # (B, K, d)
-        offsets = self.regression_head(query).view(b, self.num_anchors, self.horizon, 3)  # (B, K, n, 3)
-        return PlannerOutput(trajectories=self.refine(offsets), logits=logits)
-
-    def head_parameters(self) -> list[nn.Parameter]:
-        return [*self.classification_head.parameters(), *self.path_head.parameters(), self.log_temperature,
-                *self.regression_head.parameters()]
+        return self.heads(self.fusion(torch.cat([image, self.status_encoder(status)], dim=-1)))  # scene (B, d)
 
 
 class ConstantVelocityPlanner(Planner):
