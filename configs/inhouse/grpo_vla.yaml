@@ -1,0 +1,72 @@
+# Stage 2 for a VLA planner (roxdrive.vla.VLAPlanner, from configs/inhouse/pretrain_vla.yaml) on an in-house dataset,
+# the paper's in-house settings (App. "More Implementation Details"; Table "Closed-loop performance ... based on VLAs":
+# Gemma-3-4B, Qwen2.5-VL-3B, Qwen3-VL-2B): global scene batch 10, G = 4 sessions per scene (sample mode), 10 decision
+# steps x 8 frames, beta 0.01, lambda 1e-3, alpha 1.0, A_max 3.0, temperature 1.0, AdamW 1e-4 (heads; backbone 0.1x),
+# gradient clipping 1.0, 2K updates, hard-scene queue of 4 with at most 10 steps per scene, ScorerConfig.inhouse.
+# The planner (its model_name_or_path, fine-tuning mode, prompt, pooling) comes from the pretrain checkpoint's stored
+# config: the downloaded model directory it names must exist on this machine too. After pretrain_vla and AVFE:
+#   python train.py fit --config configs/inhouse/grpo_vla.yaml
+#   python train.py test --config configs/inhouse/eval.yaml --model.init_args.planner runs/inhouse/grpo_vla/checkpoints/last.ckpt
+# 5 GPUs x 2 nodes x 1 scene = global scene batch 10; a scene's 4 sessions are one batched VLA forward per step.
+model:
+  class_path: roxdrive.stages.grpo.GRPOModule
+  init_args:
+    planner_checkpoint: runs/inhouse/pretrain_vla/checkpoints/last.ckpt
+    vocabulary: runs/inhouse/pretrain/vocabulary.npz   # K = 3394
+    world_model:
+      class_path: roxdrive.world_model.EmbeddedWorldModel
+      init_args:
+        camera: {height: 256, width: 512}
+        chunk_frames: 8
+        unfaithful_prob: 0.0
+    group_mode: sample
+    group_size: 4
+    steps: 10                  # 10 x 8 frames = 80 future frames
+    temperature: 1.0
+    scorer_preset: inhouse
+    gamma: 0.99
+    a_max: 3.0
+    beta: 0.01
+    lam: 1.0e-3
+    lr: 1.0e-4
+    backbone_lr_scale: 0.1
+    weight_decay: 0.01
+    lr_milestones: []
+    lr_values: []
+    gradient_clip: 1.0
+    val_episode_stride: 80
+    picture_every_n_updates: 100
+data:
+  class_path: datamodules.DrivingDataModule
+  init_args:
+    source: scenes
+    root: data/inhouse
+    task: closed_loop
+    image_height: 256
+    image_width: 512
+    future_frames: 36          # = the planner's horizon
+    rollout_frames: 80
+    batch_size: 1              # scenes per GPU
+    num_workers: 2
+    scene_cache: 32
+trainer:
+  accelerator: gpu
+  devices: 5
+  num_nodes: 2
+  strategy: ddp
+  max_steps: 2000
+  max_epochs: -1
+  val_check_interval: 100
+  check_val_every_n_epoch: null
+  num_sanity_val_steps: 0
+  log_every_n_steps: 1
+  logger:
+    class_path: lightning.pytorch.loggers.WandbLogger
+    init_args: {project: roxdrive, name: inhouse-grpo-vla, save_dir: runs/inhouse/grpo_vla, offline: true}
+  callbacks:
+    - class_path: callbacks.AVFEFilter
+      init_args: {checkpoint: runs/inhouse/avfe/checkpoints/last.ckpt, eta: 0.75, min_speed: 0.6}
+    - class_path: callbacks.HardSceneQueue
+      init_args: {size: 4, every_n_updates: 4, max_steps_per_scene: 10, alpha: 1.0, gradient_clip: 1.0}
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args: {dirpath: runs/inhouse/grpo_vla/checkpoints, save_last: true, enable_version_counter: false, every_n_train_steps: 100}
