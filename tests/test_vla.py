@@ -13,7 +13,7 @@ pytest.importorskip("peft")
 
 import lightning as L  # noqa: E402
 import yaml  # noqa: E402
-from closed_loop_scenes import TINY_CAMERA  # noqa: E402
+from closed_loop_scenes import TINY_CAMERA, straight_scene  # noqa: E402
 from grpo_world import CHUNK, STEPS, N, anchors, datamodule, make_world  # noqa: E402
 from lightning.pytorch.callbacks import ModelCheckpoint  # noqa: E402
 from vla_models import FAMILIES, build  # noqa: E402
@@ -23,6 +23,7 @@ from datamodules.batches import Observation  # noqa: E402
 from roxdrive import grpo  # noqa: E402
 from roxdrive.evaluation import ClosedLoopEvaluator  # noqa: E402
 from roxdrive.planner import parameter_groups  # noqa: E402
+from roxdrive.scenes import write_index, write_scene  # noqa: E402
 from roxdrive.scoring import ScorerConfig  # noqa: E402
 from roxdrive.stages.grpo import GRPOModule  # noqa: E402
 from roxdrive.stages.pretrain import load_planner  # noqa: E402
@@ -144,9 +145,11 @@ def test_lora_step_trains_adapters_and_leaves_base_weights(models, family):
 @pytest.fixture(scope="module")
 def pretrained(models, tmp_path_factory) -> dict:
     """``python train.py fit`` (in process) on configs/inhouse/pretrain_vla.yaml's model block with the tiny
-    Qwen3-VL, on the tiny GRPO world's scenes, for 3 steps."""
+    Qwen3-VL (LoRA), on the tiny GRPO world's scenes (and a test-split scene), for 3 steps."""
     root = tmp_path_factory.mktemp("vla_pretrain")
     world = make_world(root)
+    write_scene(straight_scene("e_car", car_x=20.0, split="test"), Path(world["data"]) / "e_car.npz")
+    write_index(Path(world["data"]))  # a test split for configs/eval.yaml
     vocabulary = save_vocabulary(root / "vocabulary.npz", anchors().numpy(), 12.0, "test", 0, 1)
     config = yaml.safe_load((REPO / "configs/inhouse/pretrain_vla.yaml").read_text())
     model = config["model"]["init_args"]
