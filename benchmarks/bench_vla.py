@@ -46,17 +46,17 @@ def measure(family: str, sessions: int, height: int, width: int, repeats: int) -
     obs = Observation(frames=torch.rand(sessions, 3, 1, 3, height, width), speed=torch.full((sessions,), 6.0),
                       acceleration=torch.zeros(sessions), command=torch.ones(sessions, dtype=torch.long),
                       scene_id=[str(i) for i in range(sessions)])
-    prepare = call = 0.0
+    prepare = forward = 0.0
     with torch.no_grad():
         planner(obs)  # warm-up
         for _ in range(repeats):
             start = time.perf_counter()
             inputs = planner.encode_inputs(obs)
             middle = time.perf_counter()
-            planner(obs)  # prepares its inputs again, then the backbone and the heads
-            call += time.perf_counter() - middle
+            planner.heads(planner.features(inputs))
+            forward += time.perf_counter() - middle
             prepare += middle - start
-    prepare, forward = prepare / repeats, (call - prepare) / repeats
+    prepare, forward = prepare / repeats, forward / repeats
     return {"family": family, "sessions": sessions, "frames": f"3 x {height} x {width}",
             "prompt_tokens": int(inputs["input_ids"].shape[1]),
             "backbone_parameters": sum(p.numel() for p in planner.backbone.parameters()),

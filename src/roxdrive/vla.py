@@ -94,7 +94,7 @@ class VLAPlanner(AnchorHeadPlanner):
 
     Args:
         model_name_or_path: a local directory holding the model, its tokenizer (with a chat template) and its
-            image processor, e.g. ``hf download Qwen/Qwen3-VL-2B-Instruct --local-dir models/qwen3-vl-2b``, or a
+            image processor, e.g. ``hf download Qwen/Qwen3-VL-2B-Instruct --local-dir models/Qwen3-VL-2B-Instruct``, or a
             hub id (downloaded on first use).
         num_anchors: K (the in-house vocabulary: 3,394 anchors of RAD); horizon: n points (36 = 3 s at 12 Hz).
         history_frames: T_h frames per observation (the data's ``history_frames``); cameras: C per frame.
@@ -236,9 +236,9 @@ class VLAPlanner(AnchorHeadPlanner):
         device = self.vocabulary.device
         return {k: v.to(device) for k, v in inputs.items()}
 
-    def features(self, obs: Any) -> Tensor:
-        """``[B, D]`` float32 scene features: the pooled last hidden states of the backbone."""
-        inputs = self.encode_inputs(obs)
+    def features(self, inputs: dict[str, Tensor]) -> Tensor:
+        """``[B, D]`` float32 scene features of ``encode_inputs``' output: the backbone's pooled last hidden states."""
+        inputs = dict(inputs)
         device = inputs["input_ids"].device
         pixel_dtype = next(self.backbone.parameters()).dtype
         inputs["pixel_values"] = inputs["pixel_values"].to(pixel_dtype)
@@ -249,4 +249,4 @@ class VLAPlanner(AnchorHeadPlanner):
         return pool_hidden(hidden, inputs["attention_mask"], self.pooling).float()
 
     def forward(self, obs: Any) -> PlannerOutput:
-        return self.heads(self.features(obs))
+        return self.heads(self.features(self.encode_inputs(obs)))
