@@ -76,8 +76,9 @@ def stage_fixtures(root: Path) -> dict[str, str]:
 @pytest.mark.parametrize("config", STAGE_CONFIGS, ids=lambda p: str(p.relative_to(REPO / "configs")))
 def test_every_stage_config_builds_model_data_and_trainer(config, tmp_path, monkeypatch):
     """Every stage config is instantiated as ``train.py`` would (no fit), so its construction-time checks run.
-    Run outputs the config reads (planner checkpoints, vocabularies) point at tiny fixtures, and the trainer runs
-    on one CPU; configs whose backbone needs an optional package are skipped without it."""
+    Run outputs the config reads (planner checkpoints, vocabularies) point at tiny fixtures, a VLA planner's
+    downloaded model directory at a tiny random-weight model of its family (tests/vla_models.py), and the trainer
+    runs on one CPU; configs whose backbone needs an optional package are skipped without it."""
     import yaml
 
     text = config.read_text()
@@ -89,6 +90,14 @@ def test_every_stage_config_builds_model_data_and_trainer(config, tmp_path, monk
     monkeypatch.chdir(tmp_path)
     model = yaml.safe_load(text)["model"].get("init_args", {})
     overrides = ["--trainer.accelerator", "cpu", "--trainer.devices", "1", "--trainer.strategy", "auto"]
+    planner = model.get("planner")
+    if isinstance(planner, dict) and planner.get("class_path") == "roxdrive.vla.VLAPlanner":
+        pytest.importorskip("transformers")
+        pytest.importorskip("peft")
+        from vla_models import build
+
+        overrides += ["--model.init_args.planner.init_args.model_name_or_path",
+                      str(build("qwen3_vl", tmp_path / "vla_model"))]
     for key in ("planner_checkpoint", "planner"):
         if isinstance(model.get(key), str):  # a checkpoint path (the pretrain stage's planner is a class)
             overrides += [f"--model.init_args.{key}", fixtures["planner"]]
