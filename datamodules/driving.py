@@ -14,7 +14,7 @@ import lightning.pytorch as pl
 import numpy as np
 import torch
 from PIL import Image
-from torch.utils.data import DataLoader, Dataset, DistributedSampler
+from torch.utils.data import DataLoader, Dataset, DistributedSampler, IterableDataset, get_worker_info
 
 from roxdrive.batches import ClosedLoopBatch, ImitationBatch, InverseDynamicsBatch
 from roxdrive.geometry import ego_speed_accel, global_to_ego_xyyaw, poses_to_tokens
@@ -255,6 +255,62 @@ def inverse_dynamics_item(store: SceneStore, entry: IndexEntry, t: int, dm: Driv
     return dict(frames=frames, tokens=tokens, poses=rel, scene_id=scene.scene_id, frame=t)
 
 
+class SceneStream(IterableDataset):
+    """``closed_loop`` training windows from synthetic scenes generated as they are drawn, so that no training scene
+    repeats (the training stream of ``DrivingDataModule(train_stream=True)``; Sec. 4.3 draws B scenes per update).
+
+    Window ``j`` (0, 1, 2, ...) lies in scene ``j // windows_per_scene`` of the stream, the scenes being the indices
+    ``i >= first_index`` of the generator ``seed`` whose ``scene_split(seed, i)`` is ``train`` (so the dataset's own
+    scenes, below ``first_index``, and every validation and test index are never drawn); its start frame is drawn
+    uniformly from the rollout windows of the scene by a generator seeded ``(seed, j)``. Batch ``k`` (global over
+    DDP ranks: ``k * world_size + rank``) holds windows ``[k B, (k + 1) B)``; loader worker ``w`` of ``N`` yields
+    batches ``first_batch + w, first_batch + w + N, ...``, which is the order a DataLoader reads them in, so the
+    stream is the same for any worker count and a resumed run continues it (``first_batch`` = updates done).
+    """
+
+    def __init__(self, seed: int, first_index: int, windows_per_scene: int, batch_size: int, spec: WindowSpec,
+                 duration_s: float, first_batch: int = 0, rank: int = 0, world_size: int = 1):
+        super().__init__()
+        self.seed, self.first_index, self.windows_per_scene = seed, first_index, windows_per_scene
+        self.batch_size, self.spec, self.duration_s = batch_size, spec, duration_s
+        self.first_batch, self.rank, self.world_size = first_batch, rank, world_size
+        self._train_indices: list[int] = []
+        self._scene: Scene | None = None
+        self._scene_index = -1
+
+    def scene_index(self, position: int) -> int:
+        """The generator index of the stream's ``position``-th scene."""
+        from roxdrive.scenes.synthetic import scene_split
+
+        candidate = self._train_indices[-1] + 1 if self._train_indices else self.first_index
+        while len(self._train_indices) <= position:
+            if scene_split(self.seed, candidate) == "train":
+                self._train_indices.append(candidate)
+            candidate += 1
+        return self._train_indices[position]
+
+    def window(self, j: int) -> dict:
+        """Window ``j`` of the stream: its scene (generated, the last one kept) and start frame."""
+        from roxdrive.scenes.synthetic import generate_scene
+
+        index = self.scene_index(j // self.windows_per_scene)
+        if self._scene is None or self._scene_index != index:
+            self._scene, self._scene_index = generate_scene(self.seed, index, "train", self.duration_s), index
+        starts = window_starts(self._scene.num_frames, self.spec, one_per_scene=False)
+        start = starts[int(np.random.default_rng([self.seed, j]).integers(len(starts)))]
+        return dict(scene=self._scene, start_frame=start, scene_id=self._scene.scene_id)
+
+    def __iter__(self):
+        info = get_worker_info()
+        worker, workers = (info.id, info.num_workers) if info is not None else (0, 1)
+        k = self.first_batch + worker
+        while True:
+            first = (k * self.world_size + self.rank) * self.batch_size
+            for j in range(first, first + self.batch_size):
+                yield self.window(j)
+            k += workers
+
+
 def collate(items: list[dict]):
     """Stack window dicts into the task's typed batch (agents padded to the batch maximum)."""
     first = items[0]
@@ -317,6 +373,11 @@ class DrivingDataModule(pl.LightningDataModule):
             render each frame ``window_frames / window_stride`` times.
         synthetic_scenes, synthetic_seed, synthetic_duration_s: the embedded dataset's size, seed and
             seconds per scene, used only when ``root`` is empty and ``source`` is ``synthetic``.
+        train_stream: ``closed_loop`` with ``source: synthetic`` only: the training windows come from a
+            ``SceneStream`` of new scenes of ``synthetic_seed`` (train-split indices from ``synthetic_scenes`` on),
+            generated as they are drawn, instead of the folder's training split; no training scene repeats, and
+            validation and test scenes are never drawn (ours, not the paper's: docs/grpo.md).
+        stream_windows_per_scene: rollout windows drawn from each streamed scene (>= 1).
     """
 
     def __init__(
@@ -344,6 +405,8 @@ class DrivingDataModule(pl.LightningDataModule):
         synthetic_scenes: int = 64,
         synthetic_seed: int = 0,
         synthetic_duration_s: float = 20.0,
+        train_stream: bool = False,
+        stream_windows_per_scene: int = 2,
     ):
         super().__init__()
         problems = []
@@ -355,12 +418,17 @@ class DrivingDataModule(pl.LightningDataModule):
                                  ("history_frames", history_frames, 1), ("history_stride", history_stride, 1),
                                  ("future_frames", future_frames, 1), ("rollout_frames", rollout_frames, 1),
                                  ("window_stride", window_stride, 1), ("num_workers", num_workers, 0),
-                                 ("shuffle_scene_group", shuffle_scene_group, 0)):
+                                 ("shuffle_scene_group", shuffle_scene_group, 0),
+                                 ("stream_windows_per_scene", stream_windows_per_scene, 1)):
             if value < low:
                 problems.append(f"{name}={value}: must be >= {low}")
+        if train_stream and (source != "synthetic" or task != "closed_loop"):
+            problems.append(f"train_stream=True needs source='synthetic' and task='closed_loop' (got {source!r}, "
+                            f"{task!r}): only the embedded generator can draw new scenes")
         if problems:
             raise ValueError("DrivingDataModule: " + "; ".join(problems))
         self.source, self.root, self.task = source, root, task
+        self.train_stream, self.stream_windows_per_scene = train_stream, stream_windows_per_scene
         self.batch_size, self.num_workers = batch_size, num_workers
         self.cameras = list(cameras) if cameras else ["front"]
         self.image_height, self.image_width, self.hfov_deg = image_height, image_width, hfov_deg
@@ -417,7 +485,16 @@ class DrivingDataModule(pl.LightningDataModule):
                           persistent_workers=self.num_workers > 0, drop_last=False)
 
     def train_dataloader(self) -> DataLoader:
-        return self._loader("train", shuffle=True)
+        if not self.train_stream:
+            return self._loader("train", shuffle=True)
+        trainer = self.trainer
+        stream = SceneStream(self.synthetic_seed, self.synthetic_scenes, self.stream_windows_per_scene, self.batch_size,
+                             self.window_spec(), self.synthetic_duration_s,
+                             first_batch=trainer.global_step if trainer is not None else 0,
+                             rank=trainer.global_rank if trainer is not None else 0,
+                             world_size=trainer.world_size if trainer is not None else 1)
+        return DataLoader(stream, batch_size=self.batch_size, num_workers=self.num_workers, collate_fn=collate,
+                          persistent_workers=self.num_workers > 0)
 
     def val_dataloader(self) -> DataLoader:
         return self._loader("val", shuffle=False)

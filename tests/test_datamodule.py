@@ -5,6 +5,7 @@ import math
 import pytest
 import torch
 from factories import RATE, arc_scene
+from torch.utils.data import DataLoader
 
 from datamodules import ClosedLoopBatch, DrivingDataModule, ImitationBatch, InverseDynamicsBatch, driving
 from datamodules.driving import SceneGroupedSampler
@@ -160,3 +161,46 @@ def test_grouped_shuffle_builds_each_renderer_once_per_epoch(tmp_path, monkeypat
     frames = [int(t) for batch in loader for t in batch.frame]
     assert sorted(frames) == sorted(6 * list(range(8, 80 - 24, 6)))  # one epoch: every window once
     assert sorted(builds) == [f"g{i}" for i in range(6)]
+
+
+def _stream_ids(loader, batches: int) -> list[list[tuple[str, int]]]:
+    out = []
+    for batch in loader:
+        out.append(list(zip(batch.scene_id, batch.start_frame.tolist(), strict=True)))
+        if len(out) == batches:
+            return out
+    return out
+
+
+def test_scene_stream_draws_new_train_scenes_only_resumes_and_ignores_workers():
+    from roxdrive.scenes.synthetic import parse_scene_id, scene_split
+
+    dm = DrivingDataModule(task="closed_loop", batch_size=3, num_workers=0, train_stream=True,
+                           stream_windows_per_scene=2, synthetic_scenes=64, synthetic_duration_s=20.0)
+    batches = _stream_ids(dm.train_dataloader(), 4)  # 12 windows = 6 scenes
+    windows = [w for batch in batches for w in batch]
+    ids = [sid for sid, _ in windows]
+    assert ids[0::2] == ids[1::2] and len(set(ids)) == 6  # two windows per scene, no scene twice
+    for sid, start in windows:
+        info = parse_scene_id(sid)
+        assert info["seed"] == 0 and info["index"] >= 64 and scene_split(0, info["index"]) == "train"
+        assert 8 <= start <= 240 - 1 - 48  # a full history (2 x 4 frames) and 48 rollout frames
+    indices = [parse_scene_id(sid)["index"] for sid in ids[0::2]]
+    expected = [i for i in range(64, 200) if scene_split(0, i) == "train"][:6]
+    assert indices == expected  # the first six train-split indices after the dataset's own 64
+    # a resumed run (two updates done) continues the stream; two loader workers read the same stream
+    resumed = driving.SceneStream(0, 64, 2, 3, dm.window_spec(), 20.0, first_batch=2)
+    assert _stream_ids(DataLoader(resumed, batch_size=3, collate_fn=driving.collate), 2) == batches[2:]
+    workers = DataLoader(driving.SceneStream(0, 64, 2, 3, dm.window_spec(), 20.0), batch_size=3, num_workers=2,
+                         collate_fn=driving.collate)
+    assert _stream_ids(workers, 4) == batches
+    # DDP: rank 1 of 2 takes the odd global batches
+    rank1 = driving.SceneStream(0, 64, 2, 3, dm.window_spec(), 20.0, rank=1, world_size=2)
+    assert _stream_ids(DataLoader(rank1, batch_size=3, collate_fn=driving.collate), 2) == [batches[1], batches[3]]
+
+
+def test_scene_stream_needs_the_synthetic_closed_loop_source():
+    with pytest.raises(ValueError, match="train_stream=True needs source='synthetic' and task='closed_loop'"):
+        DrivingDataModule(task="imitation", train_stream=True)
+    with pytest.raises(ValueError, match="stream_windows_per_scene=0"):
+        DrivingDataModule(task="closed_loop", train_stream=True, stream_windows_per_scene=0)

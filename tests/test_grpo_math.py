@@ -142,3 +142,51 @@ def test_total_loss_gradient_matches_finite_differences_in_float64():
     at_ref = ref_logits.clone().requires_grad_(True)
     (g_kl,) = torch.autograd.grad(grpo.regularization(grpo.categorical_kl(at_ref, ref_logits), valid, keep), at_ref)
     assert g_kl.abs().max().item() < 1e-12
+
+
+def test_advantage_scales_hand_numbers():
+    # two scenes: a crash-vs-safe-like spread (1 vs 3) and a few-centimetres spread (0 vs 0.2); a dropped rollout
+    # (keep False, return 100) enters no statistic
+    returns = torch.tensor([[1.0, 3.0, 100.0], [0.0, 0.2, 0.0]], dtype=torch.float64)
+    keep = torch.tensor([[True, True, False], [True, True, False]])
+    group = grpo.group_advantages(returns, keep, scale="group").advantage
+    assert torch.allclose(group, torch.tensor([[-1.0, 1.0, 0.0], [-1.0, 1.0, 0.0]], dtype=torch.float64))
+    # batch: kept returns 1, 3, 0, 0.2 -> mean 1.05, population variance 5.63 / 4 = 1.4075
+    sigma = math.sqrt(1.4075)
+    batch = grpo.group_advantages(returns, keep, scale="batch").advantage
+    expected = torch.tensor([[-1 / sigma, 1 / sigma, 0.0], [-0.1 / sigma, 0.1 / sigma, 0.0]], dtype=torch.float64)
+    assert torch.allclose(batch, expected)
+    assert batch[0, 1].item() == pytest.approx(0.842900, abs=1e-6)
+    none = grpo.group_advantages(returns, keep, scale="none").advantage
+    assert torch.allclose(none, torch.tensor([[-1.0, 1.0, 0.0], [-0.1, 0.1, 0.0]], dtype=torch.float64))
+    # clipping at a_max applies in every mode: centred returns of -5 / +5 reward units clip to -3 / 3
+    wide = grpo.group_advantages(torch.tensor([[-5.0, 5.0]]), torch.ones(1, 2, dtype=torch.bool), scale="none")
+    assert wide.advantage.tolist() == [[-3.0, 3.0]]
+    with pytest.raises(ValueError, match="scale='rank'"):
+        grpo.group_advantages(returns, keep, scale="rank")
+
+
+def test_advantage_scales_keep_zero_std_and_skipped_groups_at_zero():
+    returns = torch.tensor([[2.0, 2.0], [1.0, 4.0], [7.0, 0.0]])
+    keep = torch.tensor([[True, True], [True, True], [True, False]])
+    for scale in grpo.ADVANTAGE_SCALES:
+        adv = grpo.group_advantages(returns, keep, scale=scale)
+        assert adv.advantage[0].tolist() == [0.0, 0.0] and adv.advantage[2].tolist() == [0.0, 0.0]
+        assert adv.is_zero_std_group.tolist() == [True, False, False]
+        assert adv.is_skipped_group.tolist() == [False, False, True]
+        assert adv.advantage[1, 0] < 0 < adv.advantage[1, 1]
+
+
+def test_group_outcomes_and_advantage_share_hand_numbers():
+    is_failed = torch.tensor([[True, False, False], [False, False, False], [True, True, False], [True, True, True]])
+    keep = torch.tensor([[True, True, True], [True, True, True], [True, True, False], [False, False, False]])
+    out = grpo.group_outcomes(is_failed, keep)
+    # scene 2's only safe rollout is dropped: all kept ones failed; scene 3 keeps nothing
+    assert out.is_mixed_group.tolist() == [True, False, False, False]
+    assert out.is_all_safe_group.tolist() == [False, True, False, False]
+    assert out.is_all_failed_group.tolist() == [False, False, True, False]
+    advantage = torch.tensor([[-1.0, 0.5, 0.5], [0.5, -0.25, -0.25], [1.0, -1.0, 0.0], [0.0, 0.0, 0.0]])
+    # |A| per scene: 2, 1, 2, 0 -> all-safe share 1 / 5, mixed share 2 / 5
+    assert grpo.advantage_share(advantage, out.is_all_safe_group).item() == pytest.approx(0.2)
+    assert grpo.advantage_share(advantage, out.is_mixed_group).item() == pytest.approx(0.4)
+    assert grpo.advantage_share(torch.zeros(2, 2), torch.tensor([True, False])).item() == 0.0

@@ -444,3 +444,37 @@ def test_score_input_errors():
 def test_empty_batch():
     got = score(SceneScorer(make_scene(4), ScorerConfig.inhouse()), np.zeros((0, 3, 3)))
     assert got.reward.shape == (0,) and got.terminal_index.shape == (0,)
+
+
+def test_at_fault_rule_hand_cases():
+    from roxdrive.scoring import is_agent_behind, is_at_fault_collision
+
+    ego = np.array([0.0, 0.0, 0.0])
+    # rear-end (agent straight behind), front, lateral; behind-left at 153.4 deg (inside the 30 deg rear cone)
+    # and at 145.0 deg (outside it: a lateral contact)
+    agents = np.array([[-5.0, 0.0], [5.0, 0.0], [0.0, 2.0], [-5.0, 2.5], [-5.0, 3.5]])
+    assert is_agent_behind(np.broadcast_to(ego, (5, 3)), agents).tolist() == [True, False, False, True, False]
+    assert is_at_fault_collision(np.broadcast_to(ego, (5, 3)), np.full(5, 5.0), agents).tolist() == [
+        False, True, True, False, True]
+    # a stopped ego (<= 0.05 m/s) is never at fault, even hit from the front
+    assert is_at_fault_collision(ego, 0.04, np.array([5.0, 0.0])).item() is False
+    assert is_at_fault_collision(ego, 0.05, np.array([5.0, 0.0])).item() is False
+    assert is_at_fault_collision(ego, 0.06, np.array([5.0, 0.0])).item() is True
+    # headings across the +-pi seam and pointing along +y: behind is along the negative heading
+    assert is_agent_behind(np.array([10.0, 0.0, np.pi]), np.array([15.0, 0.0])).item() is True
+    assert is_agent_behind(np.array([10.0, 0.0, -np.pi + 1e-9]), np.array([15.0, 0.2])).item() is True
+    assert is_agent_behind(np.array([0.0, 0.0, np.pi / 2]), np.array([0.0, -6.0])).item() is True
+    assert is_agent_behind(np.array([0.0, 0.0, np.pi / 2]), np.array([0.0, 6.0])).item() is False
+
+
+def test_contacted_agents_on_the_parked_car_scene():
+    from closed_loop_scenes import straight_scene
+
+    from roxdrive.scoring import contacted_agents
+
+    scene = straight_scene("parked", car_x=20.0)
+    # ego box 4.5 m long centred at x = 16: front bumper at 18.25 > the car's rear at 17.75 -> contact
+    assert contacted_agents(scene, np.array([16.0, 0.0, 0.0]), 10, 4.5, 1.9).tolist() == [0]
+    # 1 m further back the boxes are 0.5 m apart; beside the car with 2.5 m lateral offset: 0.6 m apart
+    assert contacted_agents(scene, np.array([14.5, 0.0, 0.0]), 10, 4.5, 1.9).tolist() == []
+    assert contacted_agents(scene, np.array([20.0, 2.5, 0.0]), 10, 4.5, 1.9).tolist() == []

@@ -10,7 +10,7 @@ session failed). Every function is pure torch and differentiable where a gradien
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple, Protocol
+from typing import Any, Literal, NamedTuple, Protocol, get_args
 
 import numpy as np
 import torch
@@ -19,6 +19,9 @@ from torch import Tensor
 from roxdrive.checks import check_mask, check_tensor
 from roxdrive.scenes import Scene
 from roxdrive.scoring import progress_score
+
+AdvantageScale = Literal["group", "batch", "none"]
+ADVANTAGE_SCALES: tuple[str, ...] = get_args(AdvantageScale)
 
 
 def discounted_returns(rewards: Tensor, valid: Tensor, gamma: float = 0.99) -> Tensor:
@@ -49,21 +52,30 @@ class GroupAdvantages(NamedTuple):
 
 
 def group_advantages(
-    returns: Tensor, keep: Tensor, a_max: float = 3.0, eps: float = 1e-12, zero_std_tol: float = 1e-6
+    returns: Tensor, keep: Tensor, a_max: float = 3.0, eps: float = 1e-12, zero_std_tol: float = 1e-6,
+    scale: AdvantageScale = "group",
 ) -> GroupAdvantages:
-    """Scene-relative advantage ``A_g = clip((R_g - mu_R) / (sigma_R + eps), -A_max, A_max)`` (Eq. 9).
+    """Scene-relative advantage ``A_g = clip((R_g - mu_R) / (sigma + eps), -A_max, A_max)`` (Eq. 9).
 
-    ``mu_R`` and the population std ``sigma_R`` run over the kept group G* of each scene only. Two edge
-    cases get zero advantages: a group whose kept returns are all equal (``sigma_R <= zero_std_tol``, so
-    float round-off divided by eps cannot turn into +-A_max noise), and a group with ``|G*| <= 1`` (skipped,
-    Eq. 22 note). Rollouts outside G* get 0.
+    ``mu_R`` runs over the kept group G* of each scene only. ``scale`` picks the divisor ``sigma``:
+
+    * ``group`` (Eq. 9): the population std ``sigma_R`` of the scene's kept returns;
+    * ``batch``: one population std of every kept return of the batch (about the batch mean), shared by all
+      scenes (TRL's ``scale_rewards="batch"``), so a group whose returns differ by centimetres of progress
+      gets advantages that small instead of being stretched to +-1 like a crash-versus-safe group;
+    * ``none``: no division, the centred returns in reward units (Dr. GRPO; Plan-R1 divides by a constant).
+
+    Two edge cases get zero advantages in every mode: a group whose kept returns are all equal
+    (``sigma_R <= zero_std_tol``, so float round-off divided by eps cannot turn into +-A_max noise), and a group
+    with ``|G*| <= 1`` (skipped, Eq. 22 note). Rollouts outside G* get 0.
 
     Args:
         returns: ``[B, G]`` discounted returns R_g.
         keep: ``[B, G]`` bool, membership of G*.
-        a_max: clipping threshold A_max (paper 3.0), > 0.
+        a_max: clipping threshold A_max (paper 3.0), > 0, in every mode.
         eps: the epsilon of Eq. 9 (App. F: 1e-12), >= 0.
         zero_std_tol: a kept group with ``sigma_R`` at or below this (reward units) counts as all-equal.
+        scale: ``group`` (the paper's), ``batch`` or ``none``.
     """
     check_tensor(returns, "returns", min_dims=2)
     if returns.dim() != 2:
@@ -73,6 +85,8 @@ def group_advantages(
         raise ValueError(f"a_max must be > 0, got {a_max}")
     if eps < 0 or zero_std_tol < 0:
         raise ValueError(f"eps and zero_std_tol must be >= 0, got {eps}, {zero_std_tol}")
+    if scale not in ADVANTAGE_SCALES:
+        raise ValueError(f"scale={scale!r}: choose one of {', '.join(ADVANTAGE_SCALES)}")
     count = keep.sum(-1)  # (B,)
     weight = keep.to(returns.dtype)  # (B, G)
     kept = torch.where(keep, returns, torch.zeros_like(returns))  # (B, G) dropped returns may be NaN
@@ -82,7 +96,15 @@ def group_advantages(
     is_skipped_group = count <= 1
     is_zero_std_group = ~is_skipped_group & (std <= zero_std_tol)
     has_signal = keep & ~(is_skipped_group | is_zero_std_group)[:, None]  # (B, G)
-    advantage = (centred / (std[:, None] + eps)).clamp(-a_max, a_max)
+    if scale == "group":
+        divisor = std[:, None] + eps  # (B, 1)
+    elif scale == "batch":
+        batch_mean = kept.sum() / count.sum().clamp(min=1)
+        batch_std = ((torch.where(keep, returns - batch_mean, 0.0) ** 2).sum() / count.sum().clamp(min=1)).sqrt()
+        divisor = batch_std + eps  # ()
+    else:
+        divisor = torch.ones((), dtype=returns.dtype, device=returns.device)
+    advantage = (centred / divisor).clamp(-a_max, a_max)
     advantage = torch.where(has_signal, advantage, torch.zeros_like(advantage))
     return GroupAdvantages(advantage, is_zero_std_group, is_skipped_group)
 
@@ -285,3 +307,34 @@ class HardSceneReplay(Protocol):
     def pop_batch(self, datamodule: Any, decision_frames: int) -> Any:
         """Empty the queue into one ``ImitationBatch`` of logged states (None when there is nothing)."""
         ...
+
+
+class GroupOutcomes(NamedTuple):
+    """Output of :func:`group_outcomes`: which kept groups can teach safety (Sec. 4.3 diagnostics)."""
+
+    is_mixed_group: Tensor  #: [B] bool, the kept group has a failed and a safe rollout
+    is_all_safe_group: Tensor  #: [B] bool, >= 1 kept rollout and none failed
+    is_all_failed_group: Tensor  #: [B] bool, >= 1 kept rollout and all failed
+
+
+def group_outcomes(is_failed: Tensor, keep: Tensor) -> GroupOutcomes:
+    """Failure mix of each scene's kept group G*: ``is_failed [B, G]`` (a terminal event), ``keep [B, G]``.
+
+    Only a mixed group carries a safety signal in Eq. 9: in an all-safe group the advantages rank progress and
+    comfort, in an all-failed one how late the failure came. A group with no kept rollout is none of the three.
+    """
+    check_mask(is_failed, "is_failed", is_failed.shape)
+    check_mask(keep, "keep", is_failed.shape)
+    failed, safe = (is_failed & keep).any(-1), (~is_failed & keep).any(-1)  # (B,)
+    return GroupOutcomes(failed & safe, safe & ~failed, failed & ~safe)
+
+
+def advantage_share(advantage: Tensor, is_group: Tensor) -> Tensor:
+    """Share of the batch's total ``|A|`` (``advantage [B, G]``) carried by the groups ``is_group [B]``; 0 for a
+    batch whose advantages are all zero."""
+    check_tensor(advantage, "advantage", min_dims=2)
+    check_mask(is_group, "is_group", advantage.shape[:1])
+    magnitude = advantage.abs().sum(-1)  # (B,)
+    total = magnitude.sum()
+    return torch.where(total > 0, (magnitude * is_group).sum() / total.clamp(min=torch.finfo(total.dtype).tiny),
+                       torch.zeros_like(total))

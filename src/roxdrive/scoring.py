@@ -41,6 +41,8 @@ from roxdrive.scenes import EVERY_FRAME_CATEGORIES, Scene, SceneError, validate_
 
 #: the expert endpoint counts as "at the start" (no progress direction) within this distance (m).
 STATIONARY_TOL = 1e-6
+STOPPED_SPEED_MPS = 0.05  # an ego at or below this speed is stopped: its collisions are not at fault (issue rule)
+REAR_CONE_DEG = 30.0  # nuPlan / NAVSIM: an agent within 30 deg of the ego's backward axis is behind it
 QUALITY_TERMS = ("clearance", "centering")
 
 
@@ -171,6 +173,48 @@ def box_polygons(xyyaw: np.ndarray, length, width, shift: float = 0.0) -> np.nda
     corners = box_corners(xyyaw, length, width, shift)
     ring = np.concatenate([corners, corners[..., :1, :]], axis=-2).reshape(-1, 5, 2)
     return shapely.polygons(ring).reshape(corners.shape[:-2])
+
+
+def is_agent_behind(ego_xyyaw: np.ndarray, agent_xy: np.ndarray, rear_cone_deg: float = REAR_CONE_DEG) -> np.ndarray:
+    """True where the agent's centre lies behind the ego: within ``rear_cone_deg`` of the ego's backward axis,
+    seen from the ego box centre (nuPlan / NAVSIM ``is_agent_behind``, angle tolerance 30 deg).
+
+    ``ego_xyyaw [..., 3]`` and ``agent_xy [..., 2]`` in one frame (m, rad). Returns ``[...]`` bool.
+    """
+    ego_xyyaw, agent_xy = np.asarray(ego_xyyaw, dtype=np.float64), np.asarray(agent_xy, dtype=np.float64)
+    offset = agent_xy - ego_xyyaw[..., :2]  # (..., 2)
+    forward = offset[..., 0] * np.cos(ego_xyyaw[..., 2]) + offset[..., 1] * np.sin(ego_xyyaw[..., 2])
+    angle = np.arctan2(np.abs(offset[..., 0] * np.sin(ego_xyyaw[..., 2]) - offset[..., 1] * np.cos(ego_xyyaw[..., 2])),
+                       forward)  # (...) angle between the heading and the direction to the agent, in [0, pi]
+    return angle >= np.pi - np.deg2rad(rear_cone_deg)
+
+
+def is_at_fault_collision(ego_xyyaw: np.ndarray, ego_speed: np.ndarray, agent_xy: np.ndarray,
+                          stopped_speed: float = STOPPED_SPEED_MPS,
+                          rear_cone_deg: float = REAR_CONE_DEG) -> np.ndarray:
+    """At-fault rule for an ego-agent contact, after NAVSIM's PDM score (no at-fault collisions): a contact is
+    not the ego's fault when the ego is stopped (``ego_speed <= stopped_speed`` m/s) or the agent is behind it
+    (``is_agent_behind``); a moving ego hitting an agent ahead of it or beside it is at fault.
+
+    ``ego_xyyaw [..., 3]``, ``ego_speed [...]`` m/s, ``agent_xy [...,  2]`` (the contacted agent's centre).
+    Returns ``[...]`` bool.
+    """
+    is_stopped = np.asarray(ego_speed, dtype=np.float64) <= stopped_speed
+    return ~is_stopped & ~is_agent_behind(ego_xyyaw, agent_xy, rear_cone_deg)
+
+
+def contacted_agents(scene: Scene, ego_xyyaw: np.ndarray, frame: int, length: float, width: float,
+                     shift: float = 0.0) -> np.ndarray:
+    """Indices ``[C]`` of the agents whose boxes touch the ego box ``ego_xyyaw [3]`` at scene ``frame``, among
+    those the scorer checks there (valid ``EVERY_FRAME_CATEGORIES`` agents, others at their keyframes)."""
+    every_frame = np.isin(scene.agent_category, EVERY_FRAME_CATEGORIES)  # (A,)
+    checked = np.nonzero(scene.agent_valid[:, frame] & (every_frame | scene.agent_keyframe[:, frame]))[0]
+    if len(checked) == 0:
+        return checked
+    ego = box_polygons(np.asarray(ego_xyyaw, dtype=np.float64), length, width, shift)
+    agents = box_polygons(scene.agent_pose[checked, frame][:, [0, 1, 3]], scene.agent_size[checked, 0],
+                          scene.agent_size[checked, 1])
+    return checked[shapely.intersects(agents, ego)]
 
 
 def clearance(queries: np.ndarray, tree: shapely.STRtree | None,

@@ -1,0 +1,150 @@
+"""How much of a planner's closed-loop failure could any choice it can make avoid? (a diagnosis for Sec. 4.3)
+
+GRPO can only turn a failed episode into a safe one if a safe choice exists in the policy's own action space.
+``headroom`` measures that for every failed greedy episode of a planner, from the same start in the same world
+model:
+
+* **sampled**: ``samples`` rollouts of the same policy at ``temperature`` (Algorithm 1 line 9), all L steps
+  sampled; the episode has sampled headroom if any of them is safe;
+* **one-step search**: every one of the K vocabulary candidates as the first decision, then the greedy policy
+  (a search over the vocabulary at the decision that starts the episode); the episode has search headroom if
+  any of the K branches is safe.
+
+Each failure is also classified by ``at_fault_failures`` (NAVSIM's rule, ``scoring.is_at_fault_collision``): a
+boundary contact is always the ego's fault, an agent contact only when the ego was moving and the agent was not
+behind it. A failure without any safe branch in either search is one no choice of this vocabulary, at that
+decision, avoids.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from roxdrive.planner import Planner, PlannerOutput
+from roxdrive.rollout import RolloutRecord, rollout
+from roxdrive.scenes import Scene
+from roxdrive.scoring import ScorerConfig, contacted_agents, is_at_fault_collision
+
+
+def at_fault_failures(record: RolloutRecord, scenes: list[Scene], config: ScorerConfig | None = None) -> Tensor:
+    """``[B, G]`` bool: the episode ended in a failure the ego is at fault for.
+
+    A terminal boundary contact is at fault; a terminal agent contact is at fault when any agent touching the ego
+    box at the first terminal point is hit at fault (``is_at_fault_collision``: ego speed over that point's
+    last frame interval, agent centre not behind). Safe episodes are False.
+    """
+    cfg = config if config is not None else ScorerConfig.nuscenes()
+    B, G, L = record.is_valid.shape
+    out = torch.zeros(B, G, dtype=torch.bool)
+    terminal = record.is_terminal & record.is_valid  # (B, G, L)
+    for b, g in torch.nonzero(terminal.any(-1)).tolist():
+        scene = scenes[b]
+        length, width = ((float(scene.ego_size[0]), float(scene.ego_size[1])) if cfg.ego_length is None
+                         else (cfg.ego_length, cfg.ego_width))
+        step = int(terminal[b, g].float().argmax())
+        if record.is_lane_violation[b, g, step] and cfg.use_lane:
+            out[b, g] = True
+            continue
+        point = int(record.terminal_index[b, g, step])
+        chunk = record.executed[b, g, step].numpy()  # (chunk, 3) global
+        previous = chunk[point - 1] if point > 0 else record.start_xyyaw[b, g, step].numpy()
+        speed = np.linalg.norm(chunk[point, :2] - previous[:2]) * float(scene.frame_rate)
+        frame = min(int(record.start_frame[b, g, step]) + 1 + point, scene.num_frames - 1)
+        agents = contacted_agents(scene, chunk[point], frame, length, width, cfg.ego_shift)
+        centres = scene.agent_pose[agents, frame, :2]  # (C, 2)
+        out[b, g] = bool(is_at_fault_collision(np.broadcast_to(chunk[point], (len(agents), 3)),
+                                               np.full(len(agents), speed), centres).any())
+    return out
+
+
+class _FirstStepPlanner(nn.Module):
+    """Forces session ``g`` of every episode to take candidate ``g`` at the first decision (K sessions per
+    episode), then follows the wrapped planner's logits: the one-step vocabulary search of ``headroom``."""
+
+    def __init__(self, planner: nn.Module):
+        super().__init__()
+        self.planner, self.calls = planner, 0
+
+    def forward(self, obs) -> PlannerOutput:
+        out = self.planner(obs)
+        self.calls += 1
+        if self.calls > 1:
+            return out
+        S, K = out.logits.shape
+        forced = torch.arange(S, device=out.logits.device) % K  # (S,) session g of each episode takes k = g
+        logits = torch.full_like(out.logits, -1e9).scatter(1, forced[:, None], 0.0)
+        return PlannerOutput(trajectories=out.trajectories, logits=logits)
+
+
+@dataclass
+class Headroom:
+    """``headroom`` per failed greedy episode ``[F]``: at fault, any safe sampled rollout, any safe first-step
+    candidate, and the number of safe ones of each; ``episodes`` the episodes searched (F of them failed)."""
+
+    episodes: int
+    is_at_fault: Tensor
+    is_obj_collision: Tensor
+    has_safe_sample: Tensor
+    has_safe_candidate: Tensor
+    safe_samples: Tensor
+    safe_candidates: Tensor
+
+    def summary(self) -> dict[str, int]:
+        """Counts for the headroom table."""
+        either = self.has_safe_sample | self.has_safe_candidate
+        return {"episodes": self.episodes, "failures": len(self.is_at_fault),
+                "at_fault": int(self.is_at_fault.sum()), "not_at_fault": int((~self.is_at_fault).sum()),
+                "obj_collisions": int(self.is_obj_collision.sum()),
+                "safe_sample": int(self.has_safe_sample.sum()), "safe_candidate": int(self.has_safe_candidate.sum()),
+                "avoidable": int(either.sum()), "unavoidable": int((~either).sum()),
+                "unavoidable_at_fault": int((~either & self.is_at_fault).sum())}
+
+
+def _safe(record: RolloutRecord) -> Tensor:
+    return ~(record.is_terminal & record.is_valid).any(-1) & ~record.is_session_failed  # (B, G)
+
+
+def headroom(planner: Planner, make_world_model, scenes: list[Scene], start_frames: Tensor, steps: int,
+             scorer_config: ScorerConfig | None = None, samples: int = 16, temperature: float = 1.0,
+             batch_size: int = 8, seed: int = 0, history_frames: int = 3, history_stride: int = 4) -> Headroom:
+    """The headroom of ``planner``'s failed greedy episodes (module docstring), each search against a fresh
+    ``make_world_model()`` from the same start.
+
+    ``scenes`` / ``start_frames [E]`` are the episodes (``evaluation.episode_starts``); ``samples`` sampled
+    rollouts per failure at ``temperature`` with a generator seeded ``seed``; the one-step search runs K sessions
+    per failure (K = ``planner.num_anchors``).
+    """
+    cfg = scorer_config if scorer_config is not None else ScorerConfig.nuscenes()
+    start_frames = torch.as_tensor(start_frames, dtype=torch.long)
+    planner.eval()
+    window = dict(history_frames=history_frames, history_stride=history_stride)
+    failed, at_fault, collision = [], [], []
+    for lo in range(0, len(scenes), batch_size):
+        batch, starts = scenes[lo:lo + batch_size], start_frames[lo:lo + batch_size]
+        record = rollout(planner, make_world_model(), batch, starts, 1, steps, cfg, "argmax", **window)
+        is_failed = ~_safe(record)[:, 0] & ~record.is_session_failed[:, 0]
+        failed += [lo + i for i in torch.nonzero(is_failed).flatten().tolist()]
+        at_fault.append(at_fault_failures(record, batch, cfg)[:, 0][is_failed])
+        collision.append((record.is_terminal & record.is_valid & record.is_collision).any(-1)[:, 0][is_failed])
+    generator = torch.Generator().manual_seed(seed)
+    safe_samples, safe_candidates = [], []
+    for i in failed:
+        sampled = rollout(planner, make_world_model(), [scenes[i]], start_frames[i:i + 1], samples, steps, cfg,
+                          "sample", temperature, generator, **window)
+        safe_samples.append(int(_safe(sampled).sum()))
+        search = _FirstStepPlanner(planner)
+        searched = rollout(search, make_world_model(), [scenes[i]], start_frames[i:i + 1], planner.num_anchors,
+                           steps, cfg, "argmax",
+                           **window)
+        safe_candidates.append(int(_safe(searched).sum()))
+    safe_samples_t, safe_candidates_t = torch.tensor(safe_samples, dtype=torch.long), torch.tensor(safe_candidates,
+                                                                                               dtype=torch.long)
+    return Headroom(episodes=len(scenes), is_at_fault=torch.cat(at_fault) if at_fault else torch.zeros(0, dtype=bool),
+                    is_obj_collision=torch.cat(collision) if collision else torch.zeros(0, dtype=bool),
+                    has_safe_sample=safe_samples_t > 0, has_safe_candidate=safe_candidates_t > 0,
+                    safe_samples=safe_samples_t, safe_candidates=safe_candidates_t)
+
