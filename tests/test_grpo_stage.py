@@ -222,3 +222,60 @@ def test_kill_and_resume_restores_queue_counter_optimizer_and_rng(world, tmp_pat
     assert torch.equal(probe.policy, torch.cat([v.flatten() for k, v in saved["state_dict"].items()
                                                 if k.startswith("policy.") and "vocabulary" not in k]))
     assert list(resumed_queue.queue)[: len(saved_queue)] == saved_queue and module.updates == 4
+
+
+# ------------------------------------------------------------------------------------- scene selection
+def test_greedy_failure_mining_keeps_the_windows_the_policy_fails(world):
+    # a policy that always takes the 9 m/s anchor: from frame 26 (ego front at 13 + 2.54 m) it reaches the car parked
+    # at 22 m (rear at 19.75 m) within the 2 x 6 frames (1 s: 24.5 m); from frame 8 (front at 6.54 m) it does not
+    from roxdrive.batches import ClosedLoopBatch
+
+    module = grpo_module(world, scene_selection="greedy_failures", scenes_per_update=1)
+    with torch.no_grad():
+        module.policy.classification_head.bias.copy_(torch.tensor([-100.0, -100.0, -100.0, 100.0]))
+    module.world_model = EmbeddedWorldModel(TINY_CAMERA, chunk_frames=CHUNK)
+    module.history = dict(history_frames=3, history_stride=4)
+    car, free = straight_scene("t_car", car_x=22.0, split="train"), straight_scene("t_free", split="train")
+    batch = ClosedLoopBatch(scenes=[free, car, car, car], start_frame=torch.tensor([8, 26, 8, 26]),
+                            scene_id=["t_free", "t_car", "t_car", "t_car"])
+    mined, is_greedy_failure = module.mine_failures(batch)
+    assert is_greedy_failure.tolist() == [False, True, False, True]
+    assert mined.scene_id == ["t_car"] and mined.start_frame.tolist() == [26]  # the first failure, capped at 1
+    safe = ClosedLoopBatch(scenes=[free, car], start_frame=torch.tensor([8, 8]), scene_id=["t_free", "t_car"])
+    fallback, none_failed = module.mine_failures(safe)
+    assert none_failed.tolist() == [False, False] and fallback.scene_id == ["t_free"]  # the first window
+    unmined, flags = grpo_module(world).mine_failures(batch)
+    assert unmined is batch and flags is None
+
+
+def test_mixed_selection_keeps_the_first_mixed_groups():
+    from roxdrive.grpo import GroupOutcomes, first_selected
+
+    assert first_selected(torch.tensor([True, False, True, True]), 2).tolist() == [True, False, True, False]
+    assert first_selected(torch.tensor([False, True]), None).tolist() == [False, True]
+    outcomes = GroupOutcomes(torch.tensor([True, False, True, True]), torch.tensor([False, True, False, False]),
+                             torch.zeros(4, dtype=torch.bool))
+    module = GRPOModule.__new__(GRPOModule)  # informative() reads only the hyperparameters
+    pl.LightningModule.__init__(module)
+    module.save_hyperparameters({"scene_selection": "mixed", "scenes_per_update": 2})
+    assert module.informative(outcomes).tolist() == [True, False, True, False]
+    module.save_hyperparameters({"scene_selection": "all", "scenes_per_update": 2})
+    assert module.informative(outcomes).tolist() == [True, True, True, True]
+
+
+def test_fit_with_scene_selection_and_batch_scale_logs_the_group_statistics(world, tmp_path):
+    module = grpo_module(world, scene_selection="greedy_failures", scenes_per_update=1, advantage_scale="batch")
+    recorder = Recorder()
+    trainer(tmp_path, 2, [recorder]).fit(module, datamodule(world, batch_size=2))
+    for stats in recorder.updates:
+        assert 0.0 <= stats["train/greedy_failure_fraction"] <= 1.0
+        shares = stats["train/all_safe_advantage_share"], stats["train/mixed_advantage_share"]
+        assert all(0.0 <= s <= 1.0 for s in shares) and sum(shares) <= 1.0 + 1e-6
+        fractions = [stats[f"train/{k}_group_fraction"] for k in ("mixed", "all_safe", "all_failed")]
+        assert sum(fractions) == pytest.approx(1.0)  # one scene per update, kept whole (no filter)
+    assert module.updates == 2
+
+
+def test_bad_selection_knobs_are_clear_errors(world):
+    with pytest.raises(ValueError, match="advantage_scale='rank'.*scene_selection='best'.*scenes_per_update=0"):
+        grpo_module(world, advantage_scale="rank", scene_selection="best", scenes_per_update=0)

@@ -338,3 +338,12 @@ def advantage_share(advantage: Tensor, is_group: Tensor) -> Tensor:
     total = magnitude.sum()
     return torch.where(total > 0, (magnitude * is_group).sum() / total.clamp(min=torch.finfo(total.dtype).tiny),
                        torch.zeros_like(total))
+
+
+def first_selected(is_selected: Tensor, limit: int | None) -> Tensor:
+    """The first ``limit`` True entries of ``is_selected [B]`` in order (all of them when ``limit`` is None):
+    the cap of ``scenes_per_update`` on the scenes a selection keeps. Returns ``[B]`` bool."""
+    check_mask(is_selected, "is_selected", is_selected.shape[:1])
+    if limit is None:
+        return is_selected.clone()
+    return is_selected & (torch.cumsum(is_selected.long(), 0) <= limit)

@@ -44,7 +44,7 @@ from roxdrive.faithfulness import FilterResult, RolloutFilter
 from roxdrive.losses import imitation_loss
 from roxdrive.planner import Planner, parameter_groups
 from roxdrive.reports import rollout_pictures
-from roxdrive.rollout import RolloutRecord, group_rollout, observation_rows
+from roxdrive.rollout import RolloutRecord, group_rollout, observation_rows, rollout
 from roxdrive.scoring import ScorerConfig
 from roxdrive.timing import Timer
 from roxdrive.vocabulary import VocabularyError
@@ -69,6 +69,8 @@ class UpdateResult:
     terms: dict[str, Tensor]  #: the losses (``loss/*``) and the log-prob gap
     revision: dict[str, Tensor] | None  #: L_hard and its parts on a revision update
     grad_norms: dict[str, Tensor]  #: gradient norms before clipping
+    outcomes: grpo.GroupOutcomes  #: mixed / all-safe / all-failed kept groups, before scene selection
+    is_greedy_failure: Tensor | None  #: [candidates] bool, the mined windows' greedy outcome (greedy_failures)
 
 
 def _numpy_state() -> list:
@@ -128,6 +130,19 @@ class GRPOModule(pl.LightningModule):
         picture_every_n_updates: BEV pictures of the rollouts to wandb every this many updates (0: never), and
             of the first validation batch.
         seed: seed of the rollout sampler (per rank: seed + global rank).
+        advantage_scale: the divisor of Eq. 9 (``roxdrive.grpo.group_advantages``): ``group`` (the paper's sigma_R
+            per scene), ``batch`` (one std of all kept returns, TRL's ``scale_rewards="batch"``) or ``none``
+            (centred only, Dr. GRPO). With ``group`` an all-safe group's centimetre progress differences get the
+            same +-1 advantages as a crash-versus-safe group's (docs/grpo.md measures the difference).
+        scene_selection: which of the batch's scenes an update learns from (ours; docs/grpo.md): ``all`` (the
+            paper's), ``mixed`` (DAPO's dynamic sampling: after the rollout, only groups whose kept rollouts
+            include a failure and a safe one stay in G*; the others carry no safety signal) or
+            ``greedy_failures`` (failure mining: before the group rollout, the current policy drives each window
+            greedily once, and only the windows where it fails are rolled out as groups). Both draw from the
+            DataModule's training windows only; make its ``batch_size`` the candidate windows per update.
+        scenes_per_update: with ``mixed`` or ``greedy_failures``, at most this many selected scenes per update
+            (the first ones in batch order; None: all). A mining batch with no greedy failure keeps its first
+            ``scenes_per_update`` windows.
 
     Validation (``trainer.val_check_interval`` = every N updates, with ``check_val_every_n_epoch: null``)
     runs ``ClosedLoopEvaluator`` (greedy, one session per scene) on the closed-loop validation split and logs
@@ -143,7 +158,10 @@ class GRPOModule(pl.LightningModule):
                  backbone_lr_scale: float = 0.1, weight_decay: float = 0.01, lr_milestones: list[int] | None = None,
                  lr_values: list[float] | None = None, gradient_clip: float = 10.0, val_episodes_per_scene: int = 1,
                  val_episode_stride: int = 48, val_select: Literal["argmax", "sample"] = "argmax",
-                 val_group_size: int = 1, picture_every_n_updates: int = 25, seed: int = 0):
+                 val_group_size: int = 1, picture_every_n_updates: int = 25, seed: int = 0,
+                 advantage_scale: grpo.AdvantageScale = "group",
+                 scene_selection: Literal["all", "mixed", "greedy_failures"] = "all",
+                 scenes_per_update: int | None = None):
         super().__init__()
         self.automatic_optimization = False
         lr_milestones = [50, 100] if lr_milestones is None else list(lr_milestones)
@@ -173,6 +191,12 @@ class GRPOModule(pl.LightningModule):
                             "increasing milestones and positive values")
         if val_select not in ("argmax", "sample"):
             problems.append(f"val_select={val_select!r}: choose argmax or sample")
+        if advantage_scale not in grpo.ADVANTAGE_SCALES:
+            problems.append(f"advantage_scale={advantage_scale!r}: choose one of {', '.join(grpo.ADVANTAGE_SCALES)}")
+        if scene_selection not in ("all", "mixed", "greedy_failures"):
+            problems.append(f"scene_selection={scene_selection!r}: choose all, mixed or greedy_failures")
+        if scenes_per_update is not None and scenes_per_update < 1:
+            problems.append(f"scenes_per_update={scenes_per_update}: must be >= 1 (or null for all)")
         if scorer_preset not in ("nuscenes", "inhouse"):
             problems.append(f"scorer_preset={scorer_preset!r}: choose nuscenes or inhouse")
         if problems:
@@ -251,17 +275,50 @@ class GRPOModule(pl.LightningModule):
         """One RL update (Algorithm 1 lines 5-20)."""
         hp = self.hparams
         with self.timer.section("update"):
+            batch, mined = self.mine_failures(batch)                        # (ours) scene_selection greedy_failures
             record, is_absent, state_of = self.rollout(batch)               # lines 5-13: rollout, dense scoring
             is_faithful, filtered = self.filter_rollouts(record)           # line 14: AVFE filter (Algorithm 2)
             keep = is_faithful & ~record.is_session_failed & ~is_absent     # (B, G) the group G* of each scene
+            outcomes = grpo.group_outcomes((record.is_terminal & record.is_valid).any(-1), keep)
+            keep = keep & self.informative(outcomes)[:, None]               # (ours) scene_selection mixed
             returns = grpo.discounted_returns(record.reward, record.is_valid, hp.gamma)  # line 15: R_g (B, G)
-            adv = grpo.group_advantages(returns, keep, hp.a_max, hp.eps, hp.zero_std_tol)  # line 15: Eq. 9
+            adv = grpo.group_advantages(returns, keep, hp.a_max, hp.eps, hp.zero_std_tol,
+                                        hp.advantage_scale)                 # line 15: Eq. 9
             is_hard = self.admit_hard_scenes(batch, record, is_absent)      # lines 16-18: D_hard
             terms = self.rl_losses(record, state_of, adv.advantage, keep)   # line 19: Eqs. 10-11, 13
             revision = self.revision_loss()                                 # line 19: Eq. 12 when due
             grad_norms = self.update(terms["loss/total"], revision)         # line 20: Eq. 4
         self.log_update(batch, UpdateResult(record, is_absent, keep, returns, adv, filtered, is_hard, terms, revision,
-                                            grad_norms))
+                                            grad_norms, outcomes, mined))
+
+    @torch.no_grad()
+    def mine_failures(self, batch: ClosedLoopBatch) -> tuple[ClosedLoopBatch, Tensor | None]:
+        """``scene_selection: greedy_failures``: the windows of ``batch`` where one greedy rollout of pi_theta
+        fails (``roxdrive.grpo.first_selected``, at most ``scenes_per_update``), and ``is_greedy_failure [B]``
+        over the candidates; other selections return the batch as it is and None."""
+        hp = self.hparams
+        if hp.scene_selection != "greedy_failures":
+            return batch, None
+        with self.timer.section("mining"):
+            was_training = self.policy.training
+            self.policy.eval()
+            greedy = rollout(self.policy, self.world_model, batch.scenes, batch.start_frame.cpu(), 1, hp.steps,
+                             self.scorer_config, "argmax", **self.history)
+            self.policy.train(was_training)
+        is_greedy_failure = (greedy.is_terminal & greedy.is_valid).any(-1)[:, 0]  # (B,)
+        chosen = grpo.first_selected(is_greedy_failure, hp.scenes_per_update)
+        if not chosen.any():  # nothing failed: the first windows, so that the update still runs
+            chosen = grpo.first_selected(torch.ones_like(chosen), hp.scenes_per_update)
+        index = torch.nonzero(chosen).flatten().tolist()
+        return ClosedLoopBatch(scenes=[batch.scenes[i] for i in index], start_frame=batch.start_frame[index],
+                               scene_id=[batch.scene_id[i] for i in index]), is_greedy_failure
+
+    def informative(self, outcomes: grpo.GroupOutcomes) -> Tensor:
+        """``[B]`` the groups that stay in G*: all of them, or with ``scene_selection: mixed`` the first
+        ``scenes_per_update`` groups with mixed failure outcomes (dynamic sampling)."""
+        if self.hparams.scene_selection != "mixed":
+            return torch.ones_like(outcomes.is_mixed_group)
+        return grpo.first_selected(outcomes.is_mixed_group, self.hparams.scenes_per_update)
 
     @torch.no_grad()
     def rollout(self, batch: ClosedLoopBatch) -> tuple[RolloutRecord, Tensor, Tensor]:
@@ -429,6 +486,14 @@ class GRPOModule(pl.LightningModule):
             "revision/grad_norm": none, "revision/samples": torch.tensor(0.0),
             **result.terms, **result.grad_norms, **(result.revision or {}),
         }
+        outcomes = result.outcomes  # group statistics before scene selection: how much of a batch can teach safety
+        stats |= {"train/mixed_group_fraction": outcomes.is_mixed_group.float().mean(),
+                  "train/all_safe_group_fraction": outcomes.is_all_safe_group.float().mean(),
+                  "train/all_failed_group_fraction": outcomes.is_all_failed_group.float().mean(),
+                  "train/all_safe_advantage_share": grpo.advantage_share(adv.advantage, outcomes.is_all_safe_group),
+                  "train/mixed_advantage_share": grpo.advantage_share(adv.advantage, outcomes.is_mixed_group)}
+        if result.is_greedy_failure is not None:
+            stats["train/greedy_failure_fraction"] = result.is_greedy_failure.float().mean()
         if self.scorer_config.quality_term == "centering":  # the in-house preset's q_ctr (NaN off-lane)
             stats["train/q_ctr"] = record.q_ctr[record.is_valid].nanmean()
         if filtered is not None:
