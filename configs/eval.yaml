@@ -12,11 +12,16 @@ model:
   init_args:
     planner: runs/pretrain/checkpoints/last.ckpt
     preset: embedded          # 4 steps x 12 frames = 48 frames (4 s), greedy argmax
+    episodes_per_scene: 16    # 16 episodes 12 frames apart per scene: 25 x 16 = 400 held-out episodes
+    episode_stride: 12
 data:
   class_path: datamodules.DrivingDataModule
   init_args:
     source: synthetic
-    root: data/synthetic
+    root: data/heldout        # the held-out benchmark (docs/grpo.md): 25 scenes of generator seed 1, a seed no
+    synthetic_seed: 1         # stage draws from (the dataset and the GRPO training stream are seed 0), all in
+    synthetic_scenes: 25      # the test split; generated here on first use
+    synthetic_split_fractions: [0.0, 0.0, 1.0]
     task: closed_loop
     batch_size: 8
     num_workers: 0

@@ -27,14 +27,15 @@ Task = Literal["imitation", "inverse_dynamics", "closed_loop"]
 
 
 # --------------------------------------------------------------------------------------------- sources
-def _prepare_synthetic(root: Path, num_scenes: int, seed: int, duration_s: float) -> None:
+def _prepare_synthetic(root: Path, num_scenes: int, seed: int, duration_s: float,
+                       split_fractions: tuple[float, float, float]) -> None:
     """Generate the embedded synthetic dataset into ``root`` unless it is already there."""
     if (root / "index.json").is_file():
         return
     from roxdrive.scenes.synthetic import generate_dataset, summarize
 
     log.info("generating %d synthetic scenes (seed %d) into %s", num_scenes, seed, root)
-    generate_dataset(root, num_scenes=num_scenes, seed=seed, duration_s=duration_s)
+    generate_dataset(root, num_scenes=num_scenes, seed=seed, duration_s=duration_s, split_fractions=split_fractions)
     log.info("%s", summarize(root))
 
 
@@ -47,7 +48,7 @@ def _prepare_converted(root: Path, hint: str) -> None:
 #: ``prepare_data``; afterwards every source is read through the canonical scene format.
 SOURCES: dict[str, Callable[..., None]] = {
     "synthetic": lambda root, dm: _prepare_synthetic(root, dm.synthetic_scenes, dm.synthetic_seed,
-                                                     dm.synthetic_duration_s),
+                                                     dm.synthetic_duration_s, dm.synthetic_split_fractions),
     "scenes": lambda root, dm: _prepare_converted(root, "write scenes with roxdrive.scenes.write_scene and run "
                                                   "`python -m roxdrive.scenes index DIR`"),
     "nuscenes": lambda root, dm: _prepare_converted(root, "run `python -m roxdrive.scenes convert-nuscenes "
@@ -373,6 +374,8 @@ class DrivingDataModule(pl.LightningDataModule):
             render each frame ``window_frames / window_stride`` times.
         synthetic_scenes, synthetic_seed, synthetic_duration_s: the embedded dataset's size, seed and
             seconds per scene, used only when ``root`` is empty and ``source`` is ``synthetic``.
+        synthetic_split_fractions: train / val / test shares of the generated scenes (``scene_split``); the
+            held-out benchmark of ``configs/eval.yaml`` is ``[0, 0, 1]`` of another seed.
         train_stream: ``closed_loop`` with ``source: synthetic`` only: the training windows come from a
             ``SceneStream`` of new scenes of ``synthetic_seed`` (train-split indices from ``synthetic_scenes`` on),
             generated as they are drawn, instead of the folder's training split; no training scene repeats, and
@@ -405,6 +408,7 @@ class DrivingDataModule(pl.LightningDataModule):
         synthetic_scenes: int = 64,
         synthetic_seed: int = 0,
         synthetic_duration_s: float = 20.0,
+        synthetic_split_fractions: tuple[float, float, float] = (0.8, 0.1, 0.1),
         train_stream: bool = False,
         stream_windows_per_scene: int = 2,
     ):
@@ -439,6 +443,7 @@ class DrivingDataModule(pl.LightningDataModule):
         self.shuffle_scene_group = shuffle_scene_group
         self.synthetic_scenes, self.synthetic_seed = synthetic_scenes, synthetic_seed
         self.synthetic_duration_s = synthetic_duration_s
+        self.synthetic_split_fractions = tuple(synthetic_split_fractions)
         self.datasets: dict[str, WindowDataset] = {}
 
     def camera_config(self) -> CameraConfig:

@@ -103,7 +103,7 @@ def test_driving_score_and_table_on_hand_numbers():
     assert out["closed_loop/comfort"] == pytest.approx((0.75 + 0.9) / 2)
     assert out["closed_loop/episodes"] == 2 and out["closed_loop/steps"] == pytest.approx(1.5)
     table = format_table({"hand": out})
-    assert "| hand | 1 | 0 | 1 | 0.550 | 0.825 |" in table and "driving_score" in table
+    assert "| hand | 1 | 0 | 1 | 0 | 0 | 0.550 | 0.825 |" in table and "driving_score" in table  # no at-fault flags given
     both = hand_record(1, 1, 1, q_prog=[[[0.0]]], q_comf=[[[0.0]]], q_obj=[[[0.0]]], q_lane=[[[0.0]]],
                        is_terminal=[[[True]]], is_collision=[[[True]]], is_lane_violation=[[[True]]],
                        is_valid=[[[True]]])
@@ -277,8 +277,10 @@ def test_closed_loop_command_compares_planners(tmp_path, scenes, capsys):
     main(["closed-loop", "--planner", str(paths["grpo"]), "constant_velocity", "--source", "scenes",
           "--root", str(tmp_path / "data"), "--image-height", "16", "--image-width", "32", "--out", str(tmp_path)])
     out = capsys.readouterr().out
-    assert "| planner | obj_collisions | lane_violations | failures | progress | comfort | clearance |" in out
-    assert f"| {paths['grpo']} |" in out and "| constant_velocity | 1 | 0 | 1 |" in out
+    assert ("| planner | obj_collisions | lane_violations | failures | at_fault_collisions | at_fault_failures | "
+            "progress | comfort | clearance |") in out
+    # constant velocity drives into the parked car ahead: a collision, at fault
+    assert f"| {paths['grpo']} |" in out and "| constant_velocity | 1 | 0 | 1 | 1 | 1 |" in out
     assert "fewer_failures | more_failures | sign_test_p |" in out
     rows = list(csv.reader(open(tmp_path / "closed_loop.csv")))
     assert [r[0] for r in rows] == ["planner", str(paths["grpo"]), "constant_velocity"]

@@ -4,7 +4,8 @@ import numpy as np
 import torch
 from closed_loop_scenes import RATE, TINY_CAMERA, straight_scene
 
-from roxdrive.headroom import at_fault_failures, headroom
+from roxdrive.evaluation import ClosedLoopEvaluator, at_fault_collisions
+from roxdrive.headroom import headroom
 from roxdrive.planner import Planner, PlannerOutput
 from roxdrive.rollout import rollout
 from roxdrive.world_model import EmbeddedWorldModel
@@ -73,13 +74,13 @@ def test_at_fault_cases_rear_end_stopped_ego_front_and_lateral():
     starts = torch.tensor([10, 10, 10, 10])
     drive = rollout(KeepSpeedPlanner(), make_world_model(), scenes[:3], starts[:3], 1, 4)
     assert (drive.is_terminal & drive.is_collision).any(-1)[:, 0].tolist() == [True, True, True]
-    assert at_fault_failures(drive, scenes[:3])[:, 0].tolist() == [False, True, True]
+    assert at_fault_collisions(drive, scenes[:3])[:, 0].tolist() == [False, True, True]
     stand = rollout(KeepSpeedPlanner(speeds=(0.0,)), make_world_model(), scenes[3:], starts[3:], 1, 4)
     assert (stand.is_terminal & stand.is_collision).any().item()
-    assert at_fault_failures(stand, scenes[3:]).tolist() == [[False]]
+    assert at_fault_collisions(stand, scenes[3:]).tolist() == [[False]]
 
 
-def test_boundary_contact_is_always_at_fault():
+def test_closed_loop_table_counts_at_fault_columns_beside_all_failures():
     class Swerve(KeepSpeedPlanner):
         def forward(self, obs):
             out = super().forward(obs)
@@ -87,7 +88,14 @@ def test_boundary_contact_is_always_at_fault():
             out.trajectories[..., 1] = 6.0 * t  # 6 m/s to the left: the y = +5 m kerb within the first step
             return out
 
-    scenes = [straight_scene("free")]
-    record = rollout(Swerve(), make_world_model(), scenes, torch.tensor([10]), 1, 4)
-    assert record.is_lane_violation.any().item()
-    assert at_fault_failures(record, scenes).tolist() == [[True]]
+    scenes = [moving_car_scene("rear_end", x0=-10.0, vx=9.0), straight_scene("front", car_x=20.0)]
+    evaluator = ClosedLoopEvaluator(make_world_model(), steps=4)
+    evaluator(KeepSpeedPlanner(), scenes, torch.tensor([10, 10]))
+    table = evaluator.metrics.compute()
+    assert table["closed_loop/failures"] == 2 and table["closed_loop/obj_collisions"] == 2
+    assert table["closed_loop/at_fault_collisions"] == 1 and table["closed_loop/at_fault_failures"] == 1
+    swerve = ClosedLoopEvaluator(make_world_model(), steps=4)
+    swerve(Swerve(), [straight_scene("free")], torch.tensor([10]))  # a boundary contact is always at fault
+    table = swerve.metrics.compute()
+    assert table["closed_loop/lane_violations"] == 1 and table["closed_loop/at_fault_failures"] == 1
+    assert table["closed_loop/at_fault_collisions"] == 0

@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 from typing import Literal
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 from torchmetrics import Metric
@@ -24,7 +25,7 @@ from roxdrive.checkpoints import load_planner
 from roxdrive.planner import ConstantVelocityPlanner
 from roxdrive.rollout import RolloutRecord, rollout
 from roxdrive.scenes import Scene
-from roxdrive.scoring import ScorerConfig, driving_score
+from roxdrive.scoring import ScorerConfig, contacted_agents, driving_score, is_at_fault_collision
 from roxdrive.world_model import WorldModel
 
 #: (decision steps L, frames per step) of the paper's and the embedded closed-loop benchmarks.
@@ -66,6 +67,32 @@ def episode_summary(record: RolloutRecord) -> dict[str, Tensor]:
                 centering=mean(record.q_ctr), driving_score=ds)
 
 
+def at_fault_collisions(record: RolloutRecord, scenes: list[Scene], config: ScorerConfig | None = None) -> Tensor:
+    """``[B, G]`` bool: the episode's terminal step had an agent contact the ego is at fault for (NAVSIM's PDM rule,
+    ``scoring.is_at_fault_collision``): some agent touching the ego box at the first terminal point is hit while
+    the ego moves (its speed over that point's last frame interval > 0.05 m/s) and is not behind the ego.
+    Episodes without a terminal agent contact are False.
+    """
+    cfg = config if config is not None else ScorerConfig.nuscenes()
+    B, G, _ = record.is_valid.shape
+    out = torch.zeros(B, G, dtype=torch.bool)
+    terminal = record.is_terminal & record.is_valid  # (B, G, L)
+    for b, g in torch.nonzero((terminal & record.is_collision).any(-1)).tolist():
+        scene = scenes[b]
+        length, width = ((float(scene.ego_size[0]), float(scene.ego_size[1])) if cfg.ego_length is None
+                         else (cfg.ego_length, cfg.ego_width))
+        step = int(terminal[b, g].float().argmax())
+        point = int(record.terminal_index[b, g, step])
+        chunk = record.executed[b, g, step].numpy()  # (chunk, 3) global
+        previous = chunk[point - 1] if point > 0 else record.start_xyyaw[b, g, step].numpy()
+        speed = np.linalg.norm(chunk[point, :2] - previous[:2]) * float(scene.frame_rate)
+        frame = min(int(record.start_frame[b, g, step]) + 1 + point, scene.num_frames - 1)
+        agents = contacted_agents(scene, chunk[point], frame, length, width, cfg.ego_shift)
+        out[b, g] = bool(is_at_fault_collision(np.broadcast_to(chunk[point], (len(agents), 3)),
+                                               np.full(len(agents), speed), scene.agent_pose[agents, frame, :2]).any())
+    return out
+
+
 class ClosedLoopMetrics(Metric):
     """The closed-loop table (paper Sec. 5, Tables 3-4), summed over episodes and DDP ranks.
 
@@ -74,11 +101,14 @@ class ClosedLoopMetrics(Metric):
     ``closed_loop/progress``, ``closed_loop/comfort``, ``closed_loop/clearance`` or ``closed_loop/centering``
     (``quality_term``), ``closed_loop/driving_score`` (means over counted episodes, see ``episode_summary``),
     ``closed_loop/episodes`` (counted), ``closed_loop/failed_sessions`` and ``closed_loop/steps`` (mean steps
-    driven). With G = 1 an episode is a scene.
+    driven), and with ``update``'s ``is_at_fault_collision``: ``closed_loop/at_fault_collisions`` and
+    ``closed_loop/at_fault_failures`` (a boundary contact or an at-fault collision; ``at_fault_collisions``).
+    With G = 1 an episode is a scene.
     """
 
     full_state_update = False
-    SUMS = ("obj_collision", "lane_violation", "failure", "progress", "comfort", "quality", "driving_score", "steps")
+    SUMS = ("obj_collision", "lane_violation", "failure", "progress", "comfort", "quality", "driving_score", "steps",
+            "at_fault_collision", "at_fault_failure")
 
     def __init__(self, quality_term: Literal["clearance", "centering"] = "clearance"):
         super().__init__()
@@ -88,11 +118,16 @@ class ClosedLoopMetrics(Metric):
         for name in (*self.SUMS, "episodes", "quality_count", "failed"):
             self.add_state(name, default=torch.tensor(0.0, dtype=torch.float64), dist_reduce_fx="sum")
 
-    def update(self, record: RolloutRecord) -> None:
+    def update(self, record: RolloutRecord, is_at_fault_collision: Tensor | None = None) -> None:
+        """Add a record's episodes; ``is_at_fault_collision [B, G]`` (``at_fault_collisions``) fills the at-fault
+        columns (0 without it)."""
         ep = episode_summary(record)
         counted = ep["is_counted"]
         ep["quality"] = ep[self.quality_term]
         ep["failure"] = ~ep["is_safe"]
+        at_fault = is_at_fault_collision if is_at_fault_collision is not None else torch.zeros_like(counted)
+        ep["at_fault_collision"] = at_fault & ep["obj_collision"]
+        ep["at_fault_failure"] = ep["at_fault_collision"] | ep["lane_violation"]
         for name in self.SUMS:
             value = ep[name].to(torch.float64)
             setattr(self, name, getattr(self, name) + torch.where(counted & ~torch.isnan(value), value, 0.0).sum())
@@ -103,7 +138,8 @@ class ClosedLoopMetrics(Metric):
     def compute(self) -> dict[str, Tensor]:
         n = self.episodes.clamp(min=1)
         return {"closed_loop/obj_collisions": self.obj_collision, "closed_loop/lane_violations": self.lane_violation,
-                "closed_loop/failures": self.failure,
+                "closed_loop/failures": self.failure, "closed_loop/at_fault_collisions": self.at_fault_collision,
+                "closed_loop/at_fault_failures": self.at_fault_failure,
                 "closed_loop/progress": self.progress / n, "closed_loop/comfort": self.comfort / n,
                 f"closed_loop/{self.quality_term}": self.quality / self.quality_count.clamp(min=1),
                 "closed_loop/driving_score": self.driving_score / n, "closed_loop/episodes": self.episodes,
@@ -141,7 +177,7 @@ class ClosedLoopEvaluator:
         record = rollout(planner, self.world_model, scenes, start_frames, self.group_size, self.steps,
                          self.scorer_config, self.select, self.temperature, self.generator, self.history_frames,
                          self.history_stride)
-        self.metrics.update(record)
+        self.metrics.update(record, at_fault_collisions(record, scenes, self.scorer_config))
         return record
 
 

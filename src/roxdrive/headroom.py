@@ -10,7 +10,7 @@ model:
   (a search over the vocabulary at the decision that starts the episode); the episode has search headroom if
   any of the K branches is safe.
 
-Each failure is also classified by ``at_fault_failures`` (NAVSIM's rule, ``scoring.is_at_fault_collision``): a
+Each failure is also classified as at fault or not (``evaluation.at_fault_collisions``, NAVSIM's rule): a
 boundary contact is always the ego's fault, an agent contact only when the ego was moving and the agent was not
 behind it. A failure without any safe branch in either search is one no choice of this vocabulary, at that
 decision, avoids.
@@ -20,45 +20,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 from torch import Tensor, nn
 
+from roxdrive.evaluation import at_fault_collisions
 from roxdrive.planner import Planner, PlannerOutput
 from roxdrive.rollout import RolloutRecord, rollout
 from roxdrive.scenes import Scene
-from roxdrive.scoring import ScorerConfig, contacted_agents, is_at_fault_collision
-
-
-def at_fault_failures(record: RolloutRecord, scenes: list[Scene], config: ScorerConfig | None = None) -> Tensor:
-    """``[B, G]`` bool: the episode ended in a failure the ego is at fault for.
-
-    A terminal boundary contact is at fault; a terminal agent contact is at fault when any agent touching the ego
-    box at the first terminal point is hit at fault (``is_at_fault_collision``: ego speed over that point's
-    last frame interval, agent centre not behind). Safe episodes are False.
-    """
-    cfg = config if config is not None else ScorerConfig.nuscenes()
-    B, G, L = record.is_valid.shape
-    out = torch.zeros(B, G, dtype=torch.bool)
-    terminal = record.is_terminal & record.is_valid  # (B, G, L)
-    for b, g in torch.nonzero(terminal.any(-1)).tolist():
-        scene = scenes[b]
-        length, width = ((float(scene.ego_size[0]), float(scene.ego_size[1])) if cfg.ego_length is None
-                         else (cfg.ego_length, cfg.ego_width))
-        step = int(terminal[b, g].float().argmax())
-        if record.is_lane_violation[b, g, step] and cfg.use_lane:
-            out[b, g] = True
-            continue
-        point = int(record.terminal_index[b, g, step])
-        chunk = record.executed[b, g, step].numpy()  # (chunk, 3) global
-        previous = chunk[point - 1] if point > 0 else record.start_xyyaw[b, g, step].numpy()
-        speed = np.linalg.norm(chunk[point, :2] - previous[:2]) * float(scene.frame_rate)
-        frame = min(int(record.start_frame[b, g, step]) + 1 + point, scene.num_frames - 1)
-        agents = contacted_agents(scene, chunk[point], frame, length, width, cfg.ego_shift)
-        centres = scene.agent_pose[agents, frame, :2]  # (C, 2)
-        out[b, g] = bool(is_at_fault_collision(np.broadcast_to(chunk[point], (len(agents), 3)),
-                                               np.full(len(agents), speed), centres).any())
-    return out
+from roxdrive.scoring import ScorerConfig
 
 
 class _FirstStepPlanner(nn.Module):
@@ -128,7 +97,8 @@ def headroom(planner: Planner, make_world_model, scenes: list[Scene], start_fram
         record = rollout(planner, make_world_model(), batch, starts, 1, steps, cfg, "argmax", **window)
         is_failed = ~_safe(record)[:, 0] & ~record.is_session_failed[:, 0]
         failed += [lo + i for i in torch.nonzero(is_failed).flatten().tolist()]
-        at_fault.append(at_fault_failures(record, batch, cfg)[:, 0][is_failed])
+        lane = (record.is_terminal & record.is_valid & record.is_lane_violation).any(-1)
+        at_fault.append((lane | at_fault_collisions(record, batch, cfg))[:, 0][is_failed])
         collision.append((record.is_terminal & record.is_valid & record.is_collision).any(-1)[:, 0][is_failed])
     generator = torch.Generator().manual_seed(seed)
     safe_samples, safe_candidates = [], []

@@ -47,7 +47,8 @@ from roxdrive.world_model import EmbeddedWorldModel, WorldModel
 
 # -------------------------------------------------------------------------------------------- tables
 #: table columns that count episodes or sessions (printed as integers; every other column with 3 decimals).
-COUNT_COLUMNS = ("obj_collisions", "lane_violations", "failures", "fewer_failures", "more_failures", "episodes",
+COUNT_COLUMNS = ("obj_collisions", "lane_violations", "failures", "at_fault_collisions", "at_fault_failures",
+                 "fewer_failures", "more_failures", "episodes",
                  "failed_sessions", "videos", "unfaithful")
 
 

@@ -17,7 +17,7 @@ from lightning.pytorch.loggers import WandbLogger
 from lightning.pytorch.utilities import rank_zero_only
 
 from roxdrive.batches import ClosedLoopBatch
-from roxdrive.evaluation import PRESETS, ClosedLoopEvaluator, load_eval_planner
+from roxdrive.evaluation import PRESETS, ClosedLoopEvaluator, episode_starts, load_eval_planner
 from roxdrive.reports import format_table, rollout_pictures, write_table
 from roxdrive.scoring import ScorerConfig
 from roxdrive.world_model import EmbeddedWorldModel, SessionWorldModel
@@ -45,6 +45,9 @@ class ClosedLoopEvalModule(pl.LightningModule):
         bev_images: BEV pictures of the first scenes' rollouts to log.
         name: the table row's name (default: ``constant_velocity`` or the checkpoint's path).
         seed: seed of sampling and of the embedded model's error draws.
+        episodes_per_scene, episode_stride: closed-loop episodes per test scene, started ``episode_stride`` frames
+            apart from the DataModule's start frame (``roxdrive.evaluation.episode_starts``; those whose horizon
+            fits the scene). ``configs/eval.yaml``: 16 x 12 frames on 25 held-out scenes = 400 episodes.
 
     The DataModule must have ``task: closed_loop`` and ``rollout_frames >= steps * chunk_frames``.
     """
@@ -55,7 +58,7 @@ class ClosedLoopEvalModule(pl.LightningModule):
                  scorer_overrides: dict[str, Any] | None = None,
                  world_model: SessionWorldModel | None = None, unfaithful_prob: float = 0.0, group_size: int = 1,
                  select: Literal["argmax", "sample"] = "argmax", temperature: float = 1.0, bev_images: int = 4,
-                 name: str | None = None, seed: int = 0):
+                 name: str | None = None, seed: int = 0, episodes_per_scene: int = 1, episode_stride: int = 12):
         super().__init__()
         problems = []
         if preset not in PRESETS:
@@ -75,9 +78,9 @@ class ClosedLoopEvalModule(pl.LightningModule):
         if world_model is not None and world_model.chunk_frames != self.chunk_frames:
             problems.append(f"chunk_frames={self.chunk_frames} but the world model generates "
                             f"{world_model.chunk_frames} frames per step")
-        if self.steps < 1 or self.chunk_frames < 1 or group_size < 1:
-            problems.append(f"steps={self.steps}, chunk_frames={self.chunk_frames} and group_size={group_size} "
-                            "must be >= 1")
+        if min(self.steps, self.chunk_frames, group_size, episodes_per_scene, episode_stride) < 1:
+            problems.append(f"steps={self.steps}, chunk_frames={self.chunk_frames}, group_size={group_size}, "
+                            f"episodes_per_scene={episodes_per_scene} and episode_stride={episode_stride} must be >= 1")
         if problems:
             raise ValueError("ClosedLoopEvalModule:\n  " + "\n  ".join(problems))
         self.planner_source = planner
@@ -87,6 +90,7 @@ class ClosedLoopEvalModule(pl.LightningModule):
         self.unfaithful_prob, self.group_size = unfaithful_prob, group_size
         self.select, self.temperature, self.seed = select, temperature, seed
         self.bev_images = bev_images
+        self.episodes_per_scene, self.episode_stride = episodes_per_scene, episode_stride
         self.row_name = name if name is not None else planner
         self.evaluator: ClosedLoopEvaluator | None = None
         self._pictures: list = []
@@ -112,9 +116,11 @@ class ClosedLoopEvalModule(pl.LightningModule):
         self.metrics = self.evaluator.metrics
 
     def test_step(self, batch: ClosedLoopBatch, batch_idx: int) -> None:
-        record = self.evaluator(self.planner, batch.scenes, batch.start_frame.cpu())
+        scenes, starts = episode_starts(batch.scenes, batch.start_frame.cpu(), self.episodes_per_scene,
+                                        self.episode_stride, self.steps * self.chunk_frames)
+        record = self.evaluator(self.planner, scenes, starts)
         if len(self._pictures) < self.bev_images:
-            self._pictures += rollout_pictures(record, batch.scenes, self.bev_images - len(self._pictures),
+            self._pictures += rollout_pictures(record, scenes, self.bev_images - len(self._pictures),
                                                self.scorer_config)
 
     def on_test_epoch_end(self) -> None:
