@@ -99,3 +99,29 @@ def test_closed_loop_table_counts_at_fault_columns_beside_all_failures():
     table = swerve.metrics.compute()
     assert table["closed_loop/lane_violations"] == 1 and table["closed_loop/at_fault_failures"] == 1
     assert table["closed_loop/at_fault_collisions"] == 0
+
+
+def test_headroom_command_searches_the_episodes_of_a_test_config(tmp_path, capsys):
+    from test_evaluation import planner_checkpoints
+
+    from roxdrive.reports import main
+    from roxdrive.scenes import write_index, write_scene
+
+    _, paths = planner_checkpoints(tmp_path)
+    for scene in (straight_scene("car_ahead", car_x=20.0), straight_scene("free")):
+        write_scene(scene, tmp_path / "data" / f"{scene.scene_id}.npz")
+    write_index(tmp_path / "data")
+    config = tmp_path / "eval.yaml"
+    config.write_text(f"""
+model:
+  class_path: roxdrive.stages.evaluation.ClosedLoopEvalModule
+  init_args: {{planner: {paths['pretrain']}, preset: embedded, episodes_per_scene: 2, episode_stride: 12}}
+data:
+  class_path: datamodules.DrivingDataModule
+  init_args: {{source: scenes, root: {tmp_path / 'data'}, task: closed_loop, image_height: 16, image_width: 32,
+               future_frames: {CHUNK}, num_workers: 0}}
+""")
+    main(["headroom", "--config", str(config), "--planner", str(paths["pretrain"]), "--samples", "2"])
+    out = capsys.readouterr().out
+    assert "on the 4 episodes of" in out  # 2 scenes x 2 episodes from frame 8 and 20
+    assert "| planner | episodes | failures | at_fault |" in out

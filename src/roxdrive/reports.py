@@ -39,6 +39,7 @@ from roxdrive.evaluation import (
 )
 from roxdrive.faithfulness import faithfulness_score, is_faithful
 from roxdrive.geometry import box_corners, global_to_ego_xyyaw, wrap_angle
+from roxdrive.headroom import headroom
 from roxdrive.render import CATEGORY_COLORS, CameraConfig, SceneRenderer
 from roxdrive.rollout import RolloutRecord, device_of
 from roxdrive.scenes import Scene
@@ -300,6 +301,47 @@ def _split_items(args: argparse.Namespace, frames: int) -> tuple[object, list[Sc
     return dm, [it["scene"] for it in items], torch.tensor([it["start_frame"] for it in items])
 
 
+def config_episodes(path: str | Path) -> tuple[object, list[Scene], Tensor, int, int]:
+    """The closed-loop episodes that a ``train.py test`` config evaluates (``configs/eval.yaml``: the held-out
+    benchmark, docs/grpo.md): its ``data`` block's test scenes cut by its model's ``episodes_per_scene`` and
+    ``episode_stride`` for its ``preset``. Returns the DataModule, the episodes' scenes and start frames, L and
+    the frames per step."""
+    import yaml
+
+    config = yaml.safe_load(open(path))
+    model, data = config["model"]["init_args"], config["data"]
+    steps, chunk = PRESETS[model.get("preset", "embedded")]
+    dm = build_datamodule(data["class_path"], **data.get("init_args", {}))
+    dm.setup("test")
+    dataset = dm.datasets["test"]
+    items = [dataset[i] for i in range(len(dataset))]
+    scenes, starts = episode_starts([it["scene"] for it in items], torch.tensor([it["start_frame"] for it in items]),
+                                    model.get("episodes_per_scene", 1), model.get("episode_stride", 12), steps * chunk)
+    return dm, scenes, starts, steps, chunk
+
+
+def embedded_world_model(dm, chunk: int, unfaithful_prob: float = 0.0, seed: int = 0) -> EmbeddedWorldModel:
+    """The embedded world model of a closed-loop evaluation on ``dm``'s camera, rate and history window."""
+    return EmbeddedWorldModel(dm.camera_config(), chunk_frames=chunk, unfaithful_prob=unfaithful_prob,
+                              frame_rate=dm.frame_rate, context_frames=(dm.history_frames - 1) * dm.history_stride + 1,
+                              seed=seed)
+
+
+def _headroom_main(args: argparse.Namespace) -> None:
+    dm, scenes, starts, steps, chunk = config_episodes(args.config)
+    planner = load_eval_planner(args.planner, max(36, chunk))
+    result = headroom(planner, lambda: embedded_world_model(dm, chunk), scenes, starts, steps, ScorerConfig.nuscenes(),
+                      args.samples, args.temperature, args.batch_size, args.seed, dm.history_frames, dm.history_stride)
+    print(f"Headroom of {args.planner} on the {len(scenes)} episodes of {args.config} ({steps} x {chunk} frames): for "
+          f"each greedy failure, {args.samples} sampled rollouts at T = {args.temperature:g} and every one of the "
+          f"{planner.num_anchors} candidates as the first decision (then greedy)")
+    rows = {args.planner: {k: float(v) for k, v in result.summary().items()}}
+    print(format_table(rows, "planner"))
+    if args.out:
+        for path in write_table(rows, args.out, "headroom", "planner"):
+            print(f"wrote {path}")
+
+
 def _action_following_main(args: argparse.Namespace) -> None:
     from roxdrive.avfe import AVFE
 
@@ -320,13 +362,9 @@ def _closed_loop_main(args: argparse.Namespace) -> None:
     scenes, starts = episode_starts(scenes, starts, args.episodes_per_scene, args.episode_stride, steps * chunk)
     scorer = ScorerConfig.inhouse() if args.preset == "inhouse" else ScorerConfig.nuscenes()
     planners = {spec: load_eval_planner(spec, max(36, chunk)) for spec in args.planner}
-    context = (dm.history_frames - 1) * dm.history_stride + 1
 
-    def make_world_model() -> EmbeddedWorldModel:
-        return EmbeddedWorldModel(dm.camera_config(), chunk_frames=chunk, unfaithful_prob=args.unfaithful_prob,
-                                  frame_rate=dm.frame_rate, context_frames=context, seed=args.seed)
-
-    rows = compare_planners(planners, make_world_model, scenes, starts, steps, scorer, args.batch_size,
+    rows = compare_planners(planners, lambda: embedded_world_model(dm, chunk, args.unfaithful_prob, args.seed), scenes,
+                            starts, steps, scorer, args.batch_size,
                             dm.history_frames, dm.history_stride)
     print(f"Closed-loop evaluation ({len(scenes)} episodes of the {args.split} split, preset {args.preset}: {steps} "
           f"steps x {chunk} frames, argmax, embedded world model unfaithful_prob {args.unfaithful_prob:g}; "
@@ -338,7 +376,8 @@ def _closed_loop_main(args: argparse.Namespace) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    """``python -m roxdrive.evaluation {action-following, closed-loop} [options]`` (paper Tables 2 and 3-4)."""
+    """``python -m roxdrive.evaluation {action-following, closed-loop, headroom} [options]`` (paper Tables 2 and
+    3-4, and the headroom of docs/grpo.md)."""
     parser = argparse.ArgumentParser(prog="python -m roxdrive.evaluation", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     data = argparse.ArgumentParser(add_help=False)
@@ -370,8 +409,18 @@ def main(argv: Sequence[str] | None = None) -> None:
     cl.add_argument("--unfaithful-prob", type=float, default=0.0, help="the embedded world model's error rate")
     cl.add_argument("--episodes-per-scene", type=int, default=1, help="episodes per scene (the GRPO validation: 16)")
     cl.add_argument("--episode-stride", type=int, default=12, help="frames between a scene's episode starts")
+    hr = sub.add_parser("headroom", help="for each greedy failure: is any sampled rollout or first-step candidate "
+                        "safe, and is the failure at fault (docs/grpo.md)")
+    hr.add_argument("--config", default="configs/eval.yaml", help="the test config whose episodes to search")
+    hr.add_argument("--planner", default="runs/pretrain/checkpoints/last.ckpt", help="pretrain / grpo checkpoint")
+    hr.add_argument("--samples", type=int, default=16, help="sampled rollouts per failure")
+    hr.add_argument("--temperature", type=float, default=1.0, help="sampling temperature")
+    hr.add_argument("--batch-size", type=int, default=8, help="episodes per greedy rollout batch")
+    hr.add_argument("--seed", type=int, default=0, help="seed of the sampling generator")
+    hr.add_argument("--out", default=None, help="folder for the table as .csv / .md")
     args = parser.parse_args(argv)
-    (_action_following_main if args.command == "action-following" else _closed_loop_main)(args)
+    mains = {"action-following": _action_following_main, "closed-loop": _closed_loop_main, "headroom": _headroom_main}
+    mains[args.command](args)
 
 
 if __name__ == "__main__":
