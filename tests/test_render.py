@@ -23,6 +23,7 @@ from roxdrive.render import (
     camera_from_ego,
     dash_pieces,
     fill_polygons,
+    front_views,
     line_polygons,
     pixel_rays,
     project_points,
@@ -30,7 +31,9 @@ from roxdrive.render import (
     sample_raster,
     value_noise,
 )
+from roxdrive.render_reference import reference_front
 from roxdrive.scenes import Polylines, Scene
+from roxdrive.scenes.synthetic import generate_scene
 
 EGO_Y = -1.75  # the ego drives the right lane of the fixture road
 BIG = CameraConfig(height=128, width=256)  # f = 128 / tan(50 deg) = 107.4 px
@@ -447,3 +450,67 @@ def test_bad_inputs_raise_named_errors(empty_road):
         BEVConfig(resolution=0.0)
     with pytest.raises(ValueError, match="points_ego"):
         project_points(torch.zeros(4, 2), CameraConfig())
+
+
+# ---------------------------------------------------------------- fused renderer vs the reference renderer
+#: the fused renderer's tolerance against ``reference_front``: per channel (in [0, 1]) at every pixel but the
+#: grazing box-edge pixels, whose hit can flip with the float rounding of the slab test; at most this share of
+#: all pixels may differ by more.
+MAX_ABS_DIFF, MAX_FLIPPED_SHARE = 1e-5, 1e-3
+
+
+def assert_matches_reference(renderer: SceneRenderer, ego: torch.Tensor, frame: torch.Tensor) -> None:
+    new, old = renderer.front(ego, frame), reference_front(renderer, ego, frame)
+    diff = (new - old).abs().amax(1)  # [N, H, W] worst channel
+    assert (diff > MAX_ABS_DIFF).float().mean().item() <= MAX_FLIPPED_SHARE, diff.max()
+
+
+CROWD = [("bus", (11.0, 2.5, 3.2), (2.0, EGO_Y - 2.2, 0.0, 0.0)),  # alongside, across the camera plane
+         ("truck", (8.0, 2.5, 3.5), (2.0, EGO_Y + 3.0, 0.0, 0.7)),  # crossing the camera plane at an angle
+         ("cone", (0.05, 0.05, 0.05), (1.5 + 0.06, EGO_Y, 1.6, 0.0)),  # wholly nearer than NEAR_CLIP
+         CAR, ("pedestrian", (0.6, 0.6, 1.8), (6.0, 2.0, 0.0, 0.3)),
+         ("truck", (8.0, 2.5, 3.4), (55.0, 1.75, 0.0, math.pi)),  # in the fog (beyond FOG_START * far)
+         ("bus", (11.0, 2.9, 3.2), (78.0, EGO_Y, 0.0, 0.1)),  # straddling far
+         ("car", (4.5, 1.9, 1.5), (120.0, EGO_Y, 0.0, 0.0)),  # beyond far: sky
+         ("barrier", (0.5, 3.0, 1.0), (-3.0, EGO_Y, 0.0, 0.0))]  # behind the ego
+
+
+@pytest.mark.parametrize("camera", [CameraConfig(), CameraConfig(height=48, width=80, pitch_deg=8.0, far=60.0),
+                                    CameraConfig(pitch_deg=-5.0, hfov_deg=70.0)], ids=["default", "pitched", "up"])
+def test_fused_front_matches_the_reference_renderer(camera):
+    """Boxes across and nearer than the camera plane, in the fog, straddling far and behind, with sky and
+    far fog on the ground, from poses on and off the road (one turned fully around, one beyond the raster)."""
+    renderer = SceneRenderer(road_scene(CROWD), camera=camera)
+    ego = poses([0.0, EGO_Y, 0.0], [-0.01, EGO_Y, 0.01], [1.0, EGO_Y, 0.05], [0.5, 0.0, -0.3], [3.0, EGO_Y, 2.9],
+                [20.0, 10.0, -1.2], [400.0, -300.0, 0.7])
+    assert_matches_reference(renderer, ego, torch.tensor([0, 1, 2, 0, 2, 1, 0]))
+
+
+def test_fused_front_matches_the_reference_on_a_dense_synthetic_scene():
+    scene = generate_scene(0, 0, "test")  # 64 agents
+    frames = torch.arange(0, scene.num_frames, 10)
+    assert_matches_reference(SceneRenderer(scene), torch.from_numpy(scene.ego_xyyaw()[frames.numpy()]), frames)
+
+
+def test_front_views_batches_several_scenes_like_one_renderer_each():
+    a, b = SceneRenderer(road_scene([CAR])), SceneRenderer(road_scene(CROWD[:2], scene_id="other"))
+    ego = poses([0.0, EGO_Y, 0.0], [1.0, EGO_Y, 0.05], [0.5, 0.0, -0.3], [3.0, EGO_Y, 0.0])
+    frame, which = torch.tensor([0, 1, 2, 0]), torch.tensor([1, 0, 1, 0])
+    images = front_views([a, b], which, ego, frame)
+    for i, r in enumerate((a, b)):
+        assert torch.equal(images[which == i], r.front(ego[which == i], frame[which == i]))
+    with pytest.raises(ValueError, match="same camera"):
+        front_views([a, SceneRenderer(road_scene(), camera=BIG)], which, ego, frame)
+    with pytest.raises(ValueError, match="scene_index"):
+        front_views([a, b], torch.tensor([0, 2, 0, 0]), ego, frame)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_front_on_cuda_matches_cpu():
+    renderer = SceneRenderer(road_scene(CROWD))
+    ego, frame = poses([0.0, EGO_Y, 0.0], [3.0, EGO_Y, 2.9], [20.0, 10.0, -1.2]), torch.tensor([0, 2, 1])
+    cpu = renderer.front(ego, frame)
+    gpu = renderer.to("cuda").front(ego.cuda(), frame.cuda())
+    assert gpu.device.type == "cuda"
+    diff = (gpu.cpu() - cpu).abs().amax(1)
+    assert (diff > MAX_ABS_DIFF).float().mean().item() <= MAX_FLIPPED_SHARE

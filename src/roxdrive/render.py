@@ -11,16 +11,19 @@ off-road ground with a world-anchored value-noise texture seeded from the scene 
 dividers) and a semantic raster (drivable, boundary, solid divider). The texture and the dashes anchor the image to the world, so forward motion
 on a straight road changes the frames (without them inverse dynamics would be unobservable).
 
-* ``front``: every pixel's ray is intersected with the ground plane z = 0 (ego frame) and the colour
-  raster is sampled at the hit, trilinearly from a mip-map at the pixel's ground footprint (fixed per
-  pixel, as the ground is flat in the ego frame), so distant markings do not alias into flicker.
-  Agents are 3D boxes intersected exactly (slab method) with the rays of the pixels inside each box's
-  projected bounding rectangle (of its part beyond ``NEAR_CLIP``, ``_box_rectangles``), vectorized
-  over all (frame, agent, pixel) triples; the nearest hit wins
-  against other boxes and against the ground; faces are shaded by category colour and face normal.
-  Rays above the horizon or beyond ``far`` see a sky gradient over the ray's elevation (horizon colour
-  at 0, zenith colour from ``SKY_ZENITH_SIN``; fixed to the camera, so it never moves with the ego), and
-  surfaces fade into it over the far half of the range (fog), so nothing pops at ``far``.
+* ``front`` (``front_views`` for the images of several scenes in one call): the ground is flat in the ego
+  frame, so each ground pixel has a fixed ego-frame ground point, footprint and mip level; the ground of
+  an image is one rigid transform of those points and one gather of four 32-bit RGB0 texels per mip
+  level, sampled trilinearly from a mip-map at the pixel's ground footprint (so distant markings do not
+  alias into flicker). Agents are 3D boxes intersected exactly (slab method) with the rays of the
+  pixels inside each box's projected bounding rectangle (of its part beyond ``NEAR_CLIP``,
+  ``_box_rectangles``), vectorized over all (image, agent, pixel) triples of all scenes at once; the
+  nearest hit wins against other boxes and against the ground; faces are shaded by category colour and
+  face normal. Rays above the horizon or beyond ``far`` see a sky gradient over the ray's elevation
+  (horizon colour at 0, zenith colour from ``SKY_ZENITH_SIN``; fixed to the camera, so it never moves
+  with the ego), and surfaces fade into it over the far half of the range (fog), so nothing pops at
+  ``far``. ``roxdrive.render_reference`` keeps the unfused path this replaced, as the reference the
+  tests and benchmarks compare against (they agree to float32 rounding).
 * ``bev``: the semantic raster is resampled into the ego frame from the mip level of the BEV pixel
   size (map channels are area coverages) and agents are rasterized as oriented boxes by point-in-box
   tests at pixel centres.
@@ -29,11 +32,12 @@ Every per-pixel computation depends only on its own frame's inputs, so a batch r
 (bit-identically) the images its frames render one at a time, and the same inputs always give the
 same pixels. Rendering is not differentiable (it runs under ``torch.no_grad``).
 
-Every trigonometric function is evaluated in float64 (or once, at construction), and blends are
-written as separate multiply/add ops, so SIMD and scalar code paths round identically.
+Every trigonometric function is evaluated in float64 (or once, at construction), and every blend is one
+elementwise op (``lerp``), so SIMD and scalar code paths round identically. A renderer can live on any
+device (``SceneRenderer.to``); rendering then allocates only there.
 
-Memory: the rasters with their mip-maps hold 8 bytes per raster pixel: a 250 m curved path at
-0.2 m/px takes ~20 MB. They are sampled by gathering from the uint8 arrays (``sample_raster``,
+Memory: the rasters with their mip-maps hold about 9.3 bytes per raster pixel (4 colour, 3 semantic,
+times 4/3 for the mip-maps): a 250 m curved path at 0.2 m/px takes ~23 MB. They are sampled by gathering from the uint8 arrays (``sample_raster``,
 ``MipChain``; no float copy of a raster is made, which ``grid_sample`` would need). Poses that see beyond the raster
 see its edge pixels stretched outward (border padding).
 """
@@ -42,6 +46,7 @@ from __future__ import annotations
 
 import math
 import zlib
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -87,7 +92,9 @@ SKY_HORIZON, SKY_ZENITH = (0.78, 0.84, 0.90), (0.35, 0.55, 0.85)
 SKY_ZENITH_SIN = 0.5  # sine of the ray elevation (30 deg) from which the sky has the zenith colour
 ASPHALT, OFFROAD = (0.34, 0.34, 0.36), (0.36, 0.43, 0.26)
 CURB, PAINT = (0.78, 0.76, 0.70), (0.96, 0.96, 0.92)
-_CHUNK_TRIPLES = 1 << 20  # (frame, agent, pixel) triples evaluated at once in the agent passes
+_CHUNK_TRIPLES = 1 << 20  # (frame, agent, pixel) triples evaluated at once in the BEV agent pass
+_CHUNK_BOX_TRIPLES = 1 << 15  # (pair, pixel) triples ray-cast at once by ``front_views`` (fits the cache)
+_CHUNK_FRAMES = 8  # images whose ground ``front_views`` samples at once (fits the cache)
 _NO_HIT = torch.iinfo(torch.int64).max
 NEAR_CLIP = 0.1  # m; depth of the plane agent boxes are clipped at to bound their pixels (``_box_rectangles``)
 MIP_LEVELS = 8  # mip-map levels of the rasters (0.2 m .. 25.6 m texels at the default resolution)
@@ -181,13 +188,13 @@ def project_points(points_ego: Tensor, camera: CameraConfig) -> tuple[Tensor, Te
         raise ValueError(f"points_ego must have shape [..., P, 3], got {list(points_ego.shape)}")
     dtype = points_ego.dtype if points_ego.is_floating_point() else torch.float32
     pts = points_ego.to(dtype)
-    rot = camera_from_ego(camera).to(dtype)
-    mount = torch.tensor([camera.mount_x, 0.0, camera.mount_z], dtype=dtype)
+    rot = camera_from_ego(camera).to(pts.device, dtype)
+    mount = torch.tensor([camera.mount_x, 0.0, camera.mount_z], dtype=dtype, device=pts.device)
     cam = (pts - mount) @ rot.T  # [..., P, 3]
     depth = cam[..., 2]
     in_front = depth > 0
     xy = cam[..., :2] / torch.where(in_front, depth, torch.ones_like(depth)).unsqueeze(-1)
-    centre = torch.tensor([camera.width / 2, camera.height / 2], dtype=dtype)
+    centre = torch.tensor([camera.width / 2, camera.height / 2], dtype=dtype, device=pts.device)
     uv = camera.focal * xy + centre
     return torch.where(in_front.unsqueeze(-1), uv, torch.full_like(uv, math.nan)), depth
 
@@ -296,6 +303,12 @@ class MipChain:
     @property
     def nbytes(self) -> int:
         return self.flat.numel() * self.flat.element_size()
+
+    def to(self, device: torch.device | str) -> MipChain:
+        """Move the buffer and its level tables to ``device``, in place; returns self."""
+        for name in ("flat", "_offset", "_height", "_width"):
+            setattr(self, name, getattr(self, name).to(device))
+        return self
 
     def level(self, lvl: int) -> Tensor:
         """Level ``lvl`` as a ``[Hl, Wl, C]`` view."""
@@ -475,10 +488,11 @@ class SceneRenderer:
         self.scene, self.camera, self.bev_config = scene, camera, bev
         self.resolution = float(raster_resolution)
         rgb, semantic = self._build_rasters(scene)
-        self._rgb = MipChain(build_mipmaps(rgb, MIP_LEVELS))  # [Hr / 2^l, Wr / 2^l, 3] uint8 per level
+        self._rgb = MipChain(build_mipmaps(rgb, MIP_LEVELS))  # [Hr / 2^l, Wr / 2^l, 4] uint8 per level
         self._semantic = MipChain(build_mipmaps(semantic, MIP_LEVELS))
         self._build_agents(scene)
         self._build_camera(camera)
+        self._build_ground_taps()
         self._bev_pixels = self._bev_grid()  # [size^2, 2] ego x, y of the BEV pixel centres
         self._bev_level = torch.tensor(math.log2(bev.resolution / self.resolution), dtype=torch.float32)
 
@@ -489,7 +503,7 @@ class SceneRenderer:
 
     # ------------------------------------------------------------------ construction
     def _build_rasters(self, scene: Scene) -> tuple[Tensor, Tensor]:
-        """Colour ``[Hr, Wr, 3]`` and semantic (drivable, boundary, divider) ``[Hr, Wr, 3]`` uint8 rasters."""
+        """Colour ``[Hr, Wr, 4]`` (RGB, 0) and semantic (drivable, boundary, divider) ``[Hr, Wr, 3]`` uint8 rasters."""
         res = self.resolution
         path = scene.ego_xyyaw()[:, :2]
         margin = max(self.camera.far, self.bev_config.size * self.bev_config.resolution / math.sqrt(2)) + 5.0
@@ -513,7 +527,7 @@ class SceneRenderer:
         tex = sum(w * value_noise(xs, ys, s, seed + k)
                   for k, (s, w) in enumerate(zip(NOISE_SPACING, NOISE_WEIGHTS, strict=True)))  # [Hr, Wr]
         ground, road = np.float32(0.7) + np.float32(0.6) * tex, np.float32(0.8) + np.float32(0.4) * tex
-        rgb = np.empty((height, width, 3), dtype=np.uint8)
+        rgb = np.zeros((height, width, 4), dtype=np.uint8)  # RGB + a zero pad byte: one 32-bit word a texel
         for i, colours in enumerate(zip(OFFROAD, ASPHALT, CURB, PAINT, strict=True)):  # R, G, B
             offroad, asphalt, kerb, paint = (np.float32(255 * c) for c in colours)
             value = np.where(drv, asphalt * road, offroad * ground)
@@ -578,6 +592,50 @@ class SceneRenderer:
         self._ground_pixels, self._ground_local = self._ground_pixels[order], self._ground_local[order]
         self._ground_range, self._ground_level = self._ground_range[order], level[order]
         self._ground_sharp = int((level == 0).sum())  # the first ones sample level 0 alone
+        far, ground = camera.far, self._ground_pixels
+        self._box_limit = torch.full((len(rays),), float(far))  # [HW] a box hit counts nearer than this (m)
+        self._box_limit[ground] = self._ground_range.clamp(max=far)
+
+    def _build_ground_taps(self) -> None:
+        """Per-pixel constants of the fused ground sample of ``front_views``.
+
+        The ground pixels fill the flat pixel range [``_span[0]``, ``_span[1]``) but for a few holes (pixels
+        beyond ``far``, ``_span_holes``, drawn as sky). Each pixel of the range has one bilinear "slot" at its
+        lower mip level, and the pixels before ``_span_blend`` (all that blend two levels lie there) a second
+        slot at the upper level; each slot has its ego-frame ground point, scale, clamp bounds, row stride,
+        buffer offset and tap offsets, so a frame's ground is one rigid transform and one gather.
+        """
+        chain, camera, hw = self._rgb, self.camera, self._rays.shape[0]
+        pixels = self._ground_pixels
+        lo, hi = int(pixels.min()) if len(pixels) else 0, int(pixels.max()) + 1 if len(pixels) else 0
+        top = len(chain.shapes) - 1
+        level = torch.zeros(hw)
+        level[pixels] = self._ground_level.clamp(0, top)
+        local = torch.zeros(hw, 2)
+        local[pixels] = self._ground_local
+        fog = torch.ones(hw)
+        fog[pixels] = ((self._ground_range - FOG_START * camera.far) / ((1 - FOG_START) * camera.far)).clamp(0, 1)
+        is_ground = torch.zeros(hw, dtype=torch.bool)
+        is_ground[pixels] = True
+        blended = (level[lo:hi] > 0).nonzero()
+        mid = lo + int(blended.max()) + 1 if len(blended) else lo
+        self._span, self._span_blend = (lo, hi), mid
+        self._span_holes = (~is_ground[lo:hi]).nonzero().squeeze(1) + lo  # [holes] sky pixels inside the span
+        self._span_fog = fog[lo:hi]  # [R] fixed fog of each ground pixel (its range is fixed)
+        level = level[lo:hi]
+        low = level.floor().clamp(max=max(top - 1, 0))
+        self._span_weight = (level - low)[: mid - lo]  # [Rb] weight of the upper level
+        lv = torch.cat([low, (low[: mid - lo] + 1).clamp(max=top)]).long()  # [S] slot levels, S = R + Rb
+        self._slot_local = torch.cat([local[lo:hi], local[lo:mid]]).T.contiguous()  # [2, S] ego x, y
+        self._slot_scale = torch.exp2(-lv.float())  # exact powers of two
+        w, h = chain._width[lv], chain._height[lv]
+        self._slot_max = torch.stack([w - 1, h - 1]).float()[:, None]  # [2, 1, S] clamp of (x, y)
+        self._slot_max0 = torch.stack([(w - 2).clamp(min=0), (h - 2).clamp(min=0)]).float()[:, None]
+        self._slot_stride = w.int()
+        self._slot_offset = chain._offset[lv].int()
+        dx, dy = (w - 1).clamp(max=1), (h - 1).clamp(max=1) * w
+        self._slot_taps = torch.stack([torch.zeros_like(dx), dx, dy, dx + dy]).int()[:, None]  # [4, 1, S]
+        self._sky_planes = self._sky.T.contiguous()  # [3, HW]
 
     def _bev_grid(self) -> Tensor:
         """Ego x, y ``[size^2, 2]`` of the BEV pixel centres, row-major."""
@@ -602,10 +660,10 @@ class SceneRenderer:
         if frame.numel() and (frame.min() < 0 or frame.max() >= T):
             raise ValueError(f"frame values must lie in [0, {T}) (the scene's frames), got "
                              f"[{int(frame.min())}, {int(frame.max())}]")
-        ego = ego.double()
-        xy = (ego[:, :2] - torch.from_numpy(self.origin)).float()
+        ego = ego.double().to(self.device)
+        xy = (ego[:, :2] - torch.from_numpy(self.origin).to(self.device)).float()
         heading = torch.stack([torch.cos(ego[:, 2]), torch.sin(ego[:, 2])], -1).float()
-        return xy, heading, frame.long()
+        return xy, heading, frame.long().to(self.device)
 
     def _agents_in_ego(self, xy: Tensor, heading: Tensor, frame: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Agents at each pose's frame in its ego frame: centre [N, A, 3], heading (cos, sin) [N, A, 2], valid."""
@@ -631,67 +689,84 @@ class SceneRenderer:
         """Front-view images ``[N, 3, H, W]`` float32 RGB in [0, 1] (Sec. 4.2 front-view sequences I).
 
         ``ego_xyyaw [N, 3]`` global x, y (m), yaw (rad) of the ego pose of each image; ``frame [N]`` long,
-        the scene frame whose agents are drawn. The ego stands on the ground plane z = 0.
+        the scene frame whose agents are drawn. The ego stands on the ground plane z = 0. Same as
+        ``front_views([self], zeros(N), ego_xyyaw, frame)``.
         """
-        xy, heading, frame = self._check_inputs(ego_xyyaw, frame)
-        cam, n, ground = self.camera, len(frame), self._ground_pixels
-        hw = self._rays.shape[0]
-        colour = self._sky.expand(n, hw, 3).clone()  # [N, HW, 3]
-        depth = torch.full((n, hw), math.inf)  # range of the visible surface, m
-        pix = self._to_raster(xy, heading, self._ground_local)
-        k = self._ground_sharp  # identical to the trilinear sample at level 0, at half the cost
-        colour[:, ground[:k]] = sample_raster(self._rgb.level(0), pix[:, :k]) / 255
-        colour[:, ground[k:]] = self._rgb.sample(pix[:, k:], self._ground_level[k:]) / 255
-        depth[:, ground] = self._ground_range
-        if self.scene.num_agents:
-            self._draw_boxes(colour, depth, xy, heading, frame)
-        fog = ((depth - FOG_START * cam.far) / ((1 - FOG_START) * cam.far)).clamp(0, 1).unsqueeze(-1)
-        colour = colour + fog * (self._sky - colour)
-        colour = torch.where((depth < cam.far).unsqueeze(-1), colour, self._sky)
-        return colour.clamp(0, 1).transpose(1, 2).reshape(n, 3, cam.height, cam.width).contiguous()
+        ego = torch.as_tensor(ego_xyyaw)
+        return front_views([self], torch.zeros(len(ego), dtype=torch.long, device=ego.device), ego, frame)
 
-    def _draw_boxes(self, colour: Tensor, depth: Tensor, xy: Tensor, heading: Tensor, frame: Tensor) -> None:
-        """Overwrite ``colour [N, HW, 3]`` and ``depth [N, HW]`` where an agent box is nearer, in place."""
-        cam, origin, hw = self.camera, self._camera_origin, self._rays.shape[0]
+    def to(self, device: torch.device | str) -> SceneRenderer:
+        """Move every tensor ``front`` and ``bev`` read to ``device``, in place; returns self."""
+        for name, value in vars(self).items():
+            if isinstance(value, Tensor):
+                setattr(self, name, value.to(device))
+        self._rgb.to(device)
+        self._semantic.to(device)
+        return self
+
+    @property
+    def device(self) -> torch.device:
+        return self._rays.device
+
+    @property
+    def _rgb_words(self) -> Tensor:
+        """The colour mip chain as one int32 word per texel ``[sum_l Hl Wl]`` (a view: bytes R, G, B, 0)."""
+        return self._rgb.flat.view(torch.int32).view(-1)
+
+    def _ground_colours(self, xy: Tensor, heading: Tensor, out: Tensor) -> None:
+        """Write the fogged colours of the pixel span [``_span[0]``, ``_span[1]``) for N poses into ``out [N, 3, R]``
+        (holes: anything), in chunks of ``_CHUNK_FRAMES`` poses (the working set stays in cache).
+
+        The trilinear mip sample of ``MipChain.sample``, fused: one rigid transform of the fixed ground points of
+        every slot (``_build_ground_taps``), one gather of four 32-bit texels per slot, bilinear weights, the
+        blend of the two levels, and the pixel's fixed fog, each blend one ``lerp``.
+        """
+        (lo, hi), rb = self._span, self._span_blend - self._span[0]
+        lx, ly = self._slot_local[0], self._slot_local[1]  # [S]
+        for start in range(0, len(xy), _CHUNK_FRAMES):
+            part = slice(start, start + _CHUNK_FRAMES)
+            cos, sin, x, y = heading[part, :1], heading[part, 1:], xy[part, :1], xy[part, 1:]  # [n, 1]
+            gx = (x + cos * lx - sin * ly) / self.resolution  # [n, S] level-0 raster pixels
+            gy = (y + sin * lx + cos * ly) / self.resolution
+            p = (torch.stack([gx, gy]) * self._slot_scale - 0.5).clamp_(min=0)
+            p = torch.minimum(p, self._slot_max, out=p)  # [2, n, S]
+            p0 = torch.minimum(p.floor(), self._slot_max0)
+            f = p - p0  # [2, n, S] bilinear weights of x and y
+            p0 = p0.int()
+            base = p0[1] * self._slot_stride + p0[0] + self._slot_offset  # [n, S] first tap
+            words = torch.index_select(self._rgb_words, 0, (base + self._slot_taps).reshape(-1))  # [4 n S]
+            v = torch.empty(3, words.numel(), device=words.device)  # channel planes: a 2-D transpose is fast
+            v.copy_(words.view(torch.uint8).view(-1, 4).T[:3])
+            v = v.view(3, 4, *base.shape)  # [3, tap, n, S]
+            both = torch.lerp(torch.lerp(v[:, 0], v[:, 1], f[0]), torch.lerp(v[:, 2], v[:, 3], f[0]), f[1])
+            colour = torch.cat([torch.lerp(both[..., :rb], both[..., hi - lo:], self._span_weight),
+                                both[..., rb: hi - lo]], -1).div_(255)  # [3, n, R]
+            colour = torch.lerp(colour, self._sky_planes[:, None, lo:hi], self._span_fog).clamp_(0, 1)
+            out[part] = colour.permute(1, 0, 2)
+
+    def _box_pairs(self, xy: Tensor, heading: Tensor, frame: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """The (frame, agent) pairs of N poses that can be seen: ``frame index [Q]``, ``table [Q, 8]`` (cos, sin
+        of the box yaw in the ego frame; the optical centre in box axes; half extents; the box centre in the ego
+        frame) and the colour of each
+        face ``[Q, 6, 3]`` (category colour, half-Lambert shade of ``LIGHT_DIR``; before fog)."""
         centre, rel, valid = self._agents_in_ego(xy, heading, frame)
         radius = self._agent_half.norm(dim=-1)  # [A] bounding sphere
-        keep = valid & ((centre - origin).norm(dim=-1) < cam.far + radius)  # beyond far: all sky anyway
-        pair_frame, pair_agent = keep.nonzero(as_tuple=True)  # [Q] (frame, agent) pairs, agent-ordered
-        if len(pair_frame) == 0:
-            return
+        keep = valid & ((centre - self._camera_origin).norm(dim=-1) < self.camera.far + radius)  # beyond: sky
+        pair_frame, pair_agent = keep.nonzero(as_tuple=True)  # [Q] frame-major, agent-ordered
         c, hd, half = centre[pair_frame, pair_agent], rel[pair_frame, pair_agent], self._agent_half[pair_agent]
-        r0, c0, n_rows, n_cols = _box_rectangles(c, hd, half, cam)  # [Q] first row, column and counts
-        area = n_rows * n_cols
-        # best[n * HW + p] packs (range bits, pair, face) so one amin picks the nearest hit and breaks
-        # ties by the lower agent index, independently of how frames are batched
-        best = torch.full((len(frame) * hw,), _NO_HIT, dtype=torch.int64)
-        chunk = torch.div(torch.cumsum(area, 0) - area, _CHUNK_TRIPLES, rounding_mode="floor")
-        for pairs in torch.split(torch.arange(len(area)), torch.unique_consecutive(chunk, return_counts=True)[1].tolist()):
-            counts = area[pairs]
-            q = pairs[torch.repeat_interleave(torch.arange(len(pairs)), counts)]
-            k = torch.arange(len(q)) - torch.repeat_interleave(torch.cumsum(counts, 0) - counts, counts)
-            p = (r0[q] + k // n_cols[q]) * cam.width + c0[q] + k % n_cols[q]  # [M] pixel of each triple
-            t, face = ray_box_intersection(origin, self._rays[p], c[q], hd[q], half[q])
-            key = (t.view(torch.int32).long() << 32) | (q << 3) | face
-            key = torch.where(torch.isfinite(t), key, torch.full_like(key, _NO_HIT))
-            best.scatter_reduce_(0, pair_frame[q] * hw + p, key, reduce="amin")
-        hit = (best != _NO_HIT).nonzero().squeeze(-1)
-        key = best[hit]
-        t = (key >> 32).to(torch.int32).view(torch.float32)
-        q, face = (key >> 3) & ((1 << 29) - 1), key & 7
-        n_idx, p_idx = hit // hw, hit % hw
-        nearer = t < depth[n_idx, p_idx]
-        q, face, n_idx, p_idx, t = q[nearer], face[nearer], n_idx[nearer], p_idx[nearer], t[nearer]
+        cos, sin = hd[:, 0], hd[:, 1]
+        o = self._camera_origin - c
+        o = torch.stack([cos * o[:, 0] + sin * o[:, 1], -sin * o[:, 0] + cos * o[:, 1], o[:, 2]], -1)
         light = torch.tensor(LIGHT_DIR, dtype=torch.float64)
-        light = (light / light.norm()).float()
-        g = self._agent_heading[pair_agent[q], frame[pair_frame[q]]]  # [M', 2] global heading of the box
+        light = (light / light.norm()).float().tolist()
+        g = self._agent_heading[pair_agent, frame[pair_frame]]  # [Q, 2] global heading of the box
         lx = g[:, 0] * light[0] + g[:, 1] * light[1]  # light in box axes
         ly = g[:, 0] * light[1] - g[:, 1] * light[0]
         n_dot_l = torch.stack([-lx, lx, -ly, ly, torch.full_like(lx, -light[2]), torch.full_like(lx, light[2])], -1)
-        n_dot_l = torch.gather(n_dot_l, 1, face[:, None])  # [M', 1]
-        shade = AMBIENT + (1 - AMBIENT) * (1 + n_dot_l) / 2
-        colour[n_idx, p_idx] = self._agent_color[pair_agent[q]] * shade
-        depth[n_idx, p_idx] = t
+        shade = AMBIENT + (1 - AMBIENT) * (1 + n_dot_l) / 2  # [Q, 6]
+        table = torch.cat([hd, o, half, c], -1)  # [Q, 11]
+        return pair_frame, table, self._agent_color[pair_agent, None] * shade[..., None]
+
 
     @torch.no_grad()
     def bev(self, ego_xyyaw: Tensor, frame: Tensor) -> Tensor:
@@ -764,13 +839,15 @@ def _box_rectangles(centres: Tensor, heading: Tensor, half: Tensor,
     the box comes within ``NEAR_CLIP * |(1, W / 2f, H / 2f)|`` of the optical centre (a frustum point at
     depth d lies within d times that norm), and such boxes get the whole image.
     """
-    off = _CORNER_SIGNS * half[:, None]  # [Q, 8, 3] box axes
+    dev = centres.device
+    edges = _BOX_EDGES.to(dev)
+    off = _CORNER_SIGNS.to(dev) * half[:, None]  # [Q, 8, 3] box axes
     cos, sin = heading[:, None, 0], heading[:, None, 1]
     corners = centres[:, None] + torch.stack([cos * off[..., 0] - sin * off[..., 1],
                                               sin * off[..., 0] + cos * off[..., 1], off[..., 2]], -1)
     depth = project_points(corners, camera)[1]  # [Q, 8]
-    a, b = corners[:, _BOX_EDGES[:, 0]], corners[:, _BOX_EDGES[:, 1]]  # [Q, 12, 3] edge ends
-    da, db = depth[:, _BOX_EDGES[:, 0]], depth[:, _BOX_EDGES[:, 1]]
+    a, b = corners[:, edges[:, 0]], corners[:, edges[:, 1]]  # [Q, 12, 3] edge ends
+    da, db = depth[:, edges[:, 0]], depth[:, edges[:, 1]]
     crosses = (da - NEAR_CLIP) * (db - NEAR_CLIP) < 0
     s = ((NEAR_CLIP - da) / torch.where(crosses, db - da, torch.ones_like(da))).unsqueeze(-1)
     points = torch.cat([corners, a + s * (b - a)], 1)  # [Q, 20, 3]
@@ -778,16 +855,122 @@ def _box_rectangles(centres: Tensor, heading: Tensor, half: Tensor,
     uv = project_points(torch.where(use.unsqueeze(-1), points, centres.new_tensor([1e6, 0.0, 0.0])), camera)[0]
     lo = torch.where(use.unsqueeze(-1), uv, math.inf).amin(1)  # [Q, 2] (u, v); inf: nothing in front
     hi = torch.where(use.unsqueeze(-1), uv, -math.inf).amax(1)
-    rel = torch.tensor([camera.mount_x, 0.0, camera.mount_z]) - centres  # optical centre, box axes
+    rel = torch.tensor([camera.mount_x, 0.0, camera.mount_z], device=dev) - centres  # optical centre, box axes
     local = torch.stack([cos[:, 0] * rel[:, 0] + sin[:, 0] * rel[:, 1], -sin[:, 0] * rel[:, 0] + cos[:, 0] * rel[:, 1],
                          rel[:, 2]], -1)
     gap = (local.abs() - half).clamp(min=0).norm(dim=-1, keepdim=True)  # [Q, 1] distance to the box
     reach = NEAR_CLIP * math.sqrt(1 + (camera.width / (2 * camera.focal)) ** 2
                                   + (camera.height / (2 * camera.focal)) ** 2)
     lo, hi = torch.where(gap < reach, -math.inf, lo), torch.where(gap < reach, math.inf, hi)
-    size = torch.tensor([camera.width, camera.height])
+    size = torch.tensor([camera.width, camera.height], device=dev)
     # pixel i (centre i + 0.5) is in when lo - 1 <= i + 0.5 <= hi + 1
     first = torch.minimum((lo - 1.5).clamp(-1, 1 << 20).ceil().long().clamp(min=0), size)
     stop = torch.minimum((hi + 0.5).clamp(-1, 1 << 20).floor().long() + 1, size)
     count = (stop - first).clamp(min=0)
     return first[:, 1], first[:, 0], count[:, 1], count[:, 0]
+
+
+@torch.no_grad()
+def front_views(renderers: Sequence[SceneRenderer], scene_index: Tensor, ego_xyyaw: Tensor, frame: Tensor) -> Tensor:
+    """Front-view images ``[N, 3, H, W]`` float32 of N poses in several scenes at once (Sec. 4.2 sequences I).
+
+    ``renderers`` share one ``CameraConfig`` and device; ``scene_index [N]`` long picks each image's renderer,
+    ``ego_xyyaw [N, 3]`` and ``frame [N]`` are as in ``SceneRenderer.front``. The ground is flat, so each ground
+    pixel has a fixed ego-frame ground point, footprint and mip level: the ground of every image of a scene is
+    one rigid transform of those points and one gather (``SceneRenderer._ground_colours``). The boxes of all
+    images of all scenes are then ray-cast in one pass over the pixels of their projected rectangles
+    (``_draw_boxes``). The arithmetic is the reference renderer's (``roxdrive.render_reference``), so the images
+    agree with it to float32 rounding.
+    """
+    first = renderers[0]
+    cam, device = first.camera, first.device
+    for r in renderers[1:]:
+        if r.camera != cam or r.device != device:
+            raise ValueError(f"front_views: every renderer needs the same camera and device; {r.scene.scene_id} has "
+                             f"{r.camera} on {r.device}, {first.scene.scene_id} has {cam} on {device}")
+    scene_index = torch.as_tensor(scene_index, device=device).long()
+    ego, frame = torch.as_tensor(ego_xyyaw, device=device), torch.as_tensor(frame, device=device)
+    n, hw = len(scene_index), cam.height * cam.width
+    if scene_index.shape != (ego.shape[0],) or (n and not 0 <= int(scene_index.min()) <= int(scene_index.max())
+                                                    < len(renderers)):
+        raise ValueError(f"scene_index must have shape [{ego.shape[0]}] with values in [0, {len(renderers)}), "
+                         f"got {list(scene_index.shape)}")
+    (lo, hi), holes = first._span, first._span_holes
+    out = torch.empty(n, 3, hw, device=device)
+    out[..., :lo], out[..., hi:] = first._sky_planes[:, :lo], first._sky_planes[:, hi:]
+    ground = out[..., lo:hi]  # [N, 3, R] view
+    pairs = []
+    for b in torch.unique(scene_index).tolist():
+        idx = (scene_index == b).nonzero().squeeze(1)
+        r = renderers[b]
+        xy, heading, f = r._check_inputs(ego[idx], frame[idx])
+        if len(idx) == n:
+            r._ground_colours(xy, heading, ground)
+        else:
+            part = torch.empty(len(idx), *ground.shape[1:], device=device)
+            r._ground_colours(xy, heading, part)
+            ground[idx] = part
+        if r.scene.num_agents:
+            pair_frame, table, colour = r._box_pairs(xy, heading, f)
+            pairs.append((idx[pair_frame], table, colour))
+    out[..., holes] = first._sky_planes[:, holes]
+    if pairs:
+        _draw_boxes(first, out, *(torch.cat(x) for x in zip(*pairs, strict=True)))
+    return out.view(n, 3, cam.height, cam.width)
+
+
+def _draw_boxes(r: SceneRenderer, out: Tensor, pair_frame: Tensor, table: Tensor, face_colour: Tensor) -> None:
+    """Overwrite ``out [N, 3, HW]``, in place, with the fogged colour of the nearest box hit wherever one is nearer
+    than the ground and ``far`` (``_box_limit``), for the pairs ``SceneRenderer._box_pairs`` returns.
+
+    The pixels of each pair's rectangle (``_box_rectangles``) are ray-cast by the slab method of
+    ``ray_box_intersection`` (rays rotated into box axes; entry = the largest near-plane distance, a hit when it
+    is positive and below the smallest far-plane distance) in chunks of about ``_CHUNK_BOX_TRIPLES`` (pair,
+    pixel) triples. ``best[n HW + p]`` packs (range bits, pair, face), so one amin picks the nearest hit and
+    breaks ties by the lower agent index, whatever the batch.
+    """
+    cam, hw, device = r.camera, r.camera.height * r.camera.width, out.device
+    if len(pair_frame) == 0:
+        return
+    r0, c0, n_rows, n_cols = _box_rectangles(table[:, 8:11], table[:, :2], table[:, 5:8], cam)  # [Q]
+    area = n_rows * n_cols
+    first = torch.cumsum(area, 0) - area  # [Q] first triple of each pair
+    ints = torch.stack([first, r0 * cam.width + c0, cam.width - n_cols, pair_frame * hw], -1)  # [Q, 4]
+    floats = torch.cat([table[:, :8], 1 / n_cols.clamp(min=1).float()[:, None]], -1)  # [Q, 9]
+    pixels = torch.cat([r._rays, r._box_limit[:, None]], -1)  # [HW, 4] ray, range limit
+    tiny = torch.finfo(torch.float32).tiny ** 0.5
+    best = torch.full((out.shape[0] * hw,), _NO_HIT, dtype=torch.int64, device=device)
+    chunk = torch.div(first, _CHUNK_BOX_TRIPLES, rounding_mode="floor")
+    bounds = torch.unique_consecutive(chunk, return_counts=True)[1].cumsum(0).tolist()
+    for lo, hi in zip([0, *bounds[:-1]], bounds, strict=True):
+        q = torch.repeat_interleave(area[lo:hi]) + lo  # [M] pair of each triple
+        pi, pf = torch.index_select(ints, 0, q), torch.index_select(floats, 0, q)  # [M, 4], [M, 9]
+        k = torch.arange(int(first[lo]), int(first[lo]) + len(q), device=device) - pi[:, 0]  # triple in its pair
+        row = ((k + 0.5) * pf[:, 8]).long()  # k // n_cols (exact: k < 2^24)
+        p = pi[:, 1] + k + row * pi[:, 2]  # [M] pixel
+        ray = torch.index_select(pixels, 0, p)  # [M, 4]
+        cos, sin, rx, ry = pf[:, 0], pf[:, 1], ray[:, 0], ray[:, 1]
+        enter, leave, face = None, None, None
+        for axis, d in enumerate((cos * rx + sin * ry, cos * ry - sin * rx, ray[:, 2])):
+            d = torch.where(d.abs() < tiny, tiny, d)  # parallel rays: planes at +-huge t
+            inv, o, half = 1 / d, pf[:, 2 + axis], pf[:, 5 + axis]
+            signed = torch.copysign(half, d)  # the plane entered is at -signed
+            near, far = -(signed + o) * inv, (signed - o) * inv
+            axis_face = 2 * axis + (d < 0).long()
+            if enter is None:
+                enter, leave, face = near, far, axis_face
+            else:
+                face = torch.where(near > enter, axis_face, face)
+                enter, leave = torch.maximum(enter, near), torch.minimum(leave, far)
+        seen = (enter <= leave) & (enter > 0) & (enter < ray[:, 3])
+        key = (enter.view(torch.int32).long() << 32) | (q << 3) | face
+        best.scatter_reduce_(0, pi[:, 3] + p, torch.where(seen, key, _NO_HIT), reduce="amin")
+    pixel = (best != _NO_HIT).nonzero().squeeze(1)  # [H] flat (image, pixel) of every box pixel
+    key = torch.index_select(best, 0, pixel)
+    t = (key >> 32).to(torch.int32).view(torch.float32)
+    slot = ((key >> 3) & ((1 << 29) - 1)) * 6 + (key & 7)  # pair * 6 + face
+    colour = torch.index_select(face_colour.reshape(-1, 3), 0, slot)
+    fog = ((t - FOG_START * cam.far) / ((1 - FOG_START) * cam.far)).clamp(0, 1).unsqueeze(-1)
+    colour = torch.lerp(colour, torch.index_select(r._sky, 0, pixel % hw), fog)
+    flat = (pixel + 2 * hw * (pixel // hw))[:, None] + torch.arange(3, device=device) * hw  # [H, 3] in out
+    out.view(-1).index_copy_(0, flat.reshape(-1), colour.clamp_(0, 1).reshape(-1))
