@@ -1,21 +1,25 @@
-"""Throughput of ``roxdrive.render.SceneRenderer`` on a 20 s, 12 Hz scene with 30 agents.
+"""Throughput of ``roxdrive.render.SceneRenderer`` on a 20 s, 12 Hz scene with 30 agents, fused vs reference.
 
 Builds a gently curving two-lane road (drivable ring, boundaries, divider) with the ego driving its
 right lane at 12 m/s, 24 vehicles and 6 pedestrians/cyclists moving along it, then times the
 construction of a ``SceneRenderer`` and ``front()`` / ``bev()`` at the default configs in batches of
-48 frames over the whole scene. ``--root DIR`` times the first ``--scenes`` train scenes of a dataset
-instead. Run: ``python benchmarks/bench_render.py [--threads 1] [--root data/synthetic --scenes 4]``.
+48 frames over the whole scene, with the unfused reference front view (``roxdrive.render_reference``)
+timed alternately in the same run, at each ``--threads`` count, and checks that the two agree.
+``--root DIR`` times the first ``--scenes`` train scenes of a dataset instead.
+Run: ``python benchmarks/bench_render.py [--threads 1 2] [--root data/synthetic --scenes 4]``.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import time
 
 import numpy as np
 import torch
 
 from roxdrive.render import BEVConfig, CameraConfig, SceneRenderer
+from roxdrive.render_reference import reference_front
 from roxdrive.scenes import Polylines, Scene, SceneIndex
 
 
@@ -68,8 +72,12 @@ def bench_scene(seconds: float = 20.0, rate: float = 12.0, num_agents: int = 30,
                  agent_keyframe=valid.copy(), map=road_map)
 
 
-def time_renderer(scene: Scene, batch: int) -> dict[str, float]:
-    """Wall and CPU seconds of ``SceneRenderer(scene)`` and of ``front`` / ``bev`` over every frame."""
+RENDERS = ("front", "reference front", "bev")
+
+
+def time_renderer(scene: Scene, batch: int, repeats: int) -> dict[str, float]:
+    """Wall and CPU seconds of ``SceneRenderer(scene)`` and of each of ``RENDERS`` over every frame (the best of
+    ``repeats`` passes, the renders alternating so that a busy machine slows them alike)."""
     out = {}
     start, cpu = time.perf_counter(), time.process_time()
     renderer = SceneRenderer(scene)
@@ -77,46 +85,62 @@ def time_renderer(scene: Scene, batch: int) -> dict[str, float]:
     out["raster_mib"] = renderer.raster_nbytes / 2**20
     ego = torch.from_numpy(scene.ego_xyyaw())
     frames = torch.arange(scene.num_frames)
-    for name in ("front", "bev"):
-        render = getattr(renderer, name)
+    renders = dict(zip(RENDERS, (renderer.front, lambda e, f: reference_front(renderer, e, f), renderer.bev),
+                       strict=True))
+    diff = (renders["front"](ego, frames) - renders["reference front"](ego, frames)).abs()
+    out["max_diff"], out["flipped"] = diff.max().item(), (diff.amax(1) > 1e-5).float().mean().item()
+    for name, render in renders.items():
         render(ego[:batch], frames[:batch])  # warm-up
-        start, cpu = time.perf_counter(), time.process_time()
-        for lo in range(0, scene.num_frames, batch):
-            render(ego[lo : lo + batch], frames[lo : lo + batch])
-        out[name], out[f"{name}_cpu"] = time.perf_counter() - start, time.process_time() - cpu
+        out[name], out[f"{name}_cpu"] = math.inf, math.inf
+    for _ in range(repeats):
+        for name, render in renders.items():
+            start, cpu = time.perf_counter(), time.process_time()
+            for lo in range(0, scene.num_frames, batch):
+                render(ego[lo : lo + batch], frames[lo : lo + batch])
+            out[name] = min(out[name], time.perf_counter() - start)
+            out[f"{name}_cpu"] = min(out[f"{name}_cpu"], time.process_time() - cpu)
     return out
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1, as in a DataLoader "
-                        "worker; on a shared machine 2 threads can be many times slower)")
+    parser.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch intra-op thread counts to "
+                        "time (default 1 2: a DataLoader worker / the GRPO main process, and a 2-core machine)")
     parser.add_argument("--batch", type=int, default=48, help="frames per render call (default 48)")
+    parser.add_argument("--repeats", type=int, default=3, help="timed passes per render (the best is kept)")
     parser.add_argument("--root", default=None, help="time the first --scenes train scenes of this dataset "
                         "(e.g. data/synthetic) instead of the built-in 30-agent curved-road scene")
     parser.add_argument("--scenes", type=int, default=4)
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
     if args.root:
         index = SceneIndex(args.root)
         scenes = [index.read(e) for e in index.split("train")[: args.scenes]]
     else:
         scenes = [bench_scene()]
-    totals: dict[str, float] = {}
-    for scene in scenes:
-        t = time_renderer(scene, args.batch)
-        for key, value in t.items():
-            totals[key] = totals.get(key, 0.0) + value
-        print(f"{scene.scene_id}: {scene.num_frames} frames, {scene.num_agents} agents; rasters "
-              f"{t['raster_mib']:.1f} MiB with mip-maps; SceneRenderer construction {t['build'] * 1e3:.0f} ms wall, "
-              f"{t['build_cpu'] * 1e3:.0f} ms CPU")
     frames = sum(scene.num_frames for scene in scenes)
     camera, bev = CameraConfig(), BEVConfig()  # the defaults SceneRenderer uses
-    for name, shape in (("front", f"3x{camera.height}x{camera.width}"), ("bev", f"6x{bev.size}x{bev.size}")):
-        # CPU time (all threads) is the figure to trust on a shared machine, where wall time waits
-        print(f"{name}: {frames / totals[name]:7.1f} frames/s wall, {totals[name + '_cpu'] / frames * 1e3:5.2f} "
-              f"CPU-ms/frame (batches of {args.batch}, output {shape}, {args.threads} threads, "
-              f"{len(scenes)} scene(s), {frames} frames)")
+    shapes = {"front": f"3x{camera.height}x{camera.width}", "reference front": f"3x{camera.height}x{camera.width}",
+              "bev": f"6x{bev.size}x{bev.size}"}
+    for threads in args.threads:
+        torch.set_num_threads(threads)
+        totals: dict[str, float] = {}
+        for scene in scenes:
+            t = time_renderer(scene, args.batch, args.repeats)
+            for key, value in t.items():
+                totals[key] = max(totals.get(key, 0.0), value) if key in ("max_diff", "flipped") else (
+                    totals.get(key, 0.0) + value)
+            print(f"{scene.scene_id}: {scene.num_frames} frames, {scene.num_agents} agents; rasters "
+                  f"{t['raster_mib']:.1f} MiB with mip-maps; SceneRenderer construction {t['build'] * 1e3:.0f} ms "
+                  f"wall, {t['build_cpu'] * 1e3:.0f} ms CPU")
+        print(f"{threads} thread(s), batches of {args.batch}, {len(scenes)} scene(s), {frames} frames; fused vs "
+              f"reference front: max |diff| {totals['max_diff']:.1e}, pixels differing > 1e-5: "
+              f"{100 * totals['flipped']:.3f} %")
+        for name in RENDERS:
+            # CPU time (all threads) is the figure to trust on a shared machine, where wall time waits
+            print(f"  {name:16s} {frames / totals[name]:7.1f} frames/s wall, {totals[name + '_cpu'] / frames * 1e3:5.2f} "
+                  f"CPU-ms/frame (output {shapes[name]})")
+        print(f"  front speed-up over the reference: {totals['reference front'] / totals['front']:.2f}x wall, "
+              f"{totals['reference front_cpu'] / totals['front_cpu']:.2f}x CPU")
 
 
 if __name__ == "__main__":

@@ -8,14 +8,17 @@ import pytest
 import torch
 from closed_loop_scenes import SPEED, TINY_CAMERA, straight_scene
 
-from roxdrive.geometry import ego_to_global_xyyaw
+from datamodules.driving import ego_speed_accel
+from roxdrive.geometry import ego_to_global_xyyaw, global_to_ego_xyyaw
 from roxdrive.render import SceneRenderer
 from roxdrive.world_model import (
+    ERROR_KINDS,
     FAITHFUL,
     EmbeddedWorldModel,
     WorldModel,
     compose_se2_steps,
     distort_trajectory,
+    log_speed_accel,
     observation,
     observes_generated,
     resample_poses,
@@ -251,3 +254,65 @@ def test_documented_adapter_resamples_absolute_poses(scene):
     # 12 Hz frame i (i / 12 s) shows the nearest native frame round(5 i / 12); 0 is the current frame
     assert result.frames[0, :, 0, 0, 0, 0].tolist() == [0, 1, 1, 2, 2, 2, 3, 3, 4, 4, 5, 5]
     assert result.is_valid.all() and s.history.shape[-2:] == (4, 4)
+
+
+def test_batched_distortions_equal_one_trajectory_at_a_time():
+    gen = torch.Generator().manual_seed(3)
+    c = torch.cumsum(torch.rand(5, 10, 3, generator=gen, dtype=torch.float64) * 0.4, dim=1)  # (5, N + 1, 3)
+    magnitude = torch.tensor([0.0, 0.3, 1.7, 4.0, 9.0], dtype=torch.float64)
+    for kind in ERROR_KINDS:
+        batch = distort_trajectory(c, kind, magnitude, 12.0)
+        for i in range(5):
+            assert torch.allclose(batch[i], distort_trajectory(c[i], kind, float(magnitude[i]), 12.0), atol=1e-12)
+
+
+def test_log_speed_accel_equals_the_datamodule_formula():
+    gen = torch.Generator().manual_seed(4)
+    recent = torch.cumsum(torch.rand(7, 3, 3, generator=gen, dtype=torch.float64), dim=1)  # (S, 3, 3)
+    v, a = log_speed_accel(recent, 12.0)
+    for s in range(7):
+        assert (v[s].item(), a[s].item()) == pytest.approx(ego_speed_accel(recent[s].numpy(), 2, 12.0), abs=1e-9)
+
+
+def shown_one_at_a_time(wm: EmbeddedWorldModel, sessions, s: int, commanded: torch.Tensor) -> torch.Tensor:
+    """Session s's shown poses by the per-session rule (independent of ``shown_poses_of``'s batching)."""
+    kind = int(sessions.state["error_kind"][s])
+    if kind == FAITHFUL:
+        return commanded
+    start = sessions.start_xyyaw[s]
+    local = global_to_ego_xyyaw(torch.cat([start[None], sessions.executed[s], commanded]), start)
+    shown = distort_trajectory(local, wm.error_kinds[kind], float(sessions.state["error_magnitude"][s]), 12.0)
+    return ego_to_global_xyyaw(shown[-len(commanded):], start)
+
+
+def test_one_step_renders_every_scene_and_session_like_its_own_renderer(scene):
+    """Two scenes, faithful and unfaithful sessions of every kind, two steps: each session's frames are its
+    scene's renderer at its shown poses, all drawn in one ``front_views`` call per step."""
+    other = straight_scene("other", car_x=12.0)
+    wm = model(unfaithful_prob=0.7, seed=11)
+    s = wm.reset([scene, other], torch.tensor([10, 14]), group_size=6)
+    assert {int(k) for k in s.state["error_kind"]} - {FAITHFUL} and (s.state["error_kind"] == FAITHFUL).any()
+    renderers = [SceneRenderer(x, TINY_CAMERA) for x in (scene, other)]
+    actions = torch.cat([curve_action(6), straight_action(6)])
+    for _ in range(2):
+        result = wm.step(s, actions)
+        frames = s.frame[:, None] + 1 + torch.arange(CHUNK)
+        for i in range(len(s)):
+            shown = shown_one_at_a_time(wm, s, i, result.executed[i])
+            expect = renderers[int(s.scene_index[i])].front(shown, frames[i])
+            assert torch.allclose(result.frames[i, :, 0], expect, atol=1e-5)
+        s = result.sessions
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_embedded_world_model_on_cuda_keeps_every_tensor_there(scene):
+    cpu, gpu = model(unfaithful_prob=0.5, seed=2), model(unfaithful_prob=0.5, seed=2, device="cuda")
+    a, b = cpu.reset([scene], torch.tensor([10]), 4), gpu.reset([scene], torch.tensor([10]), 4)
+    for _ in range(2):
+        ra, rb = cpu.step(a, straight_action(4)), gpu.step(b, straight_action(4))
+        a, b = ra.sessions, rb.sessions
+        tensors = [v for v in vars(b).values() if isinstance(v, torch.Tensor)] + list(b.state.values())
+        assert all(t.device.type == "cuda" for t in tensors) and rb.frames.device.type == "cuda"
+        flipped = ((rb.frames.cpu() - ra.frames).abs().amax(-3) > 1e-5).float().mean().item()
+        assert flipped <= 1e-3  # grazing box-edge pixels may flip with the device's float rounding
+        assert torch.allclose(b.speed.cpu(), a.speed) and torch.allclose(b.executed.cpu(), a.executed, atol=1e-9)

@@ -44,7 +44,7 @@ from roxdrive.geometry import (
     wrap_angle,
     yaw_to_matrix,
 )
-from roxdrive.render import CameraConfig, SceneRenderer
+from roxdrive.render import CameraConfig, SceneRenderer, front_views
 from roxdrive.scenes import Scene
 
 log = logging.getLogger(__name__)
@@ -121,8 +121,11 @@ class Sessions:
 
     def command(self) -> Tensor:
         """``[S]`` long driving command of the log at each session's current frame (clamped to the last)."""
-        return torch.tensor([int(self.scenes[int(b)].command[min(int(f), self.scenes[int(b)].num_frames - 1)])
-                             for b, f in zip(self.scene_index, self.frame, strict=True)], dtype=torch.long)
+        device = self.frame.device
+        logs = [torch.as_tensor(np.asarray(scene.command), dtype=torch.long) for scene in self.scenes]
+        table = torch.nn.utils.rnn.pad_sequence(logs, batch_first=True).to(device)  # (B, T_max)
+        last = torch.tensor([len(log) - 1 for log in logs], device=device)[self.scene_index]
+        return table[self.scene_index, torch.minimum(self.frame, last)]
 
     def scorer_speed(self) -> Tensor:
         """``[S]`` float64 speed magnitude (m/s) of the last frame step, the comfort term's v_0."""
@@ -210,12 +213,13 @@ def compose_se2_steps(start: Tensor, steps: Tensor) -> Tensor:
     return ego_to_global_xyyaw(torch.cat([positions, headings.unsqueeze(-1)], dim=-1), start)
 
 
-def distort_trajectory(commanded: Tensor, kind: str, magnitude: float, frame_rate: float) -> Tensor:
-    """The poses a world model with an action-following error shows for a commanded trajectory.
+def distort_trajectory(commanded: Tensor, kind: str, magnitude: float | Tensor, frame_rate: float) -> Tensor:
+    """The poses a world model with an action-following error shows for commanded trajectories.
 
-    ``commanded [N + 1, 3]`` planar poses (any common frame, m / rad) at ``frame_rate`` Hz, the rollout's start
-    pose first. Returns the shown poses ``[N, 3]`` of frames 1..N (same frame), built by composing per-frame
-    relative motions (dx, dy, dtheta) in the moving pose's frame, never by interpolating deltas:
+    ``commanded [..., N + 1, 3]`` planar poses (any common frame, m / rad) at ``frame_rate`` Hz, the rollout's
+    start pose first; ``magnitude`` a float or a tensor ``[...]`` (one per trajectory). Returns the shown poses
+    ``[..., N, 3]`` of frames 1..N (same frame), built by composing per-frame relative motions (dx, dy,
+    dtheta) in the moving pose's frame, never by interpolating deltas:
 
     * ``heading_drift``: dtheta += magnitude (rad/s) / frame_rate (the heading error accumulates);
     * ``speed_scale``: (dx, dy) *= magnitude (the shown path is the commanded one scaled by ``magnitude``
@@ -224,22 +228,25 @@ def distort_trajectory(commanded: Tensor, kind: str, magnitude: float, frame_rat
     * ``lag``: frame t shows the commanded pose of frame max(t - magnitude, 0);
     * ``freeze``: frame t shows the commanded pose of frame min(t, magnitude) (the video stops moving).
     """
-    if commanded.dim() != 2 or commanded.shape[-1] != 3 or commanded.shape[0] < 2:
-        raise ValueError(f"commanded must have shape [N + 1 >= 2, 3], got {tuple(commanded.shape)}")
+    if commanded.dim() < 2 or commanded.shape[-1] != 3 or commanded.shape[-2] < 2:
+        raise ValueError(f"commanded must have shape [..., N + 1 >= 2, 3], got {tuple(commanded.shape)}")
+    batch = commanded.shape[:-2]
+    m = torch.as_tensor(magnitude, dtype=commanded.dtype, device=commanded.device).expand(batch)[..., None]
     if kind in ("lag", "freeze"):
-        t = torch.arange(1, commanded.shape[0], device=commanded.device)
-        src = (t - int(magnitude)).clamp(min=0) if kind == "lag" else t.clamp(max=int(magnitude))
-        return commanded[src]
-    steps = se2_tokens_from_xyyaw(commanded)  # (N, 3)
+        t = torch.arange(1, commanded.shape[-2], device=commanded.device)
+        src = (t - m.long()).clamp(min=0) if kind == "lag" else torch.minimum(t, m.long())  # (..., N)
+        return torch.gather(commanded, -2, src[..., None].expand(*src.shape, 3))
+    steps = se2_tokens_from_xyyaw(commanded)  # (..., N, 3)
+    zero, one = torch.zeros_like(m), torch.ones_like(m)
     if kind == "heading_drift":
-        steps = steps + steps.new_tensor([0.0, 0.0, magnitude / frame_rate])
+        steps = steps + torch.stack([zero, zero, m / frame_rate], -1)
     elif kind == "speed_scale":
-        steps = steps * steps.new_tensor([magnitude, magnitude, 1.0])
+        steps = steps * torch.stack([m, m, one], -1)
     elif kind == "lateral_drift":
-        steps = steps + steps.new_tensor([0.0, magnitude / frame_rate, 0.0])
+        steps = steps + torch.stack([zero, m / frame_rate, zero], -1)
     else:
         raise ValueError(f"kind={kind!r}: choose one of {ERROR_KINDS}")
-    return compose_se2_steps(commanded[0], steps)
+    return compose_se2_steps(commanded[..., 0, :], steps)
 
 
 def resample_poses(poses: Tensor, times: Tensor, new_times: Tensor) -> Tensor:
@@ -265,15 +272,26 @@ def resample_poses(poses: Tensor, times: Tensor, new_times: Tensor) -> Tensor:
     return torch.cat([xy, yaw.unsqueeze(-1)], dim=-1)
 
 
+def log_speed_accel(recent: Tensor, rate: float) -> tuple[Tensor, Tensor]:
+    """Longitudinal speed (m/s) and acceleration (m/s^2) ``[...]`` at the last of three poses ``recent [..., 3, 3]``
+    (frames now-2, now-1, now; global x, y, yaw) by backward differences, as the DataModule computes them from a
+    log (``datamodules.driving.ego_speed_accel``): v_k = ((x_k - x_{k-1}) cos yaw_k + (y_k - y_{k-1}) sin yaw_k)
+    * rate, a = (v_now - v_{now-1}) * rate."""
+    d = recent[..., 1:, :2] - recent[..., :-1, :2]  # (..., 2, 2) steps into now-1 and now
+    yaw = recent[..., 1:, 2]
+    v = (d[..., 0] * torch.cos(yaw) + d[..., 1] * torch.sin(yaw)) * rate  # (..., 2) v_{now-1}, v_now
+    return v[..., 1], (v[..., 1] - v[..., 0]) * rate
+
+
 # ---------------------------------------------------------------------------------- base world model
 class SessionWorldModel:
     """The ``WorldModel`` protocol's bookkeeping, shared by every world model; subclasses implement
     ``observe`` and ``generate``.
 
     ``step`` executes the first ``chunk_frames`` points of each live session's action (ego frame -> global, the
-    commanded poses), asks ``generate`` for the frames of each scene's live sessions at once, and updates the
-    context. Failure isolation: if ``generate`` raises for a scene's group, each session of the group is retried
-    alone; a session whose own call raises, or whose frames have a wrong shape or are not finite, is marked
+    commanded poses), asks ``generate`` once for the frames of every live session of every scene, and updates the
+    context (every tensor on the sessions' device, the one ``observe`` returned at reset). Failure isolation: if
+    that call raises, each session is retried alone; a session whose own call raises, or whose frames have a wrong shape or are not finite, is marked
     ``is_session_failed`` for the rest of its rollout (a ``logging`` warning names the scene and the reason),
     does not advance, and the other sessions go on.
 
@@ -314,7 +332,7 @@ class SessionWorldModel:
         return {}
 
     def generate(self, sessions: Sessions, index: Tensor, commanded: Tensor, frames: Tensor) -> Tensor:
-        """Frames ``[len(index), chunk, C, 3, H, W]`` of the next chunk for sessions ``index`` (all of one scene).
+        """Frames ``[len(index), chunk, C, 3, H, W]`` of the next chunk for sessions ``index`` (of any scenes).
 
         ``commanded [len(index), chunk, 3]`` global ego poses to execute; ``frames [len(index), chunk]`` long,
         their scene frames (clamped to the scene's last frame).
@@ -346,21 +364,24 @@ class SessionWorldModel:
             v, a = ego_speed_accel(xyyaw, t, scene.frame_rate)
             speed.append(v)
             accel.append(a)
-        rep = lambda x: x.repeat_interleave(G, dim=0)  # noqa: E731  (B, ...) -> (S, ...) scene-major
-        history = rep(torch.stack(history).float())  # (S, T_ctx, C, 3, H, W)
-        recent = rep(torch.stack(recent).double())  # (S, 3, 3)
+        history = torch.stack(history).float()  # (B, T_ctx, C, 3, H, W), on the device observe chose
+        device = history.device
+        rep = lambda x: x.to(device).repeat_interleave(G, dim=0)  # noqa: E731  (B, ...) -> (S, ...) scene-major
+        history, recent = rep(history), rep(torch.stack(recent).double())  # (S, T_ctx, C, 3, H, W), (S, 3, 3)
         S = B * G
         sessions = Sessions(
             scenes=list(scenes), group_size=G, scene_index=rep(torch.arange(B)), start_frame=rep(start_frames),
             start_xyyaw=recent[:, 2].clone(), frame=rep(start_frames), ego_xyyaw=recent[:, 2].clone(),
             recent_xyyaw=recent, speed=rep(torch.tensor(speed, dtype=torch.float32)),
             acceleration=rep(torch.tensor(accel, dtype=torch.float32)), history=history,
-            history_is_generated=torch.zeros(S, self.context_frames, dtype=torch.bool),
-            front_video=history[:, -1:, self.front_camera].clone(), executed=torch.zeros(S, 0, 3, dtype=torch.float64),
-            steps_taken=torch.zeros(S, dtype=torch.long), is_active=torch.ones(S, dtype=torch.bool),
-            is_session_failed=torch.zeros(S, dtype=torch.bool), failure_reason=[None] * S,
-            consumed_generated=torch.zeros(S, dtype=torch.bool))
-        sessions.state = self.init_state(sessions)
+            history_is_generated=torch.zeros(S, self.context_frames, dtype=torch.bool, device=device),
+            front_video=history[:, -1:, self.front_camera].clone(),
+            executed=torch.zeros(S, 0, 3, dtype=torch.float64, device=device),
+            steps_taken=torch.zeros(S, dtype=torch.long, device=device),
+            is_active=torch.ones(S, dtype=torch.bool, device=device),
+            is_session_failed=torch.zeros(S, dtype=torch.bool, device=device), failure_reason=[None] * S,
+            consumed_generated=torch.zeros(S, dtype=torch.bool, device=device))
+        sessions.state = {name: value.to(device) for name, value in self.init_state(sessions).items()}
         return sessions
 
     def _check_frames(self, out: Tensor, n: int, like: Tensor) -> str | None:
@@ -382,7 +403,7 @@ class SessionWorldModel:
             problem = f"{type(err).__name__}: {err}"
         if problem is None:
             return out.float(), []
-        result = torch.zeros(len(index), self.chunk_frames, *like.shape[2:])
+        result = torch.zeros(len(index), self.chunk_frames, *like.shape[2:], device=like.device)
         failures = []
         for j, s in enumerate(index.tolist()):
             try:
@@ -406,7 +427,8 @@ class SessionWorldModel:
         if actions.dim() != 3 or actions.shape[0] != S or actions.shape[-1] != 3 or actions.shape[1] < chunk:
             raise ValueError(f"actions must have shape [S={S}, n >= chunk_frames={chunk}, 3], "
                              f"got {tuple(actions.shape)}")
-        actions = actions.detach().to("cpu", torch.float64)
+        device = sessions.history.device
+        actions = actions.detach().to(device, torch.float64)
         failed = sessions.is_session_failed.clone()
         reasons = list(sessions.failure_reason)
 
@@ -419,17 +441,17 @@ class SessionWorldModel:
             fail(int(s), "the action contains NaN or inf")
         live = sessions.is_active & ~failed
         commanded = ego_to_global_xyyaw(actions[:, :chunk], sessions.ego_xyyaw)  # (S, chunk, 3) global
-        frames = sessions.frame[:, None] + 1 + torch.arange(chunk)  # (S, chunk) scene frames
-        last = torch.tensor([sessions.scenes[int(b)].num_frames - 1 for b in sessions.scene_index])
+        frames = sessions.frame[:, None] + 1 + torch.arange(chunk, device=device)  # (S, chunk) scene frames
+        last = torch.tensor([scene.num_frames - 1 for scene in sessions.scenes], device=device)[sessions.scene_index]
         frames_clamped = torch.minimum(frames, last[:, None])
-        out = torch.zeros(S, chunk, *sessions.history.shape[2:])
-        for b in torch.unique(sessions.scene_index[live]).tolist():
-            index = torch.nonzero(live & (sessions.scene_index == b)).flatten()
+        index = torch.nonzero(live).flatten()
+        out = torch.zeros(S, chunk, *sessions.history.shape[2:], device=device)
+        if len(index):
             out[index], failures = self._generate_isolated(sessions, index, commanded[index], frames_clamped[index])
             for s, reason in failures:
                 fail(s, reason)
         ok = sessions.is_active & ~failed  # (S,) advanced this step
-        return StepResult(frames=out * ok[:, None, None, None, None, None],
+        return StepResult(frames=out,  # zeros where not ``ok``: those rows were never generated
                           executed=torch.where(ok[:, None, None], commanded, torch.nan), is_valid=ok,
                           sessions=self._advance(sessions, commanded, out, ok, failed, reasons))
 
@@ -439,19 +461,21 @@ class SessionWorldModel:
         keep = ok[:, None, None]
         path = torch.cat([sessions.recent_xyyaw, commanded], dim=1)  # (S, 3 + chunk, 3)
         recent = torch.where(keep, path[:, -3:], sessions.recent_xyyaw)
-        speed, accel = sessions.speed.clone(), sessions.acceleration.clone()
-        for s in torch.nonzero(ok).flatten().tolist():
-            speed[s], accel[s] = ego_speed_accel(recent[s].numpy(), 2, self.frame_rate)
+        v, a = log_speed_accel(recent, self.frame_rate)
+        speed = torch.where(ok, v.float(), sessions.speed)
+        accel = torch.where(ok, a.float(), sessions.acceleration)
         mask = ok[:, None, None, None, None, None]
-        history = torch.where(mask, torch.cat([sessions.history, out], dim=1)[:, -self.context_frames:],
-                              sessions.history)
+        T = self.context_frames
+        history = out[:, -T:] if out.shape[1] >= T else torch.cat([sessions.history[:, out.shape[1]:], out], dim=1)
+        if not bool(ok.all()):
+            history = torch.where(mask, history, sessions.history)
         is_generated = torch.cat([sessions.history_is_generated, torch.ones_like(out[:, :, 0, 0, 0, 0], dtype=torch.bool)],
                                  dim=1)[:, -self.context_frames:]
         return replace(
             sessions, frame=sessions.frame + self.chunk_frames * ok, ego_xyyaw=recent[:, 2].clone(),
             recent_xyyaw=recent, speed=speed, acceleration=accel, history=history,
             history_is_generated=torch.where(ok[:, None], is_generated, sessions.history_is_generated),
-            front_video=torch.cat([sessions.front_video, out[:, :, self.front_camera] * mask[:, 0]], dim=1),
+            front_video=torch.cat([sessions.front_video, out[:, :, self.front_camera]], dim=1),
             executed=torch.cat([sessions.executed, torch.where(keep, commanded, torch.nan)], dim=1),
             steps_taken=sessions.steps_taken + ok, is_session_failed=failed, failure_reason=reasons)
 
@@ -485,6 +509,8 @@ class EmbeddedWorldModel(SessionWorldModel):
         frame_rate: Hz (the data rate); context_frames: history frames kept (see ``SessionWorldModel``).
         seed: seed of the error draws.
         renderer_cache: scenes whose renderers are kept.
+        device: where the renderers, the sessions and every tensor of ``reset`` / ``step`` live (default "cpu";
+            "cuda" renders on the GPU). Actions are moved there; nothing is copied back.
     """
 
     def __init__(self, camera: CameraConfig | None = None, chunk_frames: int = 12, unfaithful_prob: float = 0.0,
@@ -492,7 +518,7 @@ class EmbeddedWorldModel(SessionWorldModel):
                  speed_scale_range: tuple[float, float] = (0.4, 0.7),
                  lateral_drift_m_per_s: tuple[float, float] = (0.6, 1.2), lag_frames: tuple[int, int] = (6, 12),
                  freeze_after_frames: tuple[int, int] = (0, 6), frame_rate: float = 12.0, context_frames: int = 9,
-                 seed: int = 0, renderer_cache: int = 32):
+                 seed: int = 0, renderer_cache: int = 32, device: str | torch.device = "cpu"):
         super().__init__(frame_rate, chunk_frames, ("front",), context_frames)
         problems = []
         if not 0.0 <= unfaithful_prob <= 1.0:
@@ -513,6 +539,7 @@ class EmbeddedWorldModel(SessionWorldModel):
         self.ranges = ranges
         self.generator = torch.Generator().manual_seed(seed)
         self.renderer_cache = renderer_cache
+        self.device = torch.device(device)
         self._renderers: OrderedDict[int, SceneRenderer] = OrderedDict()
 
     def renderer(self, scene: Scene) -> SceneRenderer:
@@ -520,7 +547,7 @@ class EmbeddedWorldModel(SessionWorldModel):
         key = id(scene)
         renderer = self._renderers.pop(key, None)
         if renderer is None or renderer.scene is not scene:
-            renderer = SceneRenderer(scene, self.camera)
+            renderer = SceneRenderer(scene, self.camera).to(self.device)
         self._renderers[key] = renderer
         while len(self._renderers) > self.renderer_cache:
             self._renderers.popitem(last=False)
@@ -528,7 +555,7 @@ class EmbeddedWorldModel(SessionWorldModel):
 
     def observe(self, scene: Scene, frames: Tensor) -> Tensor:
         xyyaw = torch.as_tensor(scene.ego_xyyaw()[frames.numpy()])
-        return self.renderer(scene).front(xyyaw, frames)[:, None]  # (T, 1, 3, H, W)
+        return self.renderer(scene).front(xyyaw.to(self.device), frames.to(self.device))[:, None]  # (T, 1, 3, H, W)
 
     def init_state(self, sessions: Sessions) -> dict[str, Tensor]:
         S, g = len(sessions), self.generator
@@ -553,18 +580,29 @@ class EmbeddedWorldModel(SessionWorldModel):
 
     def shown_poses(self, sessions: Sessions, s: int, commanded: Tensor) -> Tensor:
         """Global poses ``[chunk, 3]`` session ``s``'s frames show for its commanded chunk ``[chunk, 3]``."""
-        kind = int(sessions.state["error_kind"][s])
-        if kind == FAITHFUL:
-            return commanded
-        path = torch.cat([sessions.start_xyyaw[s : s + 1], sessions.executed[s], commanded])  # (1 + t + chunk, 3)
-        start = sessions.start_xyyaw[s]
-        local = global_to_ego_xyyaw(path, start)  # distort in the start's ego frame
-        shown = distort_trajectory(local, self.error_kinds[kind], float(sessions.state["error_magnitude"][s]),
-                                   self.frame_rate)[-len(commanded):]
-        return ego_to_global_xyyaw(shown, start)
+        index = torch.tensor([s], device=commanded.device)
+        return self.shown_poses_of(sessions, index, commanded[None])[0]
+
+    def shown_poses_of(self, sessions: Sessions, index: Tensor, commanded: Tensor) -> Tensor:
+        """Global poses ``[n, chunk, 3]`` the frames of sessions ``index [n]`` show for their commanded chunks
+        ``[n, chunk, 3]``: the commanded poses for faithful sessions, else ``distort_trajectory`` of the commanded
+        path since the rollout start (in the start's ego frame), one batched call per error kind."""
+        kind = sessions.state["error_kind"][index]
+        shown = commanded.clone()
+        for k in torch.unique(kind[kind != FAITHFUL]).tolist():
+            rows = (kind == k).nonzero().squeeze(1)
+            s = index[rows]
+            start = sessions.start_xyyaw[s]  # (m, 3)
+            path = torch.cat([start[:, None], sessions.executed[s], commanded[rows]], dim=1)  # (m, 1 + t + chunk, 3)
+            local = global_to_ego_xyyaw(path, start)  # distort in the start's ego frame
+            distorted = distort_trajectory(local, self.error_kinds[k], sessions.state["error_magnitude"][s],
+                                           self.frame_rate)[:, -commanded.shape[1]:]
+            shown[rows] = ego_to_global_xyyaw(distorted, start)
+        return shown
 
     def generate(self, sessions: Sessions, index: Tensor, commanded: Tensor, frames: Tensor) -> Tensor:
-        scene = sessions.scenes[int(sessions.scene_index[index[0]])]
-        shown = torch.stack([self.shown_poses(sessions, s, commanded[j]) for j, s in enumerate(index.tolist())])
-        images = self.renderer(scene).front(shown.reshape(-1, 3), frames.reshape(-1))  # (n chunk, 3, H, W)
-        return images.reshape(len(index), self.chunk_frames, 1, *images.shape[1:])
+        shown = self.shown_poses_of(sessions, index, commanded)  # (n, chunk, 3)
+        renderers = [self.renderer(scene) for scene in sessions.scenes]
+        scene_index = sessions.scene_index[index, None].expand(frames.shape)  # (n, chunk)
+        images = front_views(renderers, scene_index.reshape(-1), shown.reshape(-1, 3), frames.reshape(-1))
+        return images.reshape(len(index), self.chunk_frames, 1, *images.shape[1:])  # (n, chunk, 1, 3, H, W)
