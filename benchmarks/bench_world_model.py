@@ -1,12 +1,16 @@
-"""Throughput of the embedded world model: ``reset`` + ``step`` over S = B x G sessions, in frames per second.
+"""Throughput of the embedded world model: ``reset`` + ``step`` over S = B x G sessions, against drawing the same
+frames directly, in one run.
 
 Generates B synthetic scenes (``roxdrive.scenes.synthetic.generate_scene``, 20 s, 12 Hz), opens G sessions per
-scene at frame 24 and steps them with the expert's own future for ``--steps`` chunks of ``--chunk`` frames.
-The renderers are built once before timing (a SceneRenderer takes about 2 s to rasterize a scene); then the
-reset (observed context frames) and the steps (generated frames) are timed separately.
+scene at frame 24 (a share ``--unfaithful-prob`` of them unfaithful) and steps them with the expert's own future
+for ``--steps`` chunks of ``--chunk`` frames. The renderers are built and the expert actions computed before any
+timing, so only the world model is timed. In the same run, alternating with the rollouts, it times drawing the
+frames those steps drew (the same shown poses and scene frames) with one ``front_views`` call per step, and with
+the unfused reference renderer (``roxdrive.render_reference``, one call per scene and step): ``step`` divided by
+the direct ``front_views`` time is the world model's own overhead.
 
 Usage: ``python benchmarks/bench_world_model.py [--scenes 4] [--group 8] [--steps 4] [--chunk 12]
-[--height 64] [--width 128] [--unfaithful-prob 0.5] [--threads 2] [--repeats 3]``
+[--height 64] [--width 128] [--unfaithful-prob 0.5] [--threads 1] [--repeats 3]``
 """
 
 from __future__ import annotations
@@ -17,9 +21,17 @@ import time
 import torch
 
 from roxdrive.evaluation import expert_actions
-from roxdrive.render import CameraConfig
+from roxdrive.geometry import ego_to_global_xyyaw
+from roxdrive.render import CameraConfig, front_views
+from roxdrive.render_reference import reference_front
 from roxdrive.scenes.synthetic import generate_scene
 from roxdrive.world_model import EmbeddedWorldModel
+
+
+def cpu_seconds(fn) -> float:
+    start = time.process_time()
+    fn()
+    return time.process_time() - start
 
 
 def main() -> None:
@@ -31,7 +43,7 @@ def main() -> None:
     parser.add_argument("--height", type=int, default=64)
     parser.add_argument("--width", type=int, default=128)
     parser.add_argument("--unfaithful-prob", type=float, default=0.5)
-    parser.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
+    parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads (the GRPO stage runs 1)")
     parser.add_argument("--repeats", type=int, default=3, help="timed rollouts (the best is reported)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -39,34 +51,52 @@ def main() -> None:
     wm = EmbeddedWorldModel(CameraConfig(height=args.height, width=args.width), chunk_frames=args.chunk,
                             unfaithful_prob=args.unfaithful_prob, renderer_cache=args.scenes)
     start = time.perf_counter()
-    for scene in scenes:
-        wm.renderer(scene)
+    renderers = [wm.renderer(scene) for scene in scenes]
     build = time.perf_counter() - start
     starts = torch.full((args.scenes,), 24, dtype=torch.long)
-    S = args.scenes * args.group
-    best_reset, best_step = float("inf"), float("inf")
+    S, G = args.scenes * args.group, args.group
+    scene_of = torch.arange(args.scenes).repeat_interleave(G)  # (S,) scene-major, as reset orders sessions
+    actions = [torch.stack([expert_actions(scenes[int(b)], 24 + k * args.chunk, args.chunk) for b in scene_of])
+               for k in range(args.steps)]  # (S, chunk, 3) per step, before any timing
+
+    draws = []  # (scene index, shown poses, scene frames) of every step: what the direct renders draw
+
+    def rollout(record: bool) -> tuple[float, float]:
+        t0 = time.process_time()
+        sessions = wm.reset(scenes, starts, G)
+        t1 = time.process_time()
+        for k in range(args.steps):
+            if record:  # the untimed warm-up: the poses and frames this step draws
+                commanded = ego_to_global_xyyaw(actions[k], sessions.ego_xyyaw)
+                frames = sessions.frame[:, None] + 1 + torch.arange(args.chunk)
+                shown = wm.shown_poses_of(sessions, torch.arange(S), commanded)
+                draws.append((scene_of[:, None].expand(frames.shape).reshape(-1), shown.reshape(-1, 3),
+                              frames.reshape(-1)))
+            sessions = wm.step(sessions, actions[k]).sessions
+        return t1 - t0, time.process_time() - t1
+
+    rollout(record=True)  # warm-up, and the frames to draw directly
+    best = dict(reset=float("inf"), step=float("inf"), direct=float("inf"), reference=float("inf"))
     for _ in range(args.repeats):
-        t0 = time.perf_counter()
-        sessions = wm.reset(scenes, starts, args.group)
-        t1 = time.perf_counter()
-        for _ in range(args.steps):
-            actions = torch.stack([expert_actions(scenes[int(b)], int(f), args.chunk)
-                                   for b, f in zip(sessions.scene_index, sessions.frame, strict=True)])
-            sessions = wm.step(sessions, actions).sessions
-        t2 = time.perf_counter()
-        best_reset, best_step = min(best_reset, t1 - t0), min(best_step, t2 - t1)
+        reset_s, step_s = rollout(record=False)
+        best["reset"], best["step"] = min(best["reset"], reset_s), min(best["step"], step_s)
+        best["direct"] = min(best["direct"], cpu_seconds(lambda: [front_views(renderers, *d) for d in draws]))
+        best["reference"] = min(best["reference"], cpu_seconds(lambda: [
+            reference_front(renderers[b], pose[index == b], frame[index == b])
+            for index, pose, frame in draws for b in range(args.scenes)]))
     generated = S * args.steps * args.chunk
     observed = args.scenes * wm.context_frames  # rendered once per scene, shared by its G sessions
-    print(f"embedded world model, {args.scenes} scenes x {args.group} sessions = {S} sessions, "
-          f"{args.height}x{args.width} front camera, unfaithful_prob {args.unfaithful_prob}, "
-          f"{args.threads} threads (best of {args.repeats})")
-    print(f"  renderer build      {build:8.2f} s for {args.scenes} scenes (once per scene, cached)")
-    print(f"  reset               {best_reset:8.3f} s  ({observed} context frames, {observed / best_reset:7.1f} frames/s)")
-    print(f"  {args.steps} steps x {args.chunk}      {best_step:8.3f} s  ({generated} generated frames, "
-          f"{generated / best_step:7.1f} frames/s)")
-    total = best_reset + best_step
-    print(f"  reset + steps       {total:8.3f} s  ({generated / total:7.1f} generated frames/s, "
-          f"{S * args.steps / total:6.1f} session-steps/s)")
+    print(f"embedded world model, {args.scenes} scenes x {G} sessions = {S} sessions, {args.height}x{args.width} "
+          f"front camera, unfaithful_prob {args.unfaithful_prob} ({int((~wm.reset(scenes, starts, G).state['is_faithful']).sum())}"
+          f"/{S} unfaithful in the last draw), {args.threads} thread(s), CPU seconds, best of {args.repeats}")
+    print(f"  renderer build              {build:8.2f} s wall for {args.scenes} scenes (once per scene, cached)")
+    print(f"  reset                       {best['reset']:8.3f} s  ({observed} context frames, "
+          f"{observed / best['reset']:7.1f} frames/s)")
+    for name, label in (("step", f"{args.steps} steps x {args.chunk}"), ("direct", "same frames, front_views"),
+                        ("reference", "same frames, reference")):
+        print(f"  {label:27s} {best[name]:8.3f} s  ({generated} frames, {generated / best[name]:7.1f} frames/s)")
+    print(f"  step / drawing directly     {best['step'] / best['direct']:8.2f} x")
+    print(f"  reference / front_views     {best['reference'] / best['direct']:8.2f} x")
 
 
 if __name__ == "__main__":

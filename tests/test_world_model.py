@@ -316,3 +316,22 @@ def test_embedded_world_model_on_cuda_keeps_every_tensor_there(scene):
         flipped = ((rb.frames.cpu() - ra.frames).abs().amax(-3) > 1e-5).float().mean().item()
         assert flipped <= 1e-3  # grazing box-edge pixels may flip with the device's float rounding
         assert torch.allclose(b.speed.cpu(), a.speed) and torch.allclose(b.executed.cpu(), a.executed, atol=1e-9)
+
+
+def test_front_video_appends_in_place_and_never_changes_earlier_sessions(scene):
+    """Steps append to one buffer; stepping the same (or an older) ``Sessions`` again copies instead, so every
+    ``Sessions`` keeps the video it had (a tree of branches from one reset)."""
+    wm = model()
+    root = wm.reset([scene], torch.tensor([10]), group_size=2)
+    a = wm.step(root, straight_action(2)).sessions
+    a2 = wm.step(a, straight_action(2)).sessions
+    assert a2.front_video.untyped_storage().data_ptr() == root.front_video.untyped_storage().data_ptr()  # in place
+    kept = {name: x.front_video.clone() for name, x in (("root", root), ("a", a), ("a2", a2))}
+    b = wm.step(root, curve_action(2)).sessions  # a second branch from the root
+    c = wm.step(a, curve_action(2, yaw_rate=-0.3)).sessions  # a second branch from a, after b
+    b2 = wm.step(b, straight_action(2)).sessions
+    for name, x in (("root", root), ("a", a), ("a2", a2)):
+        assert torch.equal(x.front_video, kept[name]), name
+    assert torch.equal(c.front_video[:, : a.front_video.shape[1]], a.front_video)
+    assert not torch.equal(c.front_video, a2.front_video) and not torch.equal(b2.front_video[:, -CHUNK:], a2.front_video[:, -CHUNK:])
+    assert b2.front_video.shape[1] == 1 + 2 * CHUNK and torch.equal(b2.front_video[:, :1], root.front_video)

@@ -283,6 +283,47 @@ def log_speed_accel(recent: Tensor, rate: float) -> tuple[Tensor, Tensor]:
     return v[..., 1], (v[..., 1] - v[..., 0]) * rate
 
 
+#: ``Sessions.front_video`` is a view of a buffer with room for this many more chunks at reset (then doubled when
+#: full), so a step appends its frames in place instead of copying the whole video (L steps cost L, not L^2 / 2).
+VIDEO_ROOM_STEPS = 4
+#: ``Sessions.state`` entry ``[S, 2]`` long (shared by the sessions of one rollout): the address of the buffer a
+#: step last appended to and how many of its frames are in use. A step appends in place only to that buffer and
+#: only at its end; a second step from the same sessions (or from older ones) copies into a new buffer instead,
+#: so no existing ``Sessions`` ever sees its video change.
+VIDEO_CLAIMED = "front_video_claimed"
+
+
+def _video_buffer(video: Tensor, capacity: int) -> Tensor:
+    """``video [S, t, ...]`` copied into a new buffer with room for ``capacity >= t`` frames; returns the view."""
+    buffer = torch.empty(video.shape[0], capacity, *video.shape[2:], dtype=video.dtype, device=video.device)
+    buffer[:, : video.shape[1]] = video
+    return buffer[:, : video.shape[1]]
+
+
+def _claim(video: Tensor) -> Tensor:
+    """``[S, 2]`` long: the address of ``video``'s buffer and its length, for ``VIDEO_CLAIMED``."""
+    claim = torch.tensor([video.untyped_storage().data_ptr(), video.shape[1]], device=video.device)
+    return claim.expand(video.shape[0], 2).clone()
+
+
+def _append_video(video: Tensor, state: dict[str, Tensor], frames: Tensor) -> Tensor:
+    """``video [S, t, ...]`` followed by ``frames [S, c, ...]``: written into the room of ``video``'s buffer when it
+    has room and ``state[VIDEO_CLAIMED]`` says ``video`` is its longest view, else copied into a new buffer with
+    room for twice the frames; ``state[VIDEO_CLAIMED]`` is updated to the result."""
+    t, c = video.shape[1], frames.shape[1]
+    frame_numel = video[0, 0].numel() if video.shape[0] else 0
+    claimed = state.get(VIDEO_CLAIMED)
+    in_place = (video.shape[0] > 0 and claimed is not None and video.stride(1) == frame_numel
+                and video.stride(0) >= (t + c) * frame_numel
+                and claimed[0].tolist() == [video.untyped_storage().data_ptr(), t])
+    if not in_place:
+        video = _video_buffer(video, 2 * (t + c))
+    grown = video.as_strided((video.shape[0], t + c, *video.shape[2:]), video.stride(), video.storage_offset())
+    grown[:, t:] = frames
+    state[VIDEO_CLAIMED] = _claim(grown)
+    return grown
+
+
 # ---------------------------------------------------------------------------------- base world model
 class SessionWorldModel:
     """The ``WorldModel`` protocol's bookkeeping, shared by every world model; subclasses implement
@@ -375,20 +416,21 @@ class SessionWorldModel:
             recent_xyyaw=recent, speed=rep(torch.tensor(speed, dtype=torch.float32)),
             acceleration=rep(torch.tensor(accel, dtype=torch.float32)), history=history,
             history_is_generated=torch.zeros(S, self.context_frames, dtype=torch.bool, device=device),
-            front_video=history[:, -1:, self.front_camera].clone(),
+            front_video=_video_buffer(history[:, -1:, self.front_camera], 1 + VIDEO_ROOM_STEPS * self.chunk_frames),
             executed=torch.zeros(S, 0, 3, dtype=torch.float64, device=device),
             steps_taken=torch.zeros(S, dtype=torch.long, device=device),
             is_active=torch.ones(S, dtype=torch.bool, device=device),
             is_session_failed=torch.zeros(S, dtype=torch.bool, device=device), failure_reason=[None] * S,
             consumed_generated=torch.zeros(S, dtype=torch.bool, device=device))
         sessions.state = {name: value.to(device) for name, value in self.init_state(sessions).items()}
+        sessions.state[VIDEO_CLAIMED] = _claim(sessions.front_video)
         return sessions
 
     def _check_frames(self, out: Tensor, n: int, like: Tensor) -> str | None:
         want = (n, self.chunk_frames, len(self.cameras), *like.shape[-3:])
         if not isinstance(out, Tensor) or tuple(out.shape) != want:
             return f"generated frames have shape {tuple(getattr(out, 'shape', ()))}, expected {want}"
-        if not torch.isfinite(out).all():
+        if not torch.isfinite(out.sum()) and not torch.isfinite(out).all():  # one reduction when all is well
             return "generated frames contain NaN or inf"
         return None
 
@@ -445,11 +487,15 @@ class SessionWorldModel:
         last = torch.tensor([scene.num_frames - 1 for scene in sessions.scenes], device=device)[sessions.scene_index]
         frames_clamped = torch.minimum(frames, last[:, None])
         index = torch.nonzero(live).flatten()
-        out = torch.zeros(S, chunk, *sessions.history.shape[2:], device=device)
-        if len(index):
-            out[index], failures = self._generate_isolated(sessions, index, commanded[index], frames_clamped[index])
-            for s, reason in failures:
-                fail(s, reason)
+        if len(index) == S:
+            out, failures = self._generate_isolated(sessions, index, commanded, frames_clamped)
+        else:
+            out, failures = torch.zeros(S, chunk, *sessions.history.shape[2:], device=device), []
+            if len(index):
+                out[index], failures = self._generate_isolated(sessions, index, commanded[index],
+                                                               frames_clamped[index])
+        for s, reason in failures:
+            fail(s, reason)
         ok = sessions.is_active & ~failed  # (S,) advanced this step
         return StepResult(frames=out,  # zeros where not ``ok``: those rows were never generated
                           executed=torch.where(ok[:, None, None], commanded, torch.nan), is_valid=ok,
@@ -475,7 +521,7 @@ class SessionWorldModel:
             sessions, frame=sessions.frame + self.chunk_frames * ok, ego_xyyaw=recent[:, 2].clone(),
             recent_xyyaw=recent, speed=speed, acceleration=accel, history=history,
             history_is_generated=torch.where(ok[:, None], is_generated, sessions.history_is_generated),
-            front_video=torch.cat([sessions.front_video, out[:, :, self.front_camera]], dim=1),
+            front_video=_append_video(sessions.front_video, sessions.state, out[:, :, self.front_camera]),
             executed=torch.cat([sessions.executed, torch.where(keep, commanded, torch.nan)], dim=1),
             steps_taken=sessions.steps_taken + ok, is_session_failed=failed, failure_reason=reasons)
 
