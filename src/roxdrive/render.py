@@ -93,8 +93,8 @@ SKY_ZENITH_SIN = 0.5  # sine of the ray elevation (30 deg) from which the sky ha
 ASPHALT, OFFROAD = (0.34, 0.34, 0.36), (0.36, 0.43, 0.26)
 CURB, PAINT = (0.78, 0.76, 0.70), (0.96, 0.96, 0.92)
 _CHUNK_TRIPLES = 1 << 20  # (frame, agent, pixel) triples evaluated at once in the BEV agent pass
-_CHUNK_BOX_TRIPLES = 1 << 15  # (pair, pixel) triples ray-cast at once by ``front_views`` (fits the cache)
-_CHUNK_FRAMES = 8  # images whose ground ``front_views`` samples at once (fits the cache)
+_CHUNK_BOX_TRIPLES = 1 << 16  # (pair, pixel) triples ray-cast at once by ``front_views``, per intra-op thread
+_CHUNK_FRAMES = 12  # images whose ground ``front_views`` samples at once, per intra-op thread (fits the cache)
 _NO_HIT = torch.iinfo(torch.int64).max
 NEAR_CLIP = 0.1  # m; depth of the plane agent boxes are clipped at to bound their pixels (``_box_rectangles``)
 MIP_LEVELS = 8  # mip-map levels of the rasters (0.2 m .. 25.6 m texels at the default resolution)
@@ -715,7 +715,7 @@ class SceneRenderer:
 
     def _ground_colours(self, xy: Tensor, heading: Tensor, out: Tensor) -> None:
         """Write the fogged colours of the pixel span [``_span[0]``, ``_span[1]``) for N poses into ``out [N, 3, R]``
-        (holes: anything), in chunks of ``_CHUNK_FRAMES`` poses (the working set stays in cache).
+        (holes: anything), in chunks of ``_CHUNK_FRAMES`` poses per thread (the working set stays in cache).
 
         The trilinear mip sample of ``MipChain.sample``, fused: one rigid transform of the fixed ground points of
         every slot (``_build_ground_taps``), one gather of four 32-bit texels per slot, bilinear weights, the
@@ -723,8 +723,9 @@ class SceneRenderer:
         """
         (lo, hi), rb = self._span, self._span_blend - self._span[0]
         lx, ly = self._slot_local[0], self._slot_local[1]  # [S]
-        for start in range(0, len(xy), _CHUNK_FRAMES):
-            part = slice(start, start + _CHUNK_FRAMES)
+        step = _CHUNK_FRAMES * torch.get_num_threads()
+        for start in range(0, len(xy), step):
+            part = slice(start, start + step)
             cos, sin, x, y = heading[part, :1], heading[part, 1:], xy[part, :1], xy[part, 1:]  # [n, 1]
             gx = (x + cos * lx - sin * ly) / self.resolution  # [n, S] level-0 raster pixels
             gy = (y + sin * lx + cos * ly) / self.resolution
@@ -926,7 +927,7 @@ def _draw_boxes(r: SceneRenderer, out: Tensor, pair_frame: Tensor, table: Tensor
     The pixels of each pair's rectangle (``_box_rectangles``) are ray-cast by the slab method of
     ``ray_box_intersection`` (rays rotated into box axes; entry = the largest near-plane distance, a hit when it
     is positive and below the smallest far-plane distance) in chunks of about ``_CHUNK_BOX_TRIPLES`` (pair,
-    pixel) triples. ``best[n HW + p]`` packs (range bits, pair, face), so one amin picks the nearest hit and
+    pixel) triples per thread. ``best[n HW + p]`` packs (range bits, pair, face), so one amin picks the nearest hit and
     breaks ties by the lower agent index, whatever the batch.
     """
     cam, hw, device = r.camera, r.camera.height * r.camera.width, out.device
@@ -940,7 +941,7 @@ def _draw_boxes(r: SceneRenderer, out: Tensor, pair_frame: Tensor, table: Tensor
     pixels = torch.cat([r._rays, r._box_limit[:, None]], -1)  # [HW, 4] ray, range limit
     tiny = torch.finfo(torch.float32).tiny ** 0.5
     best = torch.full((out.shape[0] * hw,), _NO_HIT, dtype=torch.int64, device=device)
-    chunk = torch.div(first, _CHUNK_BOX_TRIPLES, rounding_mode="floor")
+    chunk = torch.div(first, _CHUNK_BOX_TRIPLES * torch.get_num_threads(), rounding_mode="floor")
     bounds = torch.unique_consecutive(chunk, return_counts=True)[1].cumsum(0).tolist()
     for lo, hi in zip([0, *bounds[:-1]], bounds, strict=True):
         q = torch.repeat_interleave(area[lo:hi]) + lo  # [M] pair of each triple
