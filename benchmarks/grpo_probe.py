@@ -27,9 +27,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from roxdrive import grpo  # noqa: E402
 from roxdrive.checkpoints import load_planner  # noqa: E402
 from roxdrive.evaluation import episode_starts, episode_summary, sign_test_pvalue  # noqa: E402
-from roxdrive.planner import parameter_groups  # noqa: E402
+from roxdrive.planner import PlannerOutput, parameter_groups  # noqa: E402
 from roxdrive.render import CameraConfig  # noqa: E402
-from roxdrive.rollout import observation_rows, rollout  # noqa: E402
+from roxdrive.rollout import enumerate_candidates, observation_rows, rollout  # noqa: E402
 from roxdrive.scenes.synthetic import generate_scene, scene_split  # noqa: E402
 from roxdrive.scoring import ScorerConfig  # noqa: E402
 from roxdrive.world_model import EmbeddedWorldModel  # noqa: E402
@@ -60,7 +60,30 @@ def arguments() -> argparse.Namespace:
     p.add_argument("--gamma", type=float, default=0.99)
     p.add_argument("--out", default=None, help="save the policy's state_dict here")
     p.add_argument("--eval-only", type=int, default=0)
+    p.add_argument("--first-branch", type=int, default=0,
+                   help="the G sessions of a window take G distinct first decisions (Gumbel top-G of softmax(z / T))")
+    p.add_argument("--cont", default="sample", choices=("sample", "argmax"), help="decisions after the first")
+    p.add_argument("--first-only", type=int, default=0, help="the loss reads only the first decision's log-prob")
     return p.parse_args()
+
+
+class FirstBranchPlanner(torch.nn.Module):
+    """At its first call (the rollout's first decision), session g of each window takes the g-th of G distinct
+    candidates (``rollout.enumerate_candidates``); later calls pass the planner's logits through."""
+
+    def __init__(self, planner, branches: int, temperature: float, generator: torch.Generator):
+        super().__init__()
+        self.planner, self.branches, self.temperature, self.generator, self.calls = (planner, branches, temperature,
+                                                                                      generator, 0)
+
+    def forward(self, obs) -> PlannerOutput:
+        out = self.planner(obs)
+        self.calls += 1
+        if self.calls > 1:
+            return out
+        k, _ = enumerate_candidates(out.logits, self.branches, self.temperature, self.generator)
+        logits = torch.full_like(out.logits, -1e9).scatter(1, k[:, None].to(out.logits.device), 0.0)
+        return PlannerOutput(trajectories=out.trajectories, logits=logits)
 
 
 def evaluate(policy, episodes, scorer) -> dict[str, torch.Tensor]:
@@ -119,9 +142,10 @@ def draw_groups(args, policy, wm, windows, scorer, generator) -> tuple[list, int
         else:
             chunk = [next(windows) for _ in range(args.B)]
             drawn += args.B
+        actor = FirstBranchPlanner(policy, args.G, args.temp, generator) if args.first_branch else policy
         with torch.no_grad():
-            rec = rollout(policy, wm, [c[0] for c in chunk], torch.tensor([c[1] for c in chunk]), args.G, STEPS,
-                          scorer, "sample", args.temp, generator)
+            rec = rollout(actor, wm, [c[0] for c in chunk], torch.tensor([c[1] for c in chunk]), args.G, STEPS,
+                          scorer, args.cont if args.first_branch else "sample", args.temp, generator)
         failed = (rec.is_terminal & rec.is_valid).any(-1)  # (B, G)
         returns = grpo.discounted_returns(rec.reward, rec.is_valid, args.gamma)
         for b in range(len(chunk)):
@@ -163,7 +187,9 @@ def main() -> None:
         optimizer.zero_grad()
         kl_sum = 0.0
         for (rec, b, _, _), a in zip(groups, advantage, strict=True):
-            valid = rec.is_valid[b]  # (G, L)
+            valid = rec.is_valid[b].clone()  # (G, L)
+            if args.first_only:
+                valid[:, 1:] = False
             G, L = valid.shape
             rows = torch.arange(b * G * L, (b + 1) * G * L)[valid.flatten()]
             obs = observation_rows(rec.observations(), rows)
