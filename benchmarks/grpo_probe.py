@@ -51,6 +51,8 @@ def arguments() -> argparse.Namespace:
     p.add_argument("--mixed", type=int, default=0, help="dynamic sampling: keep only groups with mixed outcomes")
     p.add_argument("--mine", type=int, default=0, help="keep only windows the current greedy policy fails")
     p.add_argument("--mine-chunk", type=int, default=16, help="windows per greedy mining batch")
+    p.add_argument("--mine-groups", type=int, default=None, help="with --mine: this many mined groups per update, "
+                   "the rest plain windows (default: all --B)")
     p.add_argument("--wps", type=int, default=2, help="windows per streamed scene")
     p.add_argument("--temp", type=float, default=1.0)
     p.add_argument("--eval-scenes", type=int, default=25)
@@ -128,7 +130,7 @@ def draw_groups(args, policy, wm, windows, scorer, generator) -> tuple[list, int
     while len(groups) < args.B and drawn < 6 * args.B:
         if args.mine:
             chunk = []
-            while len(chunk) < args.B and drawn < 20 * args.B:
+            while len(chunk) < (args.B if args.mine_groups is None else args.mine_groups) and drawn < 20 * args.B:
                 candidates = [next(windows) for _ in range(args.mine_chunk)]
                 drawn += args.mine_chunk
                 policy.eval()
@@ -138,7 +140,9 @@ def draw_groups(args, policy, wm, windows, scorer, generator) -> tuple[list, int
                 policy.train()
                 failed = (greedy.is_terminal & greedy.is_valid).any(-1)[:, 0]
                 chunk += [c for c, f in zip(candidates, failed.tolist(), strict=True) if f]
-            chunk = chunk[:args.B]
+            mined = args.B if args.mine_groups is None else args.mine_groups
+            chunk = chunk[:mined] + [next(windows) for _ in range(args.B - min(mined, len(chunk)))]
+            drawn += args.B - min(mined, len(chunk))
         else:
             chunk = [next(windows) for _ in range(args.B)]
             drawn += args.B

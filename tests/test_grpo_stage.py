@@ -279,3 +279,51 @@ def test_fit_with_scene_selection_and_batch_scale_logs_the_group_statistics(worl
 def test_bad_selection_knobs_are_clear_errors(world):
     with pytest.raises(ValueError, match="advantage_scale='rank'.*scene_selection='best'.*scenes_per_update=0"):
         grpo_module(world, advantage_scale="rank", scene_selection="best", scenes_per_update=0)
+
+
+def test_first_decision_rollout_enumerates_the_first_step_then_drives_greedily(world):
+    """G = K = 4 distinct first decisions per scene, then the greedy policy; a parked car 8 m ahead ends the 9 m/s
+    branch in its first step (test_tree_rollout's hand computation), the others drive on."""
+    from roxdrive.rollout import first_decision_rollout
+
+    scene = straight_scene("near_car", car_x=12.0)
+    planner = load_planner(world["planner"])
+    wm = EmbeddedWorldModel(TINY_CAMERA, chunk_frames=CHUNK, seed=0)
+    record, is_absent, state_of = first_decision_rollout(planner, wm, [scene, straight_scene("free")],
+                                                         torch.tensor([8, 8]), 4, STEPS, ScorerConfig.nuscenes(), 1.0,
+                                                         torch.Generator().manual_seed(0), 3, 4, Timer())
+    assert record.index.shape == (2, 4, STEPS) and not is_absent.any()
+    for b in range(2):
+        assert sorted(record.index[b, :, 0].tolist()) == [0, 1, 2, 3]
+    later = record.is_valid[..., 1:]  # every later decision is the argmax of the logits it was taken on
+    assert torch.equal(record.index[..., 1:][later], record.logits[..., 1:, :].argmax(-1)[later])
+    crashed = int(torch.nonzero(record.index[0, :, 0] == 3).flatten())
+    assert record.is_terminal[0, crashed, 0] and not record.is_valid[0, crashed, 1:].any()
+    torch.testing.assert_close(record.start_xyyaw[0, 0, 1], record.executed[0, 0, 0, -1])  # steps chain on
+    assert (state_of[:, :, 0] == state_of[:, :1, 0]).all() and len(state_of[:, :, 1:].unique()) == 2 * 4 * (STEPS - 1)
+    assert record.video.shape[:3] == (2, 4, 1 + STEPS * CHUNK)
+    assert record.video_valid[0, crashed].tolist() == [True] * (1 + CHUNK) + [False] * ((STEPS - 1) * CHUNK)
+
+
+def test_fit_in_first_decision_mode_reads_only_the_first_step(world, tmp_path):
+    module = grpo_module(world, group_mode="first", group_size=4)
+    policy_before = policy_vector(module)
+    read, valid = [], []
+    policy_logits, rl_losses = module.policy_logits, module.rl_losses
+
+    def spy_logits(record, state_of, rows):  # the flat B * G * L rows whose log-probs, KL and entropy are computed
+        read.append(rows.clone())
+        return policy_logits(record, state_of, rows)
+
+    def spy_losses(record, state_of, advantage, keep):
+        valid.append(record.is_valid.clone())
+        return rl_losses(record, state_of, advantage, keep)
+
+    module.policy_logits, module.rl_losses = spy_logits, spy_losses
+    recorder = Recorder()
+    trainer(tmp_path, 2, [recorder]).fit(module, datamodule(world))
+    assert module.updates == 2 and not torch.equal(policy_vector(module), policy_before)
+    assert torch.equal(policy_vector(module, "reference"), policy_vector(grpo_module(world), "reference"))
+    assert all(v[..., 1:].any() for v in valid)  # the greedy later steps were driven ...
+    assert all(len(rows) and (rows % STEPS == 0).all() for rows in read)  # ... but only first decisions are read
+    assert all(stats["train/logprob_gap_max"] < 1e-5 for stats in recorder.updates)

@@ -359,13 +359,49 @@ def tree_rollout(planner: nn.Module, world_model: WorldModel, scenes: list[Scene
     return record, is_absent, state_of
 
 
-def group_rollout(mode: Literal["sample", "tree"], planner: nn.Module, world_model: WorldModel,
+def first_decision_rollout(planner: nn.Module, world_model: WorldModel, scenes: list[Scene], start_frames: Tensor,
+                           branches: int, steps: int, scorer_config: ScorerConfig, temperature: float,
+                           generator: torch.Generator | None, history_frames: int, history_stride: int,
+                           timer: Timer | None = None) -> tuple[RolloutRecord, Tensor, Tensor]:
+    """First-decision groups (ours; docs/grpo.md): the G = ``branches`` sessions of a scene take ``branches``
+    distinct first decisions (Gumbel top-k of softmax(z / T), tree mode's first stage), then all of them follow the
+    greedy policy for the other L - 1 steps, so their returns differ only through the first decision.
+
+    Returns ``(record, is_absent [B, G], state_of [B, G, L])`` as ``tree_rollout`` does: no member is absent, and
+    the G siblings share their first state.
+    """
+    B, G, Lh = len(scenes), branches, steps
+    start_frames = torch.as_tensor(start_frames, dtype=torch.long).reshape(-1)
+    _check_horizon(scenes, start_frames, steps, world_model.chunk_frames)
+    with section(timer, "world_model"):
+        sessions = world_model.reset(scenes, start_frames, G)
+    enumerate_first = partial(enumerate_candidates, branches=G, temperature=temperature, generator=generator)
+    first, sessions = drive(EnumeratingPlanner(planner, G), world_model, scenes, sessions, 1, scorer_config,
+                            enumerate_first, history_frames, history_stride, timer)
+    record = first
+    if Lh > 1:
+        greedy = partial(select_candidates, select="argmax", temperature=temperature)
+        rest, _ = drive(planner, world_model, scenes, sessions, Lh - 1, scorer_config, greedy, history_frames,
+                        history_stride, timer)
+        steps_of = {f.name: torch.cat([getattr(first, f.name), getattr(rest, f.name)], dim=2) for f in fields(first)
+                    if isinstance(getattr(first, f.name), Tensor) and getattr(first, f.name).dim() >= 3
+                    and getattr(first, f.name).shape[:3] == (B, G, 1)}
+        video_valid = torch.cat([torch.ones(B, G, 1, dtype=torch.bool),
+                                 steps_of["is_valid"].repeat_interleave(rest.chunk_frames, -1)], -1)
+        record = replace(rest, **steps_of, video_valid=video_valid)
+    state_of = torch.arange(B * G * Lh).view(B, G, Lh)
+    state_of[:, :, 0] = state_of[:, :1, 0]  # (B, G) siblings decide their first step in one state
+    return record, torch.zeros(B, G, dtype=torch.bool), state_of
+
+
+def group_rollout(mode: Literal["sample", "tree", "first"], planner: nn.Module, world_model: WorldModel,
                   scenes: list[Scene], start_frames: Tensor, group_size: int, steps: int,
                   scorer_config: ScorerConfig, temperature: float, generator: torch.Generator,
                   history_frames: int, history_stride: int,
                   timer: Timer | None = None) -> tuple[RolloutRecord, Tensor, Tensor]:
-    """The GRPO group of every scene (Sec. 4.3): ``sample`` (G independent sampled sessions, in-house) or
-    ``tree`` (``tree_rollout`` with ``group_size`` branches, nuScenes).
+    """The GRPO group of every scene (Sec. 4.3): ``sample`` (G independent sampled sessions, in-house),
+    ``tree`` (``tree_rollout`` with ``group_size`` branches, nuScenes) or ``first`` (``first_decision_rollout``:
+    ``group_size`` distinct first decisions, then greedy; ours).
 
     Returns ``(record, is_absent [B, G], state_of [B, G, L])``; in sample mode no member is absent and every
     step has its own state.
@@ -373,8 +409,11 @@ def group_rollout(mode: Literal["sample", "tree"], planner: nn.Module, world_mod
     if mode == "tree":
         return tree_rollout(planner, world_model, scenes, start_frames, group_size, steps, scorer_config,
                             temperature, generator, history_frames, history_stride, timer)
+    if mode == "first":
+        return first_decision_rollout(planner, world_model, scenes, start_frames, group_size, steps, scorer_config,
+                                      temperature, generator, history_frames, history_stride, timer)
     if mode != "sample":
-        raise ValueError(f"mode={mode!r}: choose sample or tree")
+        raise ValueError(f"mode={mode!r}: choose sample, tree or first")
     record = rollout(planner, world_model, scenes, start_frames, group_size, steps, scorer_config, "sample",
                      temperature, generator, history_frames, history_stride, timer)
     B, G, Lh = record.index.shape

@@ -101,7 +101,9 @@ class GRPOModule(pl.LightningModule):
         val_world_model: the world model of the closed-loop validation; None builds the embedded one exactly as
             ``configs/eval.yaml`` does (faithful, the training model's ``chunk_frames``), so validation numbers
             and ``python train.py test --config configs/eval.yaml`` numbers are the same measurement.
-        group_mode: ``sample`` (G independent sessions) or ``tree`` (enumerate and expand; module docstring).
+        group_mode: ``sample`` (G independent sessions), ``tree`` (enumerate and expand; module docstring) or
+            ``first`` (ours: G distinct first decisions, then the greedy policy, ``rollout.first_decision_rollout``;
+            the losses read the first decision only, the one the group's returns compare).
         group_size: G sessions per scene (sample) or the branching factor b (tree; logical group b^L).
             Paper: in-house 4 (sample), nuScenes 6 (tree, 6 x 6). Needs G >= 2 (and K >= b in tree mode).
         steps: decision steps L of a rollout; with the world model's ``chunk_frames`` the horizon is
@@ -151,7 +153,7 @@ class GRPOModule(pl.LightningModule):
 
     def __init__(self, planner_checkpoint: str = "runs/pretrain/checkpoints/last.ckpt", vocabulary: str | None = None,
                  world_model: SessionWorldModel | None = None, val_world_model: SessionWorldModel | None = None,
-                 group_mode: Literal["sample", "tree"] = "sample", group_size: int = 4, steps: int = 4,
+                 group_mode: Literal["sample", "tree", "first"] = "sample", group_size: int = 4, steps: int = 4,
                  temperature: float = 1.0, scorer_preset: Literal["nuscenes", "inhouse"] = "nuscenes",
                  scorer_overrides: dict | None = None, gamma: float = 0.99, a_max: float = 3.0, eps: float = 1e-12,
                  zero_std_tol: float = 1e-6, beta: float = 0.4, lam: float = 1e-3, lr: float = 1e-4,
@@ -167,8 +169,8 @@ class GRPOModule(pl.LightningModule):
         lr_milestones = [50, 100] if lr_milestones is None else list(lr_milestones)
         lr_values = [3e-5, 1e-5] if lr_values is None else list(lr_values)
         problems = []
-        if group_mode not in ("sample", "tree"):
-            problems.append(f"group_mode={group_mode!r}: choose sample or tree")
+        if group_mode not in ("sample", "tree", "first"):
+            problems.append(f"group_mode={group_mode!r}: choose sample, tree or first")
         if group_size < 2:
             problems.append(f"group_size={group_size}: GRPO needs G >= 2 rollouts per scene")
         for name, value in (("steps", steps), ("val_episodes_per_scene", val_episodes_per_scene),
@@ -259,8 +261,8 @@ class GRPOModule(pl.LightningModule):
         vocab_rate = self.planner_meta["vocabulary"]["frame_rate"]
         if abs(vocab_rate - dm.frame_rate) > 1e-6:
             problems.append(f"the planner's vocabulary is at {vocab_rate} Hz but the data runs at {dm.frame_rate} Hz")
-        if hp.group_mode == "tree" and self.policy.num_anchors < hp.group_size:
-            problems.append(f"tree mode enumerates group_size={hp.group_size} distinct candidates of K="
+        if hp.group_mode in ("tree", "first") and self.policy.num_anchors < hp.group_size:
+            problems.append(f"{hp.group_mode} mode enumerates group_size={hp.group_size} distinct candidates of K="
                             f"{self.policy.num_anchors}")
         if problems:
             raise ValueError("GRPOModule: " + "; ".join(problems))
@@ -373,6 +375,8 @@ class GRPOModule(pl.LightningModule):
         recomputed here with gradients over those steps: 0 up to float noise for this on-policy update.
         """
         is_step_used = record.is_valid & keep[..., None]  # (B, G, L)
+        if self.hparams.group_mode == "first":  # the later decisions are greedy, not drawn from pi_theta
+            is_step_used = is_step_used & (torch.arange(record.steps) == 0)
         rows = torch.nonzero(is_step_used.flatten()).flatten()
         shape = is_step_used.shape
         logp = torch.zeros(shape.numel(), device=self.device)
