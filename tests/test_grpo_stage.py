@@ -327,3 +327,11 @@ def test_fit_in_first_decision_mode_reads_only_the_first_step(world, tmp_path):
     assert all(v[..., 1:].any() for v in valid)  # the greedy later steps were driven ...
     assert all(len(rows) and (rows % STEPS == 0).all() for rows in read)  # ... but only first decisions are read
     assert all(stats["train/logprob_gap_max"] < 1e-5 for stats in recorder.updates)
+
+
+def test_hard_scene_queue_with_the_training_stream_is_a_clear_error(world, tmp_path):
+    module = grpo_module(world)
+    dm = datamodule(world)
+    dm.train_stream = True  # as DrivingDataModule(train_stream=True) sets it (synthetic source only)
+    with pytest.raises(ValueError, match="drop the queue callback or the stream"):
+        trainer(tmp_path, 1, [HardSceneQueue()]).fit(module, dm)

@@ -261,6 +261,10 @@ class GRPOModule(pl.LightningModule):
         vocab_rate = self.planner_meta["vocabulary"]["frame_rate"]
         if abs(vocab_rate - dm.frame_rate) > 1e-6:
             problems.append(f"the planner's vocabulary is at {vocab_rate} Hz but the data runs at {dm.frame_rate} Hz")
+        if self.hard_queue is not None and getattr(dm, "train_stream", False):
+            problems.append("the HardSceneQueue revises logged states of the training split's scenes, but with "
+                            "data.init_args.train_stream the training scenes are generated and not stored; drop the "
+                            "queue callback or the stream")
         if hp.group_mode in ("tree", "first") and self.policy.num_anchors < hp.group_size:
             problems.append(f"{hp.group_mode} mode enumerates group_size={hp.group_size} distinct candidates of K="
                             f"{self.policy.num_anchors}")
