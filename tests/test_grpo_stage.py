@@ -246,6 +246,10 @@ def test_greedy_failure_mining_keeps_the_windows_the_policy_fails(world):
     assert none_failed.tolist() == [False, False] and fallback.scene_id == ["t_free"]  # the first window
     unmined, flags = grpo_module(world).mine_failures(batch)
     assert unmined is batch and flags is None
+    half = grpo_module(world, scene_selection="greedy_failures", scenes_per_update=3, mined_share=0.34)
+    half.policy, half.world_model, half.history = module.policy, module.world_model, module.history
+    mixed, _ = half.mine_failures(batch)  # round(0.34 * 3) = 1 failure, then the first two other windows
+    assert mixed.scene_id == ["t_free", "t_car", "t_car"] and mixed.start_frame.tolist() == [8, 26, 8]
 
 
 def test_mixed_selection_keeps_the_first_mixed_groups():
@@ -277,8 +281,9 @@ def test_fit_with_scene_selection_and_batch_scale_logs_the_group_statistics(worl
 
 
 def test_bad_selection_knobs_are_clear_errors(world):
-    with pytest.raises(ValueError, match="advantage_scale='rank'.*scene_selection='best'.*scenes_per_update=0"):
-        grpo_module(world, advantage_scale="rank", scene_selection="best", scenes_per_update=0)
+    with pytest.raises(ValueError, match="advantage_scale='rank'.*scene_selection='best'.*mined_share=1.5.*"
+                                         "scenes_per_update=0"):
+        grpo_module(world, advantage_scale="rank", scene_selection="best", scenes_per_update=0, mined_share=1.5)
 
 
 def test_first_decision_rollout_enumerates_the_first_step_then_drives_greedily(world):

@@ -145,6 +145,9 @@ class GRPOModule(pl.LightningModule):
         scenes_per_update: with ``mixed`` or ``greedy_failures``, at most this many selected scenes per update
             (the first ones in batch order; None: all). A mining batch with no greedy failure keeps its first
             ``scenes_per_update`` windows.
+        mined_share: with ``greedy_failures`` and ``scenes_per_update``, the share of the update's scenes taken from
+            the greedy failures (at most); the rest are the first other windows of the batch, whose groups keep
+            teaching progress where the policy is already safe (1.0: failures only).
 
     Validation (``trainer.val_check_interval`` = every N updates, with ``check_val_every_n_epoch: null``)
     runs ``ClosedLoopEvaluator`` (greedy, one session per scene) on the closed-loop validation split and logs
@@ -163,7 +166,7 @@ class GRPOModule(pl.LightningModule):
                  val_group_size: int = 1, picture_every_n_updates: int = 25, seed: int = 0,
                  advantage_scale: grpo.AdvantageScale = "group",
                  scene_selection: Literal["all", "mixed", "greedy_failures"] = "all",
-                 scenes_per_update: int | None = None):
+                 scenes_per_update: int | None = None, mined_share: float = 1.0):
         super().__init__()
         self.automatic_optimization = False
         lr_milestones = [50, 100] if lr_milestones is None else list(lr_milestones)
@@ -197,6 +200,8 @@ class GRPOModule(pl.LightningModule):
             problems.append(f"advantage_scale={advantage_scale!r}: choose one of {', '.join(grpo.ADVANTAGE_SCALES)}")
         if scene_selection not in ("all", "mixed", "greedy_failures"):
             problems.append(f"scene_selection={scene_selection!r}: choose all, mixed or greedy_failures")
+        if not 0.0 <= mined_share <= 1.0:
+            problems.append(f"mined_share={mined_share}: must lie in [0, 1]")
         if scenes_per_update is not None and scenes_per_update < 1:
             problems.append(f"scenes_per_update={scenes_per_update}: must be >= 1 (or null for all)")
         if scorer_preset not in ("nuscenes", "inhouse"):
@@ -300,8 +305,9 @@ class GRPOModule(pl.LightningModule):
     @torch.no_grad()
     def mine_failures(self, batch: ClosedLoopBatch) -> tuple[ClosedLoopBatch, Tensor | None]:
         """``scene_selection: greedy_failures``: the windows of ``batch`` where one greedy rollout of pi_theta
-        fails (``roxdrive.grpo.first_selected``, at most ``scenes_per_update``), and ``is_greedy_failure [B]``
-        over the candidates; other selections return the batch as it is and None."""
+        fails (``roxdrive.grpo.first_selected``: at most ``mined_share * scenes_per_update``, the update filled up
+        to ``scenes_per_update`` with the first other windows), and ``is_greedy_failure [B]`` over the
+        candidates; other selections return the batch as it is and None."""
         hp = self.hparams
         if hp.scene_selection != "greedy_failures":
             return batch, None
@@ -312,9 +318,13 @@ class GRPOModule(pl.LightningModule):
                              self.scorer_config, "argmax", **self.history)
             self.policy.train(was_training)
         is_greedy_failure = (greedy.is_terminal & greedy.is_valid).any(-1)[:, 0]  # (B,)
-        chosen = grpo.first_selected(is_greedy_failure, hp.scenes_per_update)
-        if not chosen.any():  # nothing failed: the first windows, so that the update still runs
-            chosen = grpo.first_selected(torch.ones_like(chosen), hp.scenes_per_update)
+        limit = hp.scenes_per_update
+        mined = None if limit is None else int(round(hp.mined_share * limit))
+        chosen = grpo.first_selected(is_greedy_failure, mined)
+        if limit is not None:  # the rest of the update: the first other windows
+            chosen |= grpo.first_selected(~chosen, limit - int(chosen.sum()))
+        elif not chosen.any():  # nothing failed: every window, so that the update still runs
+            chosen = torch.ones_like(chosen)
         index = torch.nonzero(chosen).flatten().tolist()
         return ClosedLoopBatch(scenes=[batch.scenes[i] for i in index], start_frame=batch.start_frame[index],
                                scene_id=[batch.scene_id[i] for i in index]), is_greedy_failure
