@@ -224,3 +224,121 @@ def test_kill_and_resume_restores_queue_counter_optimizer_and_rng(world, tmp_pat
     assert torch.equal(probe.policy, torch.cat([v.flatten() for k, v in saved["state_dict"].items()
                                                 if k.startswith("policy.") and "vocabulary" not in k]))
     assert list(resumed_queue.queue)[: len(saved_queue)] == saved_queue and module.updates == 4
+
+
+# ------------------------------------------------------------------------------------- scene selection
+def test_greedy_failure_mining_keeps_the_windows_the_policy_fails(world):
+    # a policy that always takes the 9 m/s anchor: from frame 26 (ego front at 13 + 2.54 m) it reaches the car parked
+    # at 22 m (rear at 19.75 m) within the 2 x 6 frames (1 s: 24.5 m); from frame 8 (front at 6.54 m) it does not
+    from roxdrive.batches import ClosedLoopBatch
+
+    module = grpo_module(world, scene_selection="greedy_failures", scenes_per_update=1)
+    with torch.no_grad():
+        module.policy.classification_head.bias.copy_(torch.tensor([-100.0, -100.0, -100.0, 100.0]))
+    module.world_model = EmbeddedWorldModel(TINY_CAMERA, chunk_frames=CHUNK)
+    module.history = dict(history_frames=3, history_stride=4)
+    car, free = straight_scene("t_car", car_x=22.0, split="train"), straight_scene("t_free", split="train")
+    batch = ClosedLoopBatch(scenes=[free, car, car, car], start_frame=torch.tensor([8, 26, 8, 26]),
+                            scene_id=["t_free", "t_car", "t_car", "t_car"])
+    mined, is_greedy_failure = module.mine_failures(batch)
+    assert is_greedy_failure.tolist() == [False, True, False, True]
+    assert mined.scene_id == ["t_car"] and mined.start_frame.tolist() == [26]  # the first failure, capped at 1
+    safe = ClosedLoopBatch(scenes=[free, car], start_frame=torch.tensor([8, 8]), scene_id=["t_free", "t_car"])
+    fallback, none_failed = module.mine_failures(safe)
+    assert none_failed.tolist() == [False, False] and fallback.scene_id == ["t_free"]  # the first window
+    unmined, flags = grpo_module(world).mine_failures(batch)
+    assert unmined is batch and flags is None
+    half = grpo_module(world, scene_selection="greedy_failures", scenes_per_update=3, mined_share=0.34)
+    half.policy, half.world_model, half.history = module.policy, module.world_model, module.history
+    mixed, _ = half.mine_failures(batch)  # round(0.34 * 3) = 1 failure, then the first two other windows
+    assert mixed.scene_id == ["t_free", "t_car", "t_car"] and mixed.start_frame.tolist() == [8, 26, 8]
+
+
+def test_mixed_selection_keeps_the_first_mixed_groups():
+    from roxdrive.grpo import GroupOutcomes, first_selected
+
+    assert first_selected(torch.tensor([True, False, True, True]), 2).tolist() == [True, False, True, False]
+    assert first_selected(torch.tensor([False, True]), None).tolist() == [False, True]
+    outcomes = GroupOutcomes(torch.tensor([True, False, True, True]), torch.tensor([False, True, False, False]),
+                             torch.zeros(4, dtype=torch.bool))
+    module = GRPOModule.__new__(GRPOModule)  # informative() reads only the hyperparameters
+    pl.LightningModule.__init__(module)
+    module.save_hyperparameters({"scene_selection": "mixed", "scenes_per_update": 2})
+    assert module.informative(outcomes).tolist() == [True, False, True, False]
+    module.save_hyperparameters({"scene_selection": "all", "scenes_per_update": 2})
+    assert module.informative(outcomes).tolist() == [True, True, True, True]
+
+
+def test_fit_with_scene_selection_and_batch_scale_logs_the_group_statistics(world, tmp_path):
+    module = grpo_module(world, scene_selection="greedy_failures", scenes_per_update=1, advantage_scale="batch")
+    recorder = Recorder()
+    trainer(tmp_path, 2, [recorder]).fit(module, datamodule(world, batch_size=2))
+    for stats in recorder.updates:
+        assert 0.0 <= stats["train/greedy_failure_fraction"] <= 1.0
+        shares = stats["train/all_safe_advantage_share"], stats["train/mixed_advantage_share"]
+        assert all(0.0 <= s <= 1.0 for s in shares) and sum(shares) <= 1.0 + 1e-6
+        fractions = [stats[f"train/{k}_group_fraction"] for k in ("mixed", "all_safe", "all_failed")]
+        assert sum(fractions) == pytest.approx(1.0)  # one scene per update, kept whole (no filter)
+    assert module.updates == 2
+
+
+def test_bad_selection_knobs_are_clear_errors(world):
+    with pytest.raises(ValueError, match="advantage_scale='rank'.*scene_selection='best'.*mined_share=1.5.*"
+                                         "scenes_per_update=0"):
+        grpo_module(world, advantage_scale="rank", scene_selection="best", scenes_per_update=0, mined_share=1.5)
+
+
+def test_first_decision_rollout_enumerates_the_first_step_then_drives_greedily(world):
+    """G = K = 4 distinct first decisions per scene, then the greedy policy; a parked car 8 m ahead ends the 9 m/s
+    branch in its first step (test_tree_rollout's hand computation), the others drive on."""
+    from roxdrive.rollout import first_decision_rollout
+
+    scene = straight_scene("near_car", car_x=12.0)
+    planner = load_planner(world["planner"])
+    wm = EmbeddedWorldModel(TINY_CAMERA, chunk_frames=CHUNK, seed=0)
+    record, is_absent, state_of = first_decision_rollout(planner, wm, [scene, straight_scene("free")],
+                                                         torch.tensor([8, 8]), 4, STEPS, ScorerConfig.nuscenes(), 1.0,
+                                                         torch.Generator().manual_seed(0), 3, 4, Timer())
+    assert record.index.shape == (2, 4, STEPS) and not is_absent.any()
+    for b in range(2):
+        assert sorted(record.index[b, :, 0].tolist()) == [0, 1, 2, 3]
+    later = record.is_valid[..., 1:]  # every later decision is the argmax of the logits it was taken on
+    assert torch.equal(record.index[..., 1:][later], record.logits[..., 1:, :].argmax(-1)[later])
+    crashed = int(torch.nonzero(record.index[0, :, 0] == 3).flatten())
+    assert record.is_terminal[0, crashed, 0] and not record.is_valid[0, crashed, 1:].any()
+    torch.testing.assert_close(record.start_xyyaw[0, 0, 1], record.executed[0, 0, 0, -1])  # steps chain on
+    assert (state_of[:, :, 0] == state_of[:, :1, 0]).all() and len(state_of[:, :, 1:].unique()) == 2 * 4 * (STEPS - 1)
+    assert record.video.shape[:3] == (2, 4, 1 + STEPS * CHUNK)
+    assert record.video_valid[0, crashed].tolist() == [True] * (1 + CHUNK) + [False] * ((STEPS - 1) * CHUNK)
+
+
+def test_fit_in_first_decision_mode_reads_only_the_first_step(world, tmp_path):
+    module = grpo_module(world, group_mode="first", group_size=4)
+    policy_before = policy_vector(module)
+    read, valid = [], []
+    policy_logits, rl_losses = module.policy_logits, module.rl_losses
+
+    def spy_logits(record, state_of, rows):  # the flat B * G * L rows whose log-probs, KL and entropy are computed
+        read.append(rows.clone())
+        return policy_logits(record, state_of, rows)
+
+    def spy_losses(record, state_of, advantage, keep):
+        valid.append(record.is_valid.clone())
+        return rl_losses(record, state_of, advantage, keep)
+
+    module.policy_logits, module.rl_losses = spy_logits, spy_losses
+    recorder = Recorder()
+    trainer(tmp_path, 2, [recorder]).fit(module, datamodule(world))
+    assert module.updates == 2 and not torch.equal(policy_vector(module), policy_before)
+    assert torch.equal(policy_vector(module, "reference"), policy_vector(grpo_module(world), "reference"))
+    assert all(v[..., 1:].any() for v in valid)  # the greedy later steps were driven ...
+    assert all(len(rows) and (rows % STEPS == 0).all() for rows in read)  # ... but only first decisions are read
+    assert all(stats["train/logprob_gap_max"] < 1e-5 for stats in recorder.updates)
+
+
+def test_hard_scene_queue_with_the_training_stream_is_a_clear_error(world, tmp_path):
+    module = grpo_module(world)
+    dm = datamodule(world)
+    dm.train_stream = True  # as DrivingDataModule(train_stream=True) sets it (synthetic source only)
+    with pytest.raises(ValueError, match="drop the queue callback or the stream"):
+        trainer(tmp_path, 1, [HardSceneQueue()]).fit(module, dm)
