@@ -1,18 +1,20 @@
 # Experimental preset (ours, docs/grpo.md "The held-out benchmark and the diagnosis"): GRPO whose groups compare
 # first decisions, on mined failures of the current policy, from the synthetic training stream.
-#   python benchmarks/grpo_gain.py --config configs/grpo_first_decision.yaml
+#   python benchmarks/grpo_gain.py --config configs/grpo_first_decision.yaml     # -> runs/grpo_first
 # Departures from configs/grpo.yaml (the paper's settings), each with the measurement that motivates it:
 #   group_mode first, G 8     the 8 sessions of a window take 8 distinct first decisions, then drive greedily: their
 #                             returns differ only through that decision (headroom: every greedy failure of the
 #                             pretrained planner has a safe first decision in the vocabulary)
-#   scene_selection greedy_failures, 8 of 64 candidate windows per update: only windows the current policy fails
-#                             (grpo_diagnosis: 22 % of sampled groups are mixed without the filter, 5 % with it)
+#   scene_selection greedy_failures, mined_share 0.5: of the 8 windows of an update, 4 are windows (of 64 candidates)
+#                             that the current policy fails greedily, 4 plain ones that keep teaching progress
+#                             (grpo_diagnosis: 22 % of sampled groups are mixed without the filter, 5 % with it;
+#                             failures only: the policy slows down, DS falls)
 #   advantage_scale batch     all-safe groups carry 70 % of |A| under Eq. 9's per-group std, 13 % under the batch std
 #   no AVFE filter, faithful world model: at eta 0.75 the AVFE keeps 38 % of the faithful sessions (grpo_diagnosis)
 #   train_stream              no training scene repeats (no overfitting to 51 training scenes)
-#   lr 3e-4 constant, 60 updates
+#   lr 3e-4 constant, beta 0.05 (paper 0.4 nuScenes / 0.01 in-house), 40 updates
 #   no hard-scene queue: it revises stored training scenes, and streamed scenes are not stored
-# beta (0.4), lambda and the clipping are the paper's.
+# lambda and the clipping are the paper's.
 model:
   class_path: roxdrive.stages.grpo.GRPOModule
   init_args:
@@ -26,6 +28,8 @@ model:
     advantage_scale: batch
     scene_selection: greedy_failures
     scenes_per_update: 8
+    mined_share: 0.5
+    beta: 0.05
     lr: 3.0e-4
     lr_milestones: []
     lr_values: []
@@ -47,7 +51,7 @@ data:
 trainer:
   accelerator: cpu
   devices: 1
-  max_steps: 60
+  max_steps: 40
   max_time: "00:01:00:00"
   val_check_interval: 1000     # no closed-loop validation during the run: grpo_gain.py evaluates the held-out set
   check_val_every_n_epoch: null
@@ -56,8 +60,8 @@ trainer:
   log_every_n_steps: 1
   logger:
     class_path: lightning.pytorch.loggers.WandbLogger
-    init_args: {project: roxdrive, name: grpo_first_decision, save_dir: runs/grpo_first_decision, offline: true}
+    init_args: {project: roxdrive, name: grpo_first, save_dir: runs/grpo_first, offline: true}
   callbacks:
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
-      init_args: {dirpath: runs/grpo_first_decision/checkpoints, save_last: true, enable_version_counter: false,
+      init_args: {dirpath: runs/grpo_first/checkpoints, save_last: true, enable_version_counter: false,
                   every_n_train_steps: 20}
