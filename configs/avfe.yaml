@@ -12,6 +12,7 @@ model:
   class_path: roxdrive.stages.avfe.AVFEModule
   init_args:                   # the objective keeps the paper defaults (lambda_geo 1e-3, gate, shift 10) ...
     horizons_s: [0.5, 1.0, 2.0, 4.0]  # ... and the paper's L_geo horizons that fit the 4 s window (6 s needs 73 frames)
+    metric_horizons_s: [3.0, 4.0]  # validation ADE at 3 and 4 s, FDE at 4 s: what the 4 s window covers (paper: 3, 6)
     velocity_field:
       class_path: roxdrive.avfe.InverseDynamicsVelocityField
       init_args:

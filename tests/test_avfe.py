@@ -384,3 +384,27 @@ def test_wrong_stage_checkpoint_is_a_clear_error(tmp_path):
     torch.save({"state_dict": {}}, unstamped)
     with pytest.raises(CheckpointError, match="stage None"):
         AVFE.from_checkpoint(unstamped)
+
+
+def test_metric_horizons_follow_the_window_without_a_warning(recwarn):
+    # the embedded default validates on 48-token (4 s) windows: ADE at 3 and 4 s, FDE at 4 s, nothing uncovered
+    field = InverseDynamicsVelocityField(d_model=8, num_layers=1, num_heads=2, ff_mult=1, channels=(4,))
+    module = AVFEModule(field, metric_horizons_s=[3.0, 4.0])
+    metric = module.val_metrics["se3"]
+    assert metric.horizons == {"ade": (3.0, 4.0), "fde": (4.0,)}
+    tokens = torch.zeros(2, 48, 9)
+    tokens[..., 0], tokens[..., 3], tokens[..., 7] = 0.5, 1.0, 1.0  # 0.5 m per token straight ahead
+    predicted = tokens.clone()
+    predicted[..., 0] = 0.25  # half the distance: error 0.25 m per token
+    metric.update(predicted, tokens)
+    out = {k: v.item() for k, v in metric.compute().items()}
+    # error after k tokens = 0.25 k m: ADE over 36 tokens = 0.25 * 37 / 2, over 48 = 0.25 * 49 / 2; FDE = 0.25 * 48
+    assert out["ade_3s"] == pytest.approx(0.25 * 37 / 2) and out["ade_4s"] == pytest.approx(0.25 * 49 / 2)
+    assert out["fde_4s"] == pytest.approx(12.0) and "fde_6s" not in out
+    assert not [w for w in recwarn if "do not cover horizons" in str(w.message)]
+    paper = AVFEModule(field).val_metrics["se3"]
+    assert paper.horizons == {"ade": (3.0, 6.0), "fde": (6.0,)}  # the paper's, which 4 s windows do not cover:
+    paper.update(predicted, tokens)
+    assert [w for w in recwarn if "do not cover horizons [6.0] s" in str(w.message)]  # ... and say so
+    with pytest.raises(ValueError, match="metric_horizons_s"):
+        AVFEModule(field, metric_horizons_s=[])

@@ -128,6 +128,9 @@ class AVFEModule(pl.LightningModule):
         cpu_threads: torch intra-op threads while the module runs on CPU (``None`` = torch's default). Small
             convolutions gain little from a second thread, and on a 2-core machine 1 leaves the other core to
             the DataLoader worker that renders frames; oversubscribed cores spin-wait and run several times slower.
+        metric_horizons_s: ADE horizons (s) of the validation metrics, the FDE at the last of them (paper Table 1:
+            3 and 6 s); set them to what the validation window covers (the embedded 4 s window: [3, 4]), else the
+            uncovered ones are reported only over windows that cover them, with a warning.
     """
 
     #: the end-of-run summary (``callbacks.RunSummary``): (metric, unit, baseline metric, baseline name); the first
@@ -157,6 +160,7 @@ class AVFEModule(pl.LightningModule):
         val_seed: int = 0,
         plot_windows: int = 4,
         cpu_threads: int | None = None,
+        metric_horizons_s: Sequence[float] = (3.0, 6.0),
     ):
         super().__init__()
         problems = []
@@ -183,6 +187,8 @@ class AVFEModule(pl.LightningModule):
                 horizon_frames(horizons_s, frame_rate, 1)
             except ValueError as err:
                 problems.append(f"horizons_s={list(horizons_s)}: {err}")
+        if not metric_horizons_s or any(h <= 0 for h in metric_horizons_s):
+            problems.append(f"metric_horizons_s={list(metric_horizons_s)}: must be a non-empty list of positive seconds")
         if not isinstance(velocity_field, InverseDynamicsVelocityField):
             problems.append(f"velocity_field: a roxdrive.avfe.InverseDynamicsVelocityField is needed, got "
                             f"{type(velocity_field).__name__}")
@@ -190,11 +196,12 @@ class AVFEModule(pl.LightningModule):
             raise ValueError("AVFEModule: " + "; ".join(problems))
         self.save_hyperparameters(ignore=["velocity_field"])
         self.avfe = AVFE(velocity_field, TokenNormalizer(std_floor=std_floor), frame_rate=frame_rate, min_speed=min_speed)
+        horizons = dict(ade_horizons_s=tuple(metric_horizons_s), fde_horizons_s=(max(metric_horizons_s),))
         self.val_metrics = nn.ModuleDict({
-            "se3": DisplacementError(frame_rate),
-            "se2": DisplacementError(frame_rate, se2=True, prefix="se2_"),
+            "se3": DisplacementError(frame_rate, **horizons),
+            "se2": DisplacementError(frame_rate, se2=True, prefix="se2_", **horizons),
             "rot": RotationError(),
-            "baseline": DisplacementError(frame_rate, prefix="mean_token_"),
+            "baseline": DisplacementError(frame_rate, prefix="mean_token_", **horizons),
         })
         self._warned_horizons = False
         self._plot: tuple[np.ndarray, np.ndarray] | None = None
