@@ -12,6 +12,7 @@ from lightning.pytorch.callbacks import Callback, ModelCheckpoint
 
 from callbacks import AVFEFilter, HardScene, HardSceneQueue
 from roxdrive.checkpoints import CheckpointError, load_checkpoint_file, load_planner
+from roxdrive.evaluation import ClosedLoopEvaluator
 from roxdrive.planner import CameraPlanner
 from roxdrive.rollout import tree_rollout
 from roxdrive.scoring import ScorerConfig
@@ -116,6 +117,13 @@ def test_fit_trains_only_the_policy_revises_validates_and_checkpoints(world, tmp
     (validation,) = recorder.validations
     assert {"closed_loop/obj_collisions", "closed_loop/lane_violations", "closed_loop/driving_score"} <= validation.keys()
     assert validation["closed_loop/episodes"] == 2  # v_car from frames 8 and 38; 68 + 12 runs past its 80 frames
+    # beside it, the pretrained planner on the same episodes, measured here independently
+    independent = ClosedLoopEvaluator(EmbeddedWorldModel(TINY_CAMERA, chunk_frames=CHUNK, seed=0), STEPS)
+    independent(load_planner(world["planner"]).eval(), [straight_scene("v_car", car_x=20.0, split="val")] * 2,
+                torch.tensor([8, 38]))
+    table = independent.metrics.compute()
+    assert validation["closed_loop/reference_failures"] == table["closed_loop/failures"].item()
+    assert validation["closed_loop/reference_driving_score"] == pytest.approx(table["closed_loop/driving_score"].item())
 
     saved = load_checkpoint_file(tmp_path / "ckpt" / "last.ckpt")
     assert saved["roxdrive_stage"] == "grpo" and saved["roxdrive_grpo"]["updates"] == 2

@@ -172,12 +172,18 @@ class ClosedLoopEvaluator:
         self.generator = torch.Generator().manual_seed(seed)
         self.metrics = ClosedLoopMetrics(self.scorer_config.quality_term)
 
-    def __call__(self, planner: nn.Module, scenes: list[Scene], start_frames: Tensor) -> RolloutRecord:
-        """Roll out ``planner`` on the scenes, update ``metrics`` and return the record."""
+    def measure(self, planner: nn.Module, scenes: list[Scene], start_frames: Tensor) -> tuple[RolloutRecord, Tensor]:
+        """Roll out ``planner`` on the scenes: the record and its ``at_fault_collisions [B, G]``, for any
+        ``ClosedLoopMetrics.update`` (``metrics`` is not touched)."""
         record = rollout(planner, self.world_model, scenes, start_frames, self.group_size, self.steps,
                          self.scorer_config, self.select, self.temperature, self.generator, self.history_frames,
                          self.history_stride)
-        self.metrics.update(record, at_fault_collisions(record, scenes, self.scorer_config))
+        return record, at_fault_collisions(record, scenes, self.scorer_config)
+
+    def __call__(self, planner: nn.Module, scenes: list[Scene], start_frames: Tensor) -> RolloutRecord:
+        """Roll out ``planner`` on the scenes, update ``metrics`` and return the record."""
+        record, is_at_fault = self.measure(planner, scenes, start_frames)
+        self.metrics.update(record, is_at_fault)
         return record
 
 

@@ -39,7 +39,7 @@ from torch import Tensor, nn
 from roxdrive import grpo
 from roxdrive.batches import ClosedLoopBatch
 from roxdrive.checkpoints import CheckpointError, load_planner, load_stage_checkpoint, same_anchors, stamp
-from roxdrive.evaluation import ClosedLoopEvaluator, episode_starts
+from roxdrive.evaluation import ClosedLoopEvaluator, ClosedLoopMetrics, episode_starts
 from roxdrive.faithfulness import FilterResult, RolloutFilter
 from roxdrive.losses import imitation_loss
 from roxdrive.planner import Planner, parameter_groups
@@ -158,16 +158,17 @@ class GRPOModule(pl.LightningModule):
 
     Validation (``trainer.val_check_interval`` = every N updates, with ``check_val_every_n_epoch: null``)
     runs ``ClosedLoopEvaluator`` (greedy, one session per scene) on the closed-loop validation split and logs
-    ``closed_loop/*``: collisions, lane violations, progress, comfort, clearance, driving score.
+    ``closed_loop/*``: collisions, lane violations, progress, comfort, clearance, driving score, and
+    ``closed_loop/reference_{failures,driving_score}``, the pretrained planner's on the same episodes and draws.
     """
 
     #: the end-of-run summary (``callbacks.RunSummary``): (metric, unit, baseline metric, baseline name); the first
-    #: is the progress bar's headline. The pretrained planner's table on the same episodes: ``summary_note``.
+    #: is the progress bar's headline; the baselines are pi_ref's (the pretrained planner's) table on the same
+    #: validation episodes, measured at the first validation of a run.
     summary_stage = "grpo"
-    summary_metrics = (("closed_loop/failures", "episodes", None, ""), ("closed_loop/driving_score", "", None, ""),
+    summary_metrics = (("closed_loop/failures", "episodes", "closed_loop/reference_failures", "pretrained planner"),
+                       ("closed_loop/driving_score", "", "closed_loop/reference_driving_score", "pretrained planner"),
                        ("closed_loop/episodes", "", None, ""))
-    summary_note = ("the pretrained planner on the same episodes: python train.py validate --config "
-                    "configs/grpo.yaml (no --ckpt_path)")
 
     def __init__(self, planner_checkpoint: str = "runs/pretrain/checkpoints/last.ckpt", vocabulary: str | None = None,
                  world_model: SessionWorldModel | None = None, val_world_model: SessionWorldModel | None = None,
@@ -295,6 +296,8 @@ class GRPOModule(pl.LightningModule):
         self.evaluator = ClosedLoopEvaluator(self.val_world_model, hp.steps, self.scorer_config, hp.val_group_size,
                                              hp.val_select, hp.temperature, seed=hp.seed, **self.history)
         self.evaluator_generator_state = getattr(self.val_world_model, "generator", torch.Generator()).get_state()
+        self.reference_metrics = ClosedLoopMetrics(self.scorer_config.quality_term)
+        self.reference_table: dict[str, Tensor] | None = None  # pi_ref's validation table, measured once
 
     # -------------------------------------------------------------------------------------- training
     def training_step(self, batch: ClosedLoopBatch, batch_idx: int) -> None:
@@ -573,6 +576,7 @@ class GRPOModule(pl.LightningModule):
         self.evaluator.generator.manual_seed(self.hparams.seed + self.global_rank)  # the same draws every time
         self.evaluator.metrics.reset()
         self.evaluator.metrics.to(self.device)
+        self.reference_metrics.to(self.device)
 
     def validation_episodes(self, batch: ClosedLoopBatch) -> tuple[list, Tensor]:
         """Scenes and start frames ``[E]`` of the validation episodes of a batch (``val_episodes_per_scene``)."""
@@ -582,16 +586,36 @@ class GRPOModule(pl.LightningModule):
 
     def validation_step(self, batch: ClosedLoopBatch, batch_idx: int) -> None:
         scenes, starts = self.validation_episodes(batch)
+        draws = self._validation_draws()
         record = self.evaluator(self.policy, scenes, starts)
+        if self.reference_table is None:  # pi_ref is frozen: its table is measured once, on the same draws
+            after = self._validation_draws()
+            self._validation_draws(draws)
+            self.reference_metrics.update(*self.evaluator.measure(self.reference, scenes, starts))
+            self._validation_draws(after)
         if batch_idx == 0 and self.hparams.picture_every_n_updates:
             self.log_pictures("val/rollouts", record, scenes)
 
+    def _validation_draws(self, state: tuple | None = None) -> tuple:
+        """The validation's random state (world model, sampler); with ``state``, restore it."""
+        generators = [g for g in (getattr(self.evaluator.world_model, "generator", None), self.evaluator.generator)
+                      if g is not None]
+        if state is not None:
+            for generator, saved in zip(generators, state, strict=True):
+                generator.set_state(saved)
+        return tuple(g.get_state() for g in generators)
+
     def on_validation_epoch_end(self) -> None:
-        """Log the closed-loop table (already summed over ranks by ``ClosedLoopMetrics``)."""
+        """Log the closed-loop table (already summed over ranks by ``ClosedLoopMetrics``), and beside it the
+        pretrained planner's failures and DS on the same episodes (``closed_loop/reference_*``)."""
         values = {k: v.float() for k, v in self.evaluator.metrics.compute().items()}
+        if self.reference_table is None:
+            table = self.reference_metrics.compute()
+            self.reference_table = {f"closed_loop/reference_{k}": table[f"closed_loop/{k}"].float()
+                                    for k in ("failures", "driving_score")}
         headline = self.summary_metrics[0][0]
         self.log(headline, values.pop(headline), prog_bar=True, sync_dist=False)
-        self.log_dict(values, sync_dist=False)
+        self.log_dict({**values, **self.reference_table}, sync_dist=False)
 
     # ---------------------------------------------------------------------------------- optimisation
     def lr_multiplier(self, update: int) -> float:
