@@ -51,8 +51,10 @@ from roxdrive.world_model import EmbeddedWorldModel, WorldModel
 # -------------------------------------------------------------------------------------------- tables
 #: table columns that count episodes or sessions (printed as integers; every other column with 3 decimals).
 COUNT_COLUMNS = ("obj_collisions", "lane_violations", "failures", "at_fault_collisions", "at_fault_failures",
-                 "fewer_failures", "more_failures", "episodes",
-                 "failed_sessions", "videos", "unfaithful")
+                 "fewer_failures", "more_failures", "episodes", "failed_sessions", "videos", "unfaithful",
+                 # the headroom table (roxdrive.headroom.Headroom.summary)
+                 "at_fault", "not_at_fault", "safe_sample", "safe_candidate", "avoidable", "unavoidable",
+                 "unavoidable_at_fault")
 
 
 def table_columns(rows: dict[str, dict[str, float]]) -> list[str]:
