@@ -3,7 +3,7 @@
 Usage: ``python benchmarks/grpo_diagnosis.py [--planner runs/pretrain/checkpoints/last.ckpt]
 [--avfe runs/avfe/checkpoints/last.ckpt] [--windows 64] [--group-size 4] [--unfaithful-prob 0.3] [--eta 0.75]``
 
-Rolls the planner out as ``configs/grpo.yaml`` does (G sampled sessions per window at T = 1, 4 x 12 frames, the
+Rolls the planner out as ``configs/grpo_paper.yaml`` does (G sampled sessions per window at T = 1, 4 x 12 frames, the
 embedded world model with ``--unfaithful-prob`` unfaithful sessions) on the first ``--windows`` windows of the
 synthetic training stream (``datamodules.driving.SceneStream``), filters with the AVFE at ``--eta`` (Algorithm 2),
 and prints, with and without the filter:
@@ -37,7 +37,7 @@ from roxdrive.rollout import rollout  # noqa: E402
 from roxdrive.scoring import ScorerConfig  # noqa: E402
 from roxdrive.world_model import EmbeddedWorldModel  # noqa: E402
 
-STEPS, CHUNK = 4, 12  # configs/grpo.yaml
+STEPS, CHUNK = 4, 12  # configs/grpo_paper.yaml
 
 
 def main() -> None:

@@ -8,7 +8,7 @@ those windows (fresh rollouts each update; Eqs. 9-11 with the pretrained planner
 KL, entropy, filter or revision: the bare policy gradient), and reports the mean return and the failure rate
 (any terminal event) of ``--eval-sessions`` sampled rollouts per window before and after, drawn with the same
 random stream. A correct policy gradient raises the return and lowers the failures on these states within a few
-updates; whether that transfers to unseen states is what ``configs/grpo.yaml``'s closed-loop validation measures.
+updates; whether that transfers to unseen states is what ``configs/grpo_paper.yaml``'s closed-loop validation measures.
 """
 
 from __future__ import annotations

@@ -3,8 +3,10 @@
 Usage: ``python benchmarks/grpo_gain.py [--config configs/grpo.yaml] [--eval-config configs/eval.yaml]
 [--skip-train] [-- FIT OVERRIDES ...]``
 
-1. Trains GRPO with ``python train.py fit --config <config>`` (the pretrain and AVFE checkpoints of the default
-   configs must exist: run ``configs/pretrain.yaml`` and ``configs/avfe.yaml`` first); arguments after ``--`` go to
+1. Trains GRPO with ``python train.py fit --config <config>`` (default ``configs/grpo.yaml``, the configuration
+   that lowers held-out failures; ``configs/grpo_paper.yaml`` has the paper's settings; the pretrain and AVFE
+   checkpoints of the default configs must exist: run ``configs/pretrain.yaml`` and ``configs/avfe.yaml`` first;
+   docs/grpo.md has the measured tables); arguments after ``--`` go to
    ``fit`` (``-- --trainer.max_steps 20``). ``--skip-train`` evaluates the checkpoint already there.
 2. Builds the held-out benchmark exactly as ``configs/eval.yaml`` does (its ``data`` block and its
    ``episodes_per_scene`` / ``episode_stride``): 25 scenes of generator seed 1, a seed no stage draws from (the

@@ -9,7 +9,8 @@ train-split indices from 64 on, ``--wps`` windows per scene: ``datamodules.drivi
 out ``--G`` sampled sessions each (4 x 12 frames), optionally keeps only groups with mixed failure outcomes
 (``--mixed``, dynamic sampling) or only windows the current greedy policy fails (``--mine``), and takes one AdamW
 step on Eqs. 9-11 with the advantage divisor ``--scale``, ``--beta`` KL(pi_theta || pi_ref) and ``--lam``
-entropy. The pretrained planner and the policy (every ``--eval-every`` updates and at the end) drive the 400
+entropy, all at softmax(z / ``--temp``) as the stage computes them; ``--c-fail`` sets the training reward's
+terminal cost (the evaluation keeps the paper's -5). The pretrained planner and the policy (every ``--eval-every`` updates and at the end) drive the 400
 held-out episodes of ``configs/eval.yaml`` (generator seed 1, 25 scenes x 16 episodes) greedily against the
 faithful embedded world model; each line pairs them: failures, collisions, lane violations, progress, DS, flips
 and the exact sign test.
@@ -66,6 +67,7 @@ def arguments() -> argparse.Namespace:
                    help="the G sessions of a window take G distinct first decisions (Gumbel top-G of softmax(z / T))")
     p.add_argument("--cont", default="sample", choices=("sample", "argmax"), help="decisions after the first")
     p.add_argument("--first-only", type=int, default=0, help="the loss reads only the first decision's log-prob")
+    p.add_argument("--c-fail", type=float, default=-5.0, help="terminal cost of the training reward (Eq. 8)")
     return p.parse_args()
 
 
@@ -167,6 +169,7 @@ def main() -> None:
     print(vars(args), flush=True)
     torch.manual_seed(args.seed)
     scorer = ScorerConfig.nuscenes()
+    train_scorer = ScorerConfig.nuscenes(c_fail=args.c_fail)
     t0 = time.time()
     eval_scenes = [generate_scene(args.eval_seed, i, scene_split(args.eval_seed, i)) for i in range(args.eval_scenes)]
     episodes = episode_starts(eval_scenes, torch.full((len(eval_scenes),), START0), 16, 12, SPAN)
@@ -183,7 +186,7 @@ def main() -> None:
     generator = torch.Generator().manual_seed(args.seed)
     for update in range(1, args.updates + 1):
         tu = time.time()
-        groups, drawn = draw_groups(args, policy, wm, windows, scorer, generator)
+        groups, drawn = draw_groups(args, policy, wm, windows, train_scorer, generator)
         returns = torch.stack([g[2] for g in groups]).float()  # (n, G)
         failed = torch.stack([g[3] for g in groups])
         keep = torch.ones_like(failed)
@@ -197,12 +200,12 @@ def main() -> None:
             G, L = valid.shape
             rows = torch.arange(b * G * L, (b + 1) * G * L)[valid.flatten()]
             obs = observation_rows(rec.observations(), rows)
-            logits = policy(obs).logits
+            logits = policy(obs).logits / args.temp  # the stage's losses: softmax(z / T) throughout
             with torch.no_grad():
-                ref_logits = reference(obs).logits
+                ref_logits = reference(obs).logits / args.temp
             index = rec.index[b].flatten()[valid.flatten()]
             logp = torch.zeros(G * L).index_put((torch.nonzero(valid.flatten()).flatten(),),
-                                                grpo.selected_logprob(logits / args.temp, index))
+                                                grpo.selected_logprob(logits, index))
             pg = -(a * grpo.rollout_logprob(logp.view(G, L), valid)).mean()
             kl = grpo.categorical_kl(logits, ref_logits).mean()
             loss = (pg + args.beta * kl - args.lam * grpo.categorical_entropy(logits).mean()) / len(groups)

@@ -1,57 +1,75 @@
-# Stage 2: scene-level closed-loop GRPO with AVFE filtering and the hard-scene queue (paper Sec. 4.3, Eqs.
-# 8-13, Algorithms 1-2) on the embedded synthetic world. After the pretrain and AVFE stages:
-#   python train.py fit --config configs/grpo.yaml                       # ~15 min on 2 CPU cores
-#   python train.py fit --config configs/grpo.yaml --ckpt_path runs/grpo/checkpoints/last.ckpt    # resume
-#   python train.py validate --config configs/grpo.yaml                  # closed-loop val of the pretrained planner
+# Stage 2: scene-level closed-loop GRPO (paper Sec. 4.3, Eqs. 8-13, Algorithm 1) on the embedded synthetic world,
+# the configuration that lowers held-out failures (docs/grpo.md "What makes GRPO work here"). After the pretrain and
+# AVFE stages:
+#   python train.py fit --config configs/grpo.yaml                       # -> runs/grpo/checkpoints/last.ckpt
+#   python benchmarks/grpo_gain.py                                       # the same run, then the held-out table
 #   python train.py test --config configs/eval.yaml --model.init_args.planner runs/grpo/checkpoints/last.ckpt
-# Every knob not set here has the paper's default (docs/grpo.md). The embedded world model renders each session's
-# frames with an action-following error in 30 % of the sessions, so the AVFEFilter has unfaithful rollouts to
-# drop; drop the AVFEFilter entry for the paper's "RL w. All Rollouts" ablation. The paper's cluster settings are
-# configs/nuscenes/grpo.yaml and configs/inhouse/grpo.yaml.
+# The paper's settings are configs/grpo_paper.yaml (AVFE filter, hard-scene queue, sampled groups, G 4); every
+# departure below is a row of docs/grpo.md's departures table, with the measurement that justifies it:
+#   group_mode first, G 8     the 8 sessions of a window take 8 distinct first decisions, then drive greedily, so
+#                             their returns differ only through that decision (headroom: every greedy failure of
+#                             the pretrained planner has a safe first decision in the vocabulary)
+#   temperature 0.5           the 8 first decisions are drawn from softmax(z / 0.5): plausible alternatives to
+#                             the greedy choice rather than anchors the policy never takes
+#   scene_selection greedy_failures, mined_share 0.5: of the 8 windows of an update, 4 are windows (of 64
+#                             candidates) that the current policy fails greedily, 4 plain ones that keep teaching
+#                             progress
+#   advantage_scale batch     all-safe groups carry 70 % of |A| under Eq. 9's per-group std, 13 % under the batch std
+#   backbone_lr_scale 1.0     the image encoder learns at the heads' lr (paper 0.1): the pretrained features do
+#                             not separate the windows that fail, so RL at 0.1x only moved the logits
+#   no AVFE filter, faithful world model: at eta 0.75 the AVFE keeps 38 % of the faithful sessions
+#   train_stream              no training scene repeats (no overfitting to 51 training scenes)
+#   lr 3e-4 constant, beta 0.05 (paper 0.4 nuScenes / 0.01 in-house)
+#   no hard-scene queue: it revises stored training scenes, and streamed scenes are not stored
+# lambda, gamma and the clipping are the paper's.
 model:
   class_path: roxdrive.stages.grpo.GRPOModule
   init_args:
     planner_checkpoint: runs/pretrain/checkpoints/last.ckpt
     world_model:
       class_path: roxdrive.world_model.EmbeddedWorldModel
-      init_args:
-        chunk_frames: 12        # 4 decision steps x 12 frames = 4 s (the embedded preset of configs/eval.yaml)
-        unfaithful_prob: 0.3    # camera: the default 64 x 128 (= the data's; setup checks they agree)
-    group_mode: sample
-    group_size: 4              # G sessions per scene (the in-house setting)
+      init_args: {chunk_frames: 12, unfaithful_prob: 0.0}
+    group_mode: first
+    group_size: 8
+    temperature: 0.5
     steps: 4
-    lr: 1.0e-4                 # the paper's base lr; its decay points (50, 100) are moved to the end of this
-    lr_milestones: [150, 180]  # 200-update run (a larger lr made the policy worse on held-out scenes: docs/grpo.md)
-    lr_values: [3.0e-5, 1.0e-5]
-    val_episodes_per_scene: 16 # 16 x 6 validation scenes = 96 greedy closed-loop episodes per validation
+    advantage_scale: batch
+    scene_selection: greedy_failures
+    scenes_per_update: 8
+    mined_share: 0.5
+    beta: 0.05
+    lr: 3.0e-4
+    backbone_lr_scale: 1.0
+    lr_milestones: []
+    lr_values: []
+    val_episodes_per_scene: 16
     val_episode_stride: 12
-    picture_every_n_updates: 25
+    picture_every_n_updates: 0
 data:
   class_path: datamodules.DrivingDataModule
   init_args:
     source: synthetic
     root: data/synthetic
     task: closed_loop
-    batch_size: 8              # scenes per update (paper: 4 nuScenes, 10 in-house)
-    num_workers: 0             # the rollout, not the loader, is the cost
+    batch_size: 64             # candidate windows per update: up to 4 greedy failures and 4 others are rolled out
+    num_workers: 0
     rollout_frames: 48
     scene_cache: 64
+    train_stream: true
+    stream_windows_per_scene: 2
 trainer:
   accelerator: cpu
   devices: 1
-  max_steps: 200               # RL updates (one optimizer step each, revision updates included)
-  max_time: "00:01:00:00"      # safety stop
-  val_check_interval: 50       # closed-loop validation every 50 updates
-  check_val_every_n_epoch: null
+  max_steps: 60
+  max_time: "00:01:00:00"
+  val_check_interval: 60       # one closed-loop validation (96 episodes), after the last update; grpo_gain.py
+  check_val_every_n_epoch: null  # evaluates the 400 held-out episodes
   num_sanity_val_steps: 0
   log_every_n_steps: 1
   logger:
     class_path: lightning.pytorch.loggers.WandbLogger
     init_args: {project: roxdrive, name: grpo, save_dir: runs/grpo, offline: true}
   callbacks:
-    - class_path: callbacks.AVFEFilter
-      init_args: {checkpoint: runs/avfe/checkpoints/last.ckpt, eta: 0.75}
-    - class_path: callbacks.HardSceneQueue
-      init_args: {size: 4, every_n_updates: 4, max_steps_per_scene: 10, alpha: 1.0, gradient_clip: 30.0}
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
-      init_args: {dirpath: runs/grpo/checkpoints, save_last: true, enable_version_counter: false, every_n_train_steps: 50}
+      init_args: {dirpath: runs/grpo/checkpoints, save_last: true, enable_version_counter: false,
+                  save_top_k: -1, every_n_train_steps: 20}

@@ -104,6 +104,8 @@ def test_driving_score_and_table_on_hand_numbers():
     assert out["closed_loop/episodes"] == 2 and out["closed_loop/steps"] == pytest.approx(1.5)
     table = format_table({"hand": out})
     assert "| hand | 1 | 0 | 1 | 0 | 0 | 0.550 | 0.825 |" in table and "driving_score" in table  # no at-fault flags given
+    paired = format_table({"a": {"fewer_failures": 39.0, "more_failures": 7.0, "sign_test_p": 1.8e-06}})
+    assert paired.splitlines()[-1] == "| a | 39 | 7 | 1.8e-06 |"  # a tiny p keeps its digits, not 0.000
     both = hand_record(1, 1, 1, q_prog=[[[0.0]]], q_comf=[[[0.0]]], q_obj=[[[0.0]]], q_lane=[[[0.0]]],
                        is_terminal=[[[True]]], is_collision=[[[True]]], is_lane_violation=[[[True]]],
                        is_valid=[[[True]]])

@@ -68,15 +68,18 @@ def format_table(rows: dict[str, dict[str, float]], title: str = "method",
                  counts: Sequence[str] = COUNT_COLUMNS) -> str:
     """A markdown table: one row per name, one column per key (``table_columns``, ``closed_loop/`` dropped).
 
-    Columns named in ``counts`` are printed as integers, the others with three decimals (a rate of 1 stays
-    ``1.000``, so counts and rates cannot be confused); a key a row lacks prints as ``nan``.
+    Columns named in ``counts`` are printed as integers, ``sign_test_p`` with two significant digits (a p-value
+    below 0.0005 stays readable), the others with three decimals (a rate of 1 stays ``1.000``, so counts and rates
+    cannot be confused); a key a row lacks prints as ``nan``.
     """
     keys = table_columns(rows)
     short = [k.split("/")[-1] for k in keys]
 
     def cell(v: float, column: str) -> str:
         v = float(v)
-        return f"{v:.0f}" if column in counts and math.isfinite(v) else f"{v:.3f}"
+        if column in counts and math.isfinite(v):
+            return f"{v:.0f}"
+        return f"{v:.2g}" if column == "sign_test_p" else f"{v:.3f}"
 
     lines = ["| " + " | ".join([title, *short]) + " |", "|" + "---|" * (len(short) + 1)]
     for name, row in rows.items():
