@@ -20,11 +20,11 @@ from lightning.pytorch.loggers import WandbLogger
 
 from roxdrive.checkpoints import STAGE_COMMANDS
 
-#: the command after each stage in the chain.
+#: the command after each stage in the chain (``{checkpoint}``: the checkpoint the fit wrote).
 NEXT_COMMANDS = {
     "avfe": STAGE_COMMANDS["pretrain"],
     "pretrain": STAGE_COMMANDS["grpo"],
-    "grpo": "python train.py test --config configs/eval.yaml --model.init_args.planner runs/grpo/checkpoints/last.ckpt",
+    "grpo": "python train.py test --config configs/eval.yaml --model.init_args.planner {checkpoint}",
 }
 
 
@@ -66,7 +66,7 @@ def summary_lines(stage: str, fn: str, headlines: Sequence[Headline], metrics: M
     if seed is not None:
         lines.append(f"  seed: {seed}")
     if fn == "fit" and stage in NEXT_COMMANDS:
-        lines.append(f"  next: {NEXT_COMMANDS[stage]}")
+        lines.append(f"  next: {NEXT_COMMANDS[stage].format(checkpoint=checkpoint or f'runs/{stage}/checkpoints/last.ckpt')}")
     return lines
 
 

@@ -26,6 +26,9 @@ def test_summary_lines_by_hand():
         "  seed: 0",
         "  next: python train.py fit --config configs/pretrain.yaml",
     ]
+    assert summary_lines("grpo", "fit", [], {}, "runs/grpo_seed1/checkpoints/last.ckpt", None)[-1] == (
+        "  next: python train.py test --config configs/eval.yaml --model.init_args.planner "
+        "runs/grpo_seed1/checkpoints/last.ckpt")  # the checkpoint this fit wrote, not the default path
     assert summary_lines("grpo", "validate", heads[:1], {"val/ade_3s": float("nan")}, None, None, note="run X") == [
         "grpo validate summary:", "  no validation metrics (validation did not run)", "  baseline: run X",
         "  checkpoint: none written"]
