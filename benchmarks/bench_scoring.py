@@ -1,21 +1,35 @@
-"""Throughput of ``SceneScorer.score`` vs a per-pair shapely loop on a dense random scene.
+"""Throughput of ``SceneScorer.score`` on a dense random scene, beside the paths it replaces, in one run.
 
-Usage: ``python benchmarks/bench_scoring.py [--candidates 64] [--points 41] [--agents 60] [--repeats 5]``
+Usage: ``python benchmarks/bench_scoring.py [--candidates 64] [--points 41] [--agents 60] [--repeats 25]``
 
-Prints candidate-points (candidates x frames) scored per second for both, after checking that they agree
-(contact flags equal, clearances equal where below delta_plus).
+Times (process CPU time, median of ``--repeats`` rounds that run every path in turn; the per-pair loop
+once), for the same ego boxes:
+
+* the per-pair shapely loop: ``intersects`` and ``distance`` of every ego box with every checked agent box and
+  every boundary polyline (the reference every ratio is taken against);
+* the previous ``SceneScorer.score`` geometry (up to issue 14): one STRtree of agent polygons per frame and
+  one of the boundaries, bounding-box candidates within delta_plus, then shapely ``intersects`` and
+  ``distance`` on them (``roxdrive.scoring.clearance``);
+* a NAVSIM-style STRtree ``intersects`` query alone: trees and ego polygons built beforehand, one predicate
+  query per frame against the agents (and once against the boundaries): contact pairs only, no clearance;
+* ``SceneScorer.score``: every reward term, from grid candidates and the exact separating-axis and
+  rectangle distances of ``box_box_clearance`` / ``box_segment_clearance``.
+
+Checks first that all agree: contact flags equal, clearances equal to 1e-6 m where below delta_plus and
+saturated at it elsewhere.
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+from collections.abc import Callable
 
 import numpy as np
 import shapely
 
 from roxdrive.scenes import CATEGORIES, EVERY_FRAME_CATEGORIES, Polylines, Scene
-from roxdrive.scoring import SceneScorer, ScorerConfig, box_polygons
+from roxdrive.scoring import SceneScorer, ScorerConfig, box_polygons, clearance
 
 RATE = 12.0
 
@@ -89,12 +103,71 @@ def brute_force(scene: Scene, traj: np.ndarray, scorer: SceneScorer) -> tuple[np
     return hit_obj, hit_lane, d_obj, d_lane
 
 
+class StrtreeBaseline:
+    """The STRtree paths: per-frame trees of the checked agents' polygons and one tree of the boundary
+    polylines, built once per scene as ``SceneScorer`` built them before issue 14."""
+
+    def __init__(self, scene: Scene, scorer: SceneScorer):
+        self.scorer = scorer
+        agent, frame = np.nonzero(scorer.is_checked)  # (D,) checked agent-frame pairs
+        order = np.argsort(frame, kind="stable")
+        agent, frame = agent[order], frame[order]
+        polys = box_polygons(scene.agent_pose[agent, frame][:, [0, 1, 3]], scene.agent_size[agent, 0],
+                             scene.agent_size[agent, 1])
+        bounds = np.searchsorted(frame, np.arange(scene.num_frames + 1))
+        self.agent_trees = [shapely.STRtree(polys[a:b]) if b > a else None
+                            for a, b in zip(bounds[:-1], bounds[1:], strict=True)]  # one tree per frame
+        lines = [shapely.linestrings(line) for line in scene.map["boundary"].lines()]
+        self.boundary_tree = shapely.STRtree(lines) if lines else None
+
+    def ego_boxes(self, traj: np.ndarray) -> np.ndarray:
+        """Ego polygons ``[M, n]`` of the scorer's box."""
+        cfg = self.scorer.config
+        return box_polygons(traj, self.scorer.ego_length, self.scorer.ego_width, cfg.ego_shift)
+
+    def clearances(self, traj: np.ndarray, frame: np.ndarray) -> tuple[np.ndarray, ...]:
+        """The previous score geometry: agent and boundary contact and capped clearance ``[M, n]`` of the ego
+        boxes at ``traj [M, n, 3]``, point i at scene ``frame [M, n]``."""
+        cap = self.scorer.config.delta_plus
+        ego, frame = self.ego_boxes(traj).reshape(-1), frame.reshape(-1)  # (M*n,)
+        obj_contact, obj_dist = np.zeros(len(ego), dtype=bool), np.full(len(ego), cap)
+        for f in np.unique(frame):
+            sel = np.nonzero(frame == f)[0]
+            obj_contact[sel], obj_dist[sel] = clearance(ego[sel], self.agent_trees[f], cap)
+        lane_contact, lane_dist = clearance(ego, self.boundary_tree, cap)
+        return tuple(v.reshape(traj.shape[:2]) for v in (obj_contact, obj_dist, lane_contact, lane_dist))
+
+    def intersects_query(self, ego: np.ndarray, frame: np.ndarray,
+                         boundaries: bool) -> tuple[list[np.ndarray], np.ndarray | None]:
+        """NAVSIM-style contact query of the ego polygons ``ego [M, n]``, point i at scene frame ``frame[i]``:
+        per point the ``[2, C]`` (candidate, agent) pairs that touch, against that frame's agent tree, and
+        the ``[2, C]`` (M * n index, boundary) pairs of one query against the boundary tree when
+        ``boundaries`` (else None)."""
+        agents = [self.agent_trees[f].query(ego[:, i], predicate="intersects") if self.agent_trees[f] is not None
+                  else np.zeros((2, 0), dtype=np.int64) for i, f in enumerate(frame)]
+        lanes = (self.boundary_tree.query(ego.reshape(-1), predicate="intersects")
+                 if boundaries and self.boundary_tree is not None else None)
+        return agents, lanes
+
+
+def cpu_times(fns: dict[str, Callable[[], object]], repeats: int) -> dict[str, float]:
+    """Median process CPU time (s) of each ``fn()`` over ``repeats`` rounds that call every one in turn (side
+    by side: a change of load on the machine shifts them all alike, and CPU time ignores waiting for it)."""
+    times: dict[str, list[float]] = {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            tic = time.process_time()
+            fn()
+            times[name].append(time.process_time() - tic)
+    return {name: float(np.median(t)) for name, t in times.items()}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--candidates", type=int, default=64)
     parser.add_argument("--points", type=int, default=41)
     parser.add_argument("--agents", type=int, default=60)
-    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--repeats", type=int, default=25)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--preset", choices=("nuscenes", "inhouse"), default="nuscenes")
     args = parser.parse_args()
@@ -103,35 +176,57 @@ def main() -> None:
     scene = dense_scene(rng, n + 1, args.agents)
     traj = fan_of_candidates(rng, M, n)
     config = getattr(ScorerConfig, args.preset)()
-
-    tic = time.perf_counter()
-    scorer = SceneScorer(scene, config)
-    build_s = time.perf_counter() - tic
     start_xyyaw, start_speed = np.zeros((M, 3)), np.full(M, 10.0)
-    times = []
-    for _ in range(args.repeats):
-        tic = time.perf_counter()
-        terms = scorer.score(traj, 0, start_xyyaw, start_speed)
-        times.append(time.perf_counter() - tic)
-    fast_s = float(np.median(times))
-    tic = time.perf_counter()
-    hit_obj, hit_lane, d_obj, d_lane = brute_force(scene, traj, scorer)
-    brute_s = time.perf_counter() - tic
+    frames = np.minimum(1 + np.arange(n), scene.num_frames - 1)  # (n,) every candidate starts at frame 0
+    frame_grid = np.broadcast_to(frames, (M, n))
 
-    assert np.array_equal(terms.is_collision, hit_obj) and np.array_equal(terms.is_lane_violation, hit_lane)
-    for fast, slow in ((terms.d_obj, d_obj), (terms.d_lane, d_lane)):
+    scorer = SceneScorer(scene, config)
+    baseline = StrtreeBaseline(scene, scorer)
+    terms = scorer.score(traj, 0, start_xyyaw, start_speed)
+    tic = time.process_time()
+    hit_obj, hit_lane, d_obj, d_lane = brute_force(scene, traj, scorer)
+    brute_s = time.process_time() - tic
+    old = baseline.clearances(traj, frame_grid)
+    ego = baseline.ego_boxes(traj)
+    agent_pairs, lane_pairs = baseline.intersects_query(ego, frames, boundaries=True)
+    query_obj, query_lane = np.zeros(M, dtype=bool), np.zeros(M, dtype=bool)
+    query_obj[np.concatenate([pairs[0] for pairs in agent_pairs])] = True
+    query_lane[lane_pairs[0] // n] = True
+    for obj, lane in ((terms.is_collision, terms.is_lane_violation), (old[0].any(1), old[2].any(1)),
+                      (query_obj, query_lane)):
+        assert np.array_equal(obj, hit_obj) and np.array_equal(lane, hit_lane)
+    for fast, slow in ((terms.d_obj, d_obj), (terms.d_lane, d_lane), (old[1].min(1), d_obj),
+                       (old[3].min(1), d_lane)):
         near = slow < config.delta_plus
         assert np.allclose(fast[near], slow[near], atol=1e-6) and np.all(fast[~near] == config.delta_plus)
 
+    build = cpu_times({"new": lambda: SceneScorer(scene, config),
+                       "old": lambda: StrtreeBaseline(scene, scorer)}, max(1, args.repeats // 5))
+    navsim = "NAVSIM-style query: ego polygons + agents + boundaries"
+    times = {"per-pair shapely loop": brute_s} | cpu_times({
+        "previous score geometry: STRtrees + shapely": lambda: baseline.clearances(traj, frame_grid),
+        "NAVSIM-style query: ego polygons + agents": lambda: baseline.intersects_query(
+            baseline.ego_boxes(traj), frames, boundaries=False),
+        navsim: lambda: baseline.intersects_query(baseline.ego_boxes(traj), frames, boundaries=True),
+        "  query alone, ego polygons given: agents": lambda: baseline.intersects_query(
+            ego, frames, boundaries=False),
+        "  query alone, ego polygons given: + boundaries": lambda: baseline.intersects_query(
+            ego, frames, boundaries=True),
+        "SceneScorer.score: every term": lambda: scorer.score(traj, 0, start_xyyaw, start_speed),
+    }, args.repeats)
     points = M * n
     print(f"scene: {args.agents} agents, {scene.num_frames} frames, {len(scene.map['boundary'])} boundaries; "
           f"{M} candidates x {n} points; collisions {int(hit_obj.sum())}/{M}, "
-          f"lane violations {int(hit_lane.sum())}/{M}")
-    print(f"SceneScorer build      {build_s * 1e3:8.2f} ms")
-    print(f"SceneScorer.score      {fast_s * 1e3:8.2f} ms  {points / fast_s:12.0f} candidate-points/s "
-          f"(median of {args.repeats})")
-    print(f"per-pair shapely loop  {brute_s * 1e3:8.2f} ms  {points / brute_s:12.0f} candidate-points/s")
-    print(f"speed-up               {brute_s / fast_s:8.1f} x")
+          f"lane violations {int(hit_lane.sum())}/{M}; {args.preset} scorer; all paths agree")
+    print(f"process CPU time, median of {args.repeats} side-by-side rounds (the per-pair loop once)")
+    print(f"build per scene: SceneScorer {build['new'] * 1e3:.2f} ms, previous STRtrees {build['old'] * 1e3:.2f} ms")
+    print(f"{'':54s} {'ms':>8s} {'points/s':>10s} {'x loop':>7s}")
+    for name, seconds in times.items():
+        print(f"{name:54s} {seconds * 1e3:8.2f} {points / seconds:10.0f} {brute_s / seconds:7.1f}")
+    score_s = times["SceneScorer.score: every term"]
+    print(f"SceneScorer.score: {brute_s / score_s:.0f}x the per-pair loop, "
+          f"{times['previous score geometry: STRtrees + shapely'] / score_s:.1f}x the previous geometry, "
+          f"{times[navsim] / score_s:.2f}x the NAVSIM-style query (ego polygons + agents + boundaries)")
 
 
 if __name__ == "__main__":

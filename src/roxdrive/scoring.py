@@ -9,9 +9,14 @@ future).
 Decisions the paper leaves open, taken once here:
 
 * Clearance saturates: phi(d) = 1 for every d >= delta_plus, so only targets within delta_plus of the ego box
-  are measured exactly (STRtree candidates, then exact distances on those pairs). Reported ``d_obj`` and
-  ``d_lane`` are therefore ``min(true distance, delta_plus)``: equal to a brute-force minimum wherever that is
-  below delta_plus, both saturated otherwise.
+  are measured exactly (grid candidates whose circumcircles come within delta_plus, then exact distances on
+  those pairs). Reported ``d_obj`` and ``d_lane`` are therefore ``min(true distance, delta_plus)``: equal to a
+  brute-force minimum wherever that is below delta_plus, both saturated otherwise.
+* Every ego box, agent box and boundary segment is a rectangle or a segment, so contact and distance are
+  computed in closed form (``box_box_clearance``, ``box_segment_clearance``: separating axes and corner
+  distances) and equal shapely's ``intersects`` and ``distance`` on the same boxes: distances to rounding
+  (1e-12 m), contacts exactly (a separation within ``GEOMETRY_TOL`` of 0 is decided by shapely itself, so
+  boxes that touch collide).
 * The nuScenes clearance term is the *mean* of q_obj and q_lane, so its weight 2 splits into 1 + 1. This is
   the only choice under which the reward of a safe step equals the paper's Driving Score
   DS = (5 q_prog + 3 q_comf + q_obj + q_lane) / 10: training reward and evaluation metric agree.
@@ -30,8 +35,9 @@ Decisions the paper leaves open, taken once here:
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 import shapely
@@ -44,6 +50,11 @@ STATIONARY_TOL = 1e-6
 STOPPED_SPEED_MPS = 0.05  # an ego at or below this speed is stopped: its collisions are not at fault (issue rule)
 REAR_CONE_DEG = 30.0  # nuPlan / NAVSIM: an agent within 30 deg of the ego's backward axis is behind it
 QUALITY_TERMS = ("clearance", "centering")
+#: separating-axis gaps (m) within this of 0 are decided by shapely's exact predicates (touching boxes collide)
+GEOMETRY_TOL = 1e-9
+#: map segments longer than this (m) enter the broad phase as several discs of at most this diameter
+SEGMENT_PIECE_M = 4.0
+_CORNER_SIGNS = (np.array([1.0, -1.0, -1.0, 1.0]), np.array([1.0, 1.0, -1.0, -1.0]))  # along, across; as box_corners
 
 
 @dataclass
@@ -175,6 +186,161 @@ def box_polygons(xyyaw: np.ndarray, length, width, shift: float = 0.0) -> np.nda
     return shapely.polygons(ring).reshape(corners.shape[:-2])
 
 
+def _flatten(vectors: Sequence, scalars: Sequence) -> tuple[tuple[int, ...], list[np.ndarray], list[np.ndarray]]:
+    """The common batch shape ``[...]`` of ``vectors`` (``[..., k]`` each) and ``scalars`` (``[...]`` each),
+    and each of them broadcast to it and flattened to ``[N, k]`` / ``[N]``, in float64."""
+    vectors = [np.asarray(v, dtype=np.float64) for v in vectors]
+    scalars = [np.asarray(v, dtype=np.float64) for v in scalars]
+    shape = np.broadcast_shapes(*(v.shape[:-1] for v in vectors), *(v.shape for v in scalars))
+    return (shape, [np.broadcast_to(v, (*shape, v.shape[-1])).reshape(-1, v.shape[-1]) for v in vectors],
+            [np.broadcast_to(v, shape).reshape(-1) for v in scalars])
+
+
+class _Boxes(NamedTuple):
+    """Oriented boxes, each field ``[N]`` (or a scalar shared by all): centre x, y (m), heading cos, sin, half
+    length and half width (m)."""
+
+    x: np.ndarray
+    y: np.ndarray
+    cos: np.ndarray
+    sin: np.ndarray
+    half_length: np.ndarray
+    half_width: np.ndarray
+
+    def take(self, index: np.ndarray) -> _Boxes:
+        return _Boxes(*(v if np.ndim(v) == 0 else v.take(index) for v in self))
+
+
+class _Segments(NamedTuple):
+    """Line segments, each field ``[N]``: start x, y and end x, y (m)."""
+
+    start_x: np.ndarray
+    start_y: np.ndarray
+    end_x: np.ndarray
+    end_y: np.ndarray
+
+    def take(self, index: np.ndarray) -> _Segments:
+        return _Segments(*(v.take(index) for v in self))
+
+
+def _boxes(pose: np.ndarray, length, width, shift: float) -> _Boxes:
+    """The ``box_corners`` boxes of ``pose [N, 3]`` (x, y, yaw), ``length``, ``width`` (``[N]`` or scalars, m)
+    and ``shift`` (m)."""
+    if pose.ndim != 2 or pose.shape[1] != 3:
+        raise ValueError(f"xyyaw must have shape [..., 3], got {list(pose.shape)}")
+    cos, sin = np.cos(pose[:, 2]), np.sin(pose[:, 2])
+    return _Boxes(pose[:, 0] + shift * cos, pose[:, 1] + shift * sin, cos, sin, 0.5 * np.asarray(length),
+                  0.5 * np.asarray(width))
+
+
+def _point_box_sq(x: np.ndarray, y: np.ndarray, half_length: np.ndarray, half_width: np.ndarray) -> np.ndarray:
+    """Squared distance ``[...]`` (m^2) from points (x, y) in a box's own frame to the filled box (0 inside)."""
+    return (np.square(np.maximum(np.abs(x) - half_length, 0.0))
+            + np.square(np.maximum(np.abs(y) - half_width, 0.0)))
+
+
+def _box_box_gap(a: _Boxes, b: _Boxes) -> tuple[np.ndarray, np.ndarray]:
+    """Separating-axis gap and distance ``[N]`` (m) of box pairs (see ``box_box_clearance``); the distance
+    holds where the gap is > 0."""
+    c, s, hl, hw, ol, ow = a.cos, a.sin, a.half_length, a.half_width, b.half_length, b.half_width
+    ox, oy = b.x - a.x, b.y - a.y
+    dx, dy = ox * c + oy * s, oy * c - ox * s  # (N,) b's centre in a's frame
+    rc, rs = c * b.cos + s * b.sin, c * b.sin - s * b.cos  # (N,) b's heading in a's frame
+    du, dv = dx * rc + dy * rs, dy * rc - dx * rs  # (N,) minus a's centre in b's frame
+    ac, as_ = np.abs(rc), np.abs(rs)
+    gap = np.maximum(np.maximum(np.abs(dx) - (hl + ol * ac + ow * as_), np.abs(dy) - (hw + ol * as_ + ow * ac)),
+                     np.maximum(np.abs(du) - (ol + hl * ac + hw * as_), np.abs(dv) - (ow + hl * as_ + hw * ac)))
+    along, across = _CORNER_SIGNS  # (4,) each
+    rc, rs, dx, dy, du, dv, hl, hw, ol, ow = (np.asarray(v)[..., None] for v in (rc, rs, dx, dy, du, dv, hl, hw,
+                                                                                ol, ow))
+    b_to_a = _point_box_sq(dx + along * ol * rc - across * ow * rs, dy + along * ol * rs + across * ow * rc,
+                           hl, hw)  # (N, 4) b's corners to a
+    a_to_b = _point_box_sq(along * hl * rc + across * hw * rs - du, across * hw * rc - along * hl * rs - dv,
+                           ol, ow)  # (N, 4) a's corners to b
+    return gap, np.sqrt(np.minimum(b_to_a.min(axis=-1), a_to_b.min(axis=-1)))
+
+
+def _box_segment_gap(a: _Boxes, seg: _Segments) -> tuple[np.ndarray, np.ndarray]:
+    """Separating-axis gap and distance ``[N]`` (m) of box-segment pairs (see ``box_segment_clearance``); the
+    distance holds where the gap is > 0."""
+    c, s, hl, hw = a.cos, a.sin, a.half_length, a.half_width
+    px, py, qx, qy = seg.start_x - a.x, seg.start_y - a.y, seg.end_x - a.x, seg.end_y - a.y
+    ax, ay, bx, by = px * c + py * s, py * c - px * s, qx * c + qy * s, qy * c - qx * s  # (N,) box frame
+    ex, ey = bx - ax, by - ay  # (N,) the segment in the box frame
+    length_sq = ex * ex + ey * ey
+    is_point = length_sq == 0
+    cross = ex * ay - ey * ax  # (N,) the start's offset along the normal (-ey, ex), times |e|
+    with np.errstate(divide="ignore", invalid="ignore"):
+        normal_gap = np.where(is_point, -np.inf,  # a point has no normal
+                              (np.abs(cross) - (hl * np.abs(ey) + hw * np.abs(ex))) / np.sqrt(length_sq))
+        side = np.sign(cross)  # (N,) the line lies on this side (along the normal) of the box centre
+        cx, cy = -side * hl * np.sign(ey), side * hw * np.sign(ex)  # (N,) the corner farthest toward the line
+        t = np.clip(np.where(is_point, 0.0, ((cx - ax) * ex + (cy - ay) * ey) / length_sq), 0.0, 1.0)
+    gap = np.maximum(np.maximum(np.maximum(np.minimum(ax, bx), -np.maximum(ax, bx)) - hl,
+                                np.maximum(np.minimum(ay, by), -np.maximum(ay, by)) - hw), normal_gap)
+    corner_sq = np.square(ax + t * ex - cx) + np.square(ay + t * ey - cy)
+    return gap, np.sqrt(np.minimum(np.minimum(_point_box_sq(ax, ay, hl, hw), _point_box_sq(bx, by, hl, hw)),
+                                   corner_sq))
+
+
+def _resolve_ties(gap: np.ndarray, distance: np.ndarray,
+                  intersects: Callable[[np.ndarray], np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Contact flags ``[N]`` from separating-axis gaps ``gap [N]`` (m): contact below -``GEOMETRY_TOL``, none
+    above +``GEOMETRY_TOL``, shapely's exact predicate ``intersects(tie_indices)`` in between (touching
+    counts, as in ``shapely.intersects``). Returns them and ``distance [N]`` with 0 on contact."""
+    is_contact = gap < -GEOMETRY_TOL
+    tie = np.nonzero(np.abs(gap) <= GEOMETRY_TOL)[0]
+    if len(tie):
+        is_contact[tie] = intersects(tie)
+    return is_contact, np.where(is_contact, 0.0, distance)
+
+
+def box_box_clearance(xyyaw: np.ndarray, length, width, shift: float, other_xyyaw: np.ndarray, other_length,
+                      other_width) -> tuple[np.ndarray, np.ndarray]:
+    """Contact and exact distance between oriented boxes (the ego-agent pairs of d_obj, Eq. 8, Sec. 4.3):
+    ``shapely.intersects`` and ``shapely.distance`` of their ``box_polygons``, without building a polygon.
+
+    ``xyyaw [..., 3]``, ``length``, ``width`` (m) and ``shift`` as in ``box_corners`` (the ego box);
+    ``other_xyyaw [..., 3]``, ``other_length``, ``other_width`` the other boxes (no shift); all broadcast to
+    ``[...]``, in one frame. Contact is the separating-axis test on the four edge normals, exact for
+    rectangles: the largest gap between the two projections is > 0 for disjoint boxes and <= 0 for overlapping
+    or touching ones, and gaps within ``GEOMETRY_TOL`` of 0 are decided by shapely, so touching boxes collide.
+    The distance of disjoint boxes is the smallest corner-to-box distance over the eight corners (the nearest
+    points of two disjoint convex polygons include a vertex). Returns ``is_contact [...]`` bool and
+    ``distance [...]`` m (0 on contact).
+    """
+    shape, (pose, other), (length, width, other_length, other_width) = _flatten(
+        (xyyaw, other_xyyaw), (length, width, other_length, other_width))
+    gap, distance = _box_box_gap(_boxes(pose, length, width, shift), _boxes(other, other_length, other_width, 0.0))
+    is_contact, distance = _resolve_ties(gap, distance, lambda tie: shapely.intersects(
+        box_polygons(pose[tie], length[tie], width[tie], shift),
+        box_polygons(other[tie], other_length[tie], other_width[tie])))
+    return is_contact.reshape(shape), distance.reshape(shape)
+
+
+def box_segment_clearance(xyyaw: np.ndarray, length, width, shift: float, start: np.ndarray,
+                          end: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Contact and exact distance between oriented boxes and line segments (the ego-boundary pairs of d_lane,
+    Eq. 8, Sec. 4.3): ``shapely.intersects`` and ``shapely.distance`` of a box polygon and a two-point
+    LineString, without building either.
+
+    ``xyyaw [..., 3]``, ``length``, ``width`` (m) and ``shift`` as in ``box_corners``; ``start``, ``end
+    [..., 2]`` the segments' endpoints; all broadcast to ``[...]``, in one frame. Contact is the separating-axis
+    test on the box's two axes and the segment's normal (gaps within ``GEOMETRY_TOL`` of 0 decided by shapely).
+    The distance of a disjoint pair is the smallest of the two endpoint-to-box distances and the distance from
+    the segment to the box corner farthest toward the segment's line: where the nearest segment point is
+    interior, that corner attains it, or else an endpoint does. Returns ``is_contact [...]`` bool and
+    ``distance [...]`` m (0 on contact).
+    """
+    shape, (pose, start, end), (length, width) = _flatten((xyyaw, start, end), (length, width))
+    gap, distance = _box_segment_gap(_boxes(pose, length, width, shift),
+                                     _Segments(start[:, 0], start[:, 1], end[:, 0], end[:, 1]))
+    is_contact, distance = _resolve_ties(gap, distance, lambda tie: shapely.intersects(
+        box_polygons(pose[tie], length[tie], width[tie], shift),
+        shapely.linestrings(np.stack([start[tie], end[tie]], axis=1))))
+    return is_contact.reshape(shape), distance.reshape(shape)
+
+
 def is_agent_behind(ego_xyyaw: np.ndarray, agent_xy: np.ndarray, rear_cone_deg: float = REAR_CONE_DEG) -> np.ndarray:
     """True where the agent's centre lies behind the ego: within ``rear_cone_deg`` of the ego's backward axis,
     seen from the ego box centre (nuPlan / NAVSIM ``is_agent_behind``, angle tolerance 30 deg).
@@ -206,29 +372,26 @@ def is_at_fault_collision(ego_xyyaw: np.ndarray, ego_speed: np.ndarray, agent_xy
 def contacted_agents(scene: Scene, ego_xyyaw: np.ndarray, frame: int, length: float, width: float,
                      shift: float = 0.0) -> np.ndarray:
     """Indices ``[C]`` of the agents whose boxes touch the ego box ``ego_xyyaw [3]`` at scene ``frame``, among
-    those the scorer checks there (valid ``EVERY_FRAME_CATEGORIES`` agents, others at their keyframes)."""
+    those the scorer checks there (valid ``EVERY_FRAME_CATEGORIES`` agents, others at their keyframes); the
+    contact test of ``SceneScorer`` (``box_box_clearance``)."""
     every_frame = np.isin(scene.agent_category, EVERY_FRAME_CATEGORIES)  # (A,)
     checked = np.nonzero(scene.agent_valid[:, frame] & (every_frame | scene.agent_keyframe[:, frame]))[0]
-    if len(checked) == 0:
-        return checked
-    ego = box_polygons(np.asarray(ego_xyyaw, dtype=np.float64), length, width, shift)
-    agents = box_polygons(scene.agent_pose[checked, frame][:, [0, 1, 3]], scene.agent_size[checked, 0],
-                          scene.agent_size[checked, 1])
-    return checked[shapely.intersects(agents, ego)]
+    is_contact, _ = box_box_clearance(ego_xyyaw, length, width, shift, scene.agent_pose[checked, frame][:, [0, 1, 3]],
+                                      scene.agent_size[checked, 0], scene.agent_size[checked, 1])
+    return checked[is_contact]
 
 
 def clearance(queries: np.ndarray, tree: shapely.STRtree | None,
               max_distance: float) -> tuple[np.ndarray, np.ndarray]:
     """Contact and capped clearance of each query geometry to the geometries of ``tree`` (d_obj and d_lane of
-    Eq. 8; App. E).
+    Eq. 8; App. E) for any shapely geometries: the reference that ``SceneScorer`` computed d_obj and d_lane with
+    before its rectangle path (benchmarks/bench_scoring.py times both).
 
     ``queries [N]`` shapely geometries; ``tree`` an STRtree of targets (``None``: no targets). Returns
     ``is_contact [N]`` (the query intersects some target; touching counts) and ``distance [N]`` =
     min(distance to the nearest target, ``max_distance``) in the geometries' units (0 on contact). Only pairs
     within ``max_distance`` can matter, so the tree returns the pairs whose bounding boxes come within
-    ``max_distance`` of each other (a superset of those pairs) and only these are measured exactly. This beats
-    a ``dwithin`` predicate query plus the same distances, which measures most pairs twice (whole
-    ``SceneScorer.score`` on the benchmarks/bench_scoring.py scene: 11.4 vs 12.8 ms, best of 25).
+    ``max_distance`` of each other (a superset of those pairs) and only these are measured exactly.
     """
     queries = np.asarray(queries, dtype=object).reshape(-1)
     is_contact = np.zeros(len(queries), dtype=bool)
@@ -330,14 +493,147 @@ def _polylines(scene: Scene, layer: str) -> np.ndarray:
     return np.array([shapely.linestrings(line) for line in lines.lines()], dtype=object)
 
 
+def _segments(scene: Scene, layer: str) -> tuple[np.ndarray, np.ndarray]:
+    """Start and end points ``[S, 2]`` (global frame) of every segment of the layer's polylines."""
+    lines = scene.map.get(layer)
+    if lines is None or len(lines) == 0:
+        return np.zeros((0, 2)), np.zeros((0, 2))
+    points = np.asarray(lines.points, dtype=np.float64)
+    is_start = np.ones(len(points), dtype=bool)
+    is_start[np.asarray(lines.offsets)[1:] - 1] = False  # a polyline's last point starts no segment
+    index = np.nonzero(is_start)[0]
+    return points[index], points[index + 1]
+
+
+def _split_segments(start: np.ndarray, end: np.ndarray,
+                    max_length: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Discs covering segments ``start``, ``end [S, 2]``: each segment is cut into ceil(length / max_length)
+    equal pieces. Returns the pieces' midpoints ``[D, 2]``, radii ``[D]`` (half their length) and the segment
+    each belongs to ``[D]``."""
+    length = np.linalg.norm(end - start, axis=-1)  # (S,)
+    pieces = np.maximum(np.ceil(length / max_length), 1).astype(np.int64)
+    segment = np.repeat(np.arange(len(start)), pieces)  # (D,)
+    k = np.arange(len(segment)) - np.repeat(np.cumsum(pieces) - pieces, pieces)  # (D,) index within the segment
+    t = ((k + 0.5) / pieces[segment])[:, None]
+    return start[segment] + t * (end - start)[segment], 0.5 * (length / pieces)[segment], segment
+
+
+def _ranges(first: np.ndarray, count: np.ndarray) -> np.ndarray:
+    """The index ranges [first, first + count) ``[R]`` concatenated, ``[sum(count)]``."""
+    return np.repeat(first - np.cumsum(count) + count, count) + np.arange(count.sum())
+
+
+class _FrameGrid:
+    """Broad phase against discs that change every scene frame (the agent boxes): discs (centre, radius) sorted
+    by (frame, cell) of a uniform grid whose cells are as wide as the longest reach, so that a query disc meets
+    its candidates in the 3 x 3 cells around its centre at its frame. Building costs one sort of the discs.
+
+    ``centre [D, 2]`` (m), ``radius [D]`` (m), ``frame [D]`` ints >= 0; ``query_radius`` (m) the radius of every
+    query disc; ``margin`` (m) the largest gap between discs that still counts.
+    """
+
+    def __init__(self, centre: np.ndarray, radius: np.ndarray, frame: np.ndarray, query_radius: float,
+                 margin: float):
+        self.x, self.y = np.ascontiguousarray(centre[:, 0]), np.ascontiguousarray(centre[:, 1])  # (D,) each
+        self.reach_sq = np.square(query_radius + radius + margin)  # (D,) centre distance^2 that counts
+        self.cell = float(np.sqrt(self.reach_sq.max())) if len(centre) else 1.0
+        self.origin = (centre.min(axis=0) if len(centre) else np.zeros(2)) - self.cell  # disc cells >= 1
+        cells = np.floor((centre - self.origin) / self.cell).astype(np.int64)  # (D, 2)
+        self.shape = cells.max(axis=0) + 2 if len(centre) else np.array([3, 3])  # (nx, ny): a free border
+        key = (frame * self.shape[1] + cells[:, 1]) * self.shape[0] + cells[:, 0]  # (D,) frame, row, column
+        self.order = np.argsort(key, kind="stable")
+        self.key = key[self.order]
+
+    def pairs(self, x: np.ndarray, y: np.ndarray, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Query discs centred at ``x``, ``y [Q]`` (m) at ``frame [Q]`` -> the pairs (query ``[K]``, disc
+        ``[K]``) that come within ``margin`` of each other."""
+        if len(self.key) == 0 or len(x) == 0:
+            return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+        # a query beyond the border is moved onto it: its 3 x 3 block then holds a superset of its candidates
+        ix = np.clip(np.floor((x - self.origin[0]) / self.cell).astype(np.int64), 1, self.shape[0] - 2)  # (Q,)
+        iy = np.clip(np.floor((y - self.origin[1]) / self.cell).astype(np.int64), 1, self.shape[1] - 2)
+        row = ((frame * self.shape[1] + iy)[:, None] + np.arange(-1, 2)) * self.shape[0] + ix[:, None]  # (Q, 3)
+        lo, hi = np.searchsorted(self.key, np.stack([row - 1, row + 2])).reshape(2, -1)  # (3Q,) 3 columns each
+        query = np.repeat(np.arange(len(x)), (hi - lo).reshape(-1, 3).sum(axis=1))  # (K',)
+        target = self.order.take(_ranges(lo, hi - lo))
+        return _near(x, y, query, self.x, self.y, self.reach_sq, target)
+
+
+class _MapGrid:
+    """Broad phase against static discs (the map's segment pieces): each disc (centre, radius) is listed in
+    every cell of a uniform grid that comes within its reach, so that a query disc meets only the discs listed
+    in its centre's cell. The cells are half as wide as the longest reach: a disc is listed in about 20 cells,
+    and a cell lists about twice the discs a query in it actually comes near.
+
+    ``centre [D, 2]`` (m), ``radius [D]`` (m); ``query_radius`` (m) the radius of every query disc; ``margin``
+    (m) the largest gap between discs that still counts.
+    """
+
+    def __init__(self, centre: np.ndarray, radius: np.ndarray, query_radius: float, margin: float):
+        self.x, self.y = np.ascontiguousarray(centre[:, 0]), np.ascontiguousarray(centre[:, 1])  # (D,) each
+        reach = query_radius + radius + margin  # (D,) centre distance that counts
+        self.reach_sq = np.square(reach)
+        self.cell = 0.5 * (reach.max() if len(centre) else 1.0)
+        self.origin = (centre.min(axis=0) if len(centre) else np.zeros(2)) - 2 * self.cell  # listed cells >= 0
+        span = np.arange(5)  # a disc spans at most 5 cells (its diameter is 4) along each axis
+        first = np.floor((centre - reach[:, None] - self.origin) / self.cell).astype(np.int64)  # (D, 2)
+        lower = self.origin + self.cell * (first[:, None] + span[:, None])  # (D, 5, 2) cell bounds per axis
+        gap = np.maximum(np.maximum(lower - centre[:, None], centre[:, None] - lower - self.cell), 0.0)
+        gap_sq = np.square(gap)  # (D, 5, 2) per axis, from the disc centre to each cell
+        disc, jx, jy = np.nonzero(gap_sq[:, :, None, 0] + gap_sq[:, None, :, 1] <= self.reach_sq[:, None, None])
+        ix, iy = first[disc, 0] + jx, first[disc, 1] + jy  # (E,) the cells listing each disc
+        self.shape = (int(ix.max()) + 1, int(iy.max()) + 1) if len(disc) else (1, 1)  # (nx, ny)
+        packed = np.sort((iy * self.shape[0] + ix) * max(len(centre), 1) + disc)  # (E,) by cell, then disc
+        key, self.disc = np.divmod(packed, max(len(centre), 1))
+        is_first = np.diff(key, prepend=-1) != 0  # (E,) each cell's first entry (keys are >= 0)
+        self.key = key[is_first]  # (U,) listing cells
+        self.start = np.append(np.nonzero(is_first)[0], len(key))  # (U + 1,) each cell's slice of ``disc``
+
+    def pairs(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Query discs centred at ``x``, ``y [Q]`` (m) -> the pairs (query ``[K]``, disc ``[K]``) that come
+        within ``margin`` of each other."""
+        if len(self.key) == 0 or len(x) == 0:
+            return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+        ix = np.floor((x - self.origin[0]) / self.cell).astype(np.int64)  # (Q,)
+        iy = np.floor((y - self.origin[1]) / self.cell).astype(np.int64)
+        is_inside = (ix >= 0) & (ix < self.shape[0]) & (iy >= 0) & (iy < self.shape[1])
+        key = np.where(is_inside, iy * self.shape[0] + ix, -1)  # (Q,) -1: no disc listed
+        slot = np.minimum(np.searchsorted(self.key, key), len(self.key) - 1)  # (Q,)
+        first = self.start.take(slot)
+        count = np.where(self.key.take(slot) == key, self.start.take(slot + 1) - first, 0)  # (Q,)
+        query = np.repeat(np.arange(len(x)), count)  # (K',)
+        return _near(x, y, query, self.x, self.y, self.reach_sq, self.disc.take(_ranges(first, count)))
+
+
+def _near(x: np.ndarray, y: np.ndarray, query: np.ndarray, disc_x: np.ndarray, disc_y: np.ndarray,
+          reach_sq: np.ndarray, disc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The candidate pairs (``query``, ``disc`` ``[K']``) whose centres (``x``, ``y [Q]``; ``disc_x``,
+    ``disc_y [D]``, m) lie within the disc's reach (``reach_sq [D]``, m^2)."""
+    dx, dy = x.take(query) - disc_x.take(disc), y.take(query) - disc_y.take(disc)  # (K',) each
+    is_near = dx * dx + dy * dy <= reach_sq.take(disc)
+    return query[is_near], disc[is_near]
+
+
+def _per_query(count: int, query: np.ndarray, is_contact: np.ndarray, distance: np.ndarray,
+               max_distance: float) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs' contacts and distances ``[K]`` reduced onto their queries ``query [K]``: ``is_contact [count]``
+    (any pair) and ``distance [count]`` = min(nearest pair, ``max_distance``)."""
+    out_contact = np.zeros(count, dtype=bool)
+    out_contact[query[is_contact]] = True
+    out_distance = np.full(count, float(max_distance))
+    np.minimum.at(out_distance, query, distance)
+    return out_contact, out_distance
+
+
 class SceneScorer:
     """Scores executed trajectories against one scene's agents and map (Eq. 8).
 
-    Construction validates the scene and precomputes the polygons of the agents checked at each frame (valid
-    ``EVERY_FRAME_CATEGORIES`` agents always, other valid agents at their keyframes) in one STRtree per frame,
-    an STRtree of the ``boundary`` polylines, and one of the lane centerlines (with their left / right
-    boundaries) for centering. ``score`` is then vectorised over any number of trajectories, each with its own
-    start frame (candidates and sessions flattened into M).
+    Construction validates the scene and indexes, on uniform grids (``_FrameGrid``, ``_MapGrid``), the boxes of the agents
+    checked at each frame (valid ``EVERY_FRAME_CATEGORIES`` agents always, other valid agents at their
+    keyframes) and the segments of the ``boundary`` polylines; an STRtree of the lane centerlines (with their
+    left / right boundaries) serves centering. ``score`` is then vectorised over any number of trajectories,
+    each with its own start frame (candidates and sessions flattened into M): the grids give the ego-target
+    pairs within ``delta_plus`` and ``box_box_clearance`` / ``box_segment_clearance`` measure them exactly.
     """
 
     def __init__(self, scene: Scene, config: ScorerConfig | None = None):
@@ -354,19 +650,23 @@ class SceneScorer:
         self.frame_rate = float(scene.frame_rate)
         self.expert_xy = scene.ego_xyyaw()[:, :2]  # (T, 2)
 
+        self.ego_radius = 0.5 * float(np.hypot(self.ego_length, self.ego_width))  # the ego box's circumcircle
+
         every_frame = np.isin(scene.agent_category, EVERY_FRAME_CATEGORIES)  # (A,)
         self.is_checked = scene.agent_valid & (every_frame[:, None] | scene.agent_keyframe)  # (A, T)
-        agent, frame = np.nonzero(self.is_checked)  # (P,) pairs, sorted by agent
-        order = np.argsort(frame, kind="stable")
-        agent, frame = agent[order], frame[order]
-        polys = box_polygons(scene.agent_pose[agent, frame][:, [0, 1, 3]], scene.agent_size[agent, 0],
-                             scene.agent_size[agent, 1])
-        bounds = np.searchsorted(frame, np.arange(self.num_frames + 1))
-        self.agent_trees = [shapely.STRtree(polys[a:b]) if b > a else None
-                            for a, b in zip(bounds[:-1], bounds[1:], strict=True)]  # one tree per frame
+        agent, frame = np.nonzero(self.is_checked)  # (D,) checked agent-frame pairs
+        self.agent_xyyaw = scene.agent_pose[agent, frame][:, [0, 1, 3]].astype(np.float64)  # (D, 3)
+        self.agent_length, self.agent_width = (scene.agent_size[agent, i].astype(np.float64) for i in (0, 1))
+        self.agent_boxes = _boxes(self.agent_xyyaw, self.agent_length, self.agent_width, 0.0)  # (D,)
+        self.agent_grid = _FrameGrid(self.agent_xyyaw[:, :2], 0.5 * np.hypot(self.agent_length, self.agent_width),
+                                     frame, self.ego_radius, config.delta_plus)
 
-        boundary = _polylines(scene, "boundary")
-        self.boundary_tree = shapely.STRtree(boundary) if len(boundary) else None
+        self.boundary_start, self.boundary_end = _segments(scene, "boundary")  # (S, 2) each
+        self.boundary = _Segments(*(np.ascontiguousarray(v) for v in (*self.boundary_start.T,
+                                                                      *self.boundary_end.T)))
+        piece_centre, piece_radius, self.boundary_piece = _split_segments(self.boundary_start, self.boundary_end,
+                                                                          SEGMENT_PIECE_M)
+        self.boundary_grid = _MapGrid(piece_centre, piece_radius, self.ego_radius, config.delta_plus)
         centerline = _polylines(scene, "lane_centerline")
         self.centerline_tree = shapely.STRtree(centerline) if len(centerline) else None
         self.lane_left = _polylines(scene, "lane_left")
@@ -402,15 +702,27 @@ class SceneScorer:
             raise ValueError("start_speed must be non-negative (a speed magnitude, m/s)")
         return traj, start_frame, start_xyyaw, start_speed
 
-    def _agent_clearance(self, ego: np.ndarray, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Contact and capped clearance ``[P]`` of ego polygons ``[P]`` to the agents checked at ``frame [P]``
-        (one vectorised tree query per distinct frame)."""
-        is_contact = np.zeros(len(ego), dtype=bool)
-        distance = np.full(len(ego), self.config.delta_plus)
-        for f in np.unique(frame):
-            sel = np.nonzero(frame == f)[0]
-            is_contact[sel], distance[sel] = clearance(ego[sel], self.agent_trees[f], self.config.delta_plus)
-        return is_contact, distance
+    def _clearances(self, pose: np.ndarray, frame: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Agent contact, agent clearance, boundary contact and boundary clearance ``[P]`` of the ego boxes at
+        ``pose [P, 3]`` (global x, y, yaw), each at scene ``frame [P]``; clearances capped at delta_plus (m)."""
+        cfg = self.config
+        length, width, shift = self.ego_length, self.ego_width, cfg.ego_shift
+        ego = _boxes(pose, length, width, shift)  # (P,)
+        index, agent = self.agent_grid.pairs(ego.x, ego.y, frame)  # (K,) each
+        gap, distance = _box_box_gap(ego.take(index), self.agent_boxes.take(agent))
+        is_contact, distance = _resolve_ties(gap, distance, lambda tie: shapely.intersects(
+            box_polygons(pose[index[tie]], length, width, shift),
+            box_polygons(self.agent_xyyaw[agent[tie]], self.agent_length[agent[tie]],
+                         self.agent_width[agent[tie]])))
+        obj = _per_query(len(pose), index, is_contact, distance, cfg.delta_plus)
+        index, piece = self.boundary_grid.pairs(ego.x, ego.y)
+        segment = self.boundary_piece.take(piece)  # (K,) a long segment may come once per piece: min and any agree
+        gap, distance = _box_segment_gap(ego.take(index), self.boundary.take(segment))
+        is_contact, distance = _resolve_ties(gap, distance, lambda tie: shapely.intersects(
+            box_polygons(pose[index[tie]], length, width, shift),
+            shapely.linestrings(np.stack([self.boundary_start[segment[tie]], self.boundary_end[segment[tie]]],
+                                         axis=1))))
+        return *obj, *_per_query(len(pose), index, is_contact, distance, cfg.delta_plus)
 
     def _lane_sides(self, centre: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Distances ``[P]`` from points ``[P, 2]`` to the left / right boundaries of their nearest lanes."""
@@ -437,10 +749,8 @@ class SceneScorer:
                                                                          start_speed)
         M, n, _ = traj.shape
         frame = np.minimum(start_frame[:, None] + 1 + np.arange(n), self.num_frames - 1)  # (M, n)
-        ego = box_polygons(traj, self.ego_length, self.ego_width, cfg.ego_shift).reshape(-1)  # (M*n,)
-
-        obj_contact, obj_dist = self._agent_clearance(ego, frame.reshape(-1))
-        lane_contact, lane_dist = clearance(ego, self.boundary_tree, cfg.delta_plus)
+        obj_contact, obj_dist, lane_contact, lane_dist = self._clearances(traj.reshape(-1, 3),
+                                                                          frame.reshape(-1))  # (M*n,) each
         obj_contact, lane_contact = obj_contact.reshape(M, n), lane_contact.reshape(M, n)  # (M, n)
         d_obj, d_lane = obj_dist.reshape(M, n).min(axis=1), lane_dist.reshape(M, n).min(axis=1)  # (M,)
         q_obj = phi(d_obj, cfg.delta_minus, cfg.delta_plus)
