@@ -16,7 +16,8 @@ Decisions the paper leaves open, taken once here:
   computed in closed form (``box_box_clearance``, ``box_segment_clearance``: separating axes and corner
   distances) and equal shapely's ``intersects`` and ``distance`` on the same boxes: distances to rounding
   (1e-12 m), contacts exactly (a separation within ``GEOMETRY_TOL`` of 0 is decided by shapely itself, so
-  boxes that touch collide).
+  boxes that touch collide). Centering finds the nearest lane centerline and its boundaries by point-segment
+  distances on grids within ``LANE_SEARCH_M`` of the ego centre, and with shapely beyond.
 * The nuScenes clearance term is the *mean* of q_obj and q_lane, so its weight 2 splits into 1 + 1. This is
   the only choice under which the reward of a safe step equals the paper's Driving Score
   DS = (5 q_prog + 3 q_comf + q_obj + q_lane) / 10: training reward and evaluation metric agree.
@@ -54,6 +55,9 @@ QUALITY_TERMS = ("clearance", "centering")
 GEOMETRY_TOL = 1e-9
 #: map segments longer than this (m) enter the broad phase as several discs of at most this diameter
 SEGMENT_PIECE_M = 4.0
+#: centering measures lane centerlines and boundaries on grids within this distance (m) of the ego centre, and
+#: with shapely where none lies that near
+LANE_SEARCH_M = 4.0
 _CORNER_SIGNS = (np.array([1.0, -1.0, -1.0, 1.0]), np.array([1.0, 1.0, -1.0, -1.0]))  # along, across; as box_corners
 
 
@@ -260,6 +264,16 @@ def _box_box_gap(a: _Boxes, b: _Boxes) -> tuple[np.ndarray, np.ndarray]:
     return gap, np.sqrt(np.minimum(b_to_a.min(axis=-1), a_to_b.min(axis=-1)))
 
 
+def _point_segment_sq(x: np.ndarray, y: np.ndarray, seg: _Segments) -> np.ndarray:
+    """Squared distance ``[N]`` (m^2) from points (x, y) ``[N]`` to segments ``[N]`` (a zero-length segment is
+    its point)."""
+    ex, ey = seg.end_x - seg.start_x, seg.end_y - seg.start_y
+    px, py = x - seg.start_x, y - seg.start_y
+    length_sq = ex * ex + ey * ey
+    t = np.clip(np.divide(px * ex + py * ey, length_sq, out=np.zeros_like(length_sq), where=length_sq > 0), 0.0, 1.0)
+    return np.square(px - t * ex) + np.square(py - t * ey)
+
+
 def _box_segment_gap(a: _Boxes, seg: _Segments) -> tuple[np.ndarray, np.ndarray]:
     """Separating-axis gap and distance ``[N]`` (m) of box-segment pairs (see ``box_segment_clearance``); the
     distance holds where the gap is > 0."""
@@ -267,18 +281,15 @@ def _box_segment_gap(a: _Boxes, seg: _Segments) -> tuple[np.ndarray, np.ndarray]
     px, py, qx, qy = seg.start_x - a.x, seg.start_y - a.y, seg.end_x - a.x, seg.end_y - a.y
     ax, ay, bx, by = px * c + py * s, py * c - px * s, qx * c + qy * s, qy * c - qx * s  # (N,) box frame
     ex, ey = bx - ax, by - ay  # (N,) the segment in the box frame
-    length_sq = ex * ex + ey * ey
-    is_point = length_sq == 0
-    cross = ex * ay - ey * ax  # (N,) the start's offset along the normal (-ey, ex), times |e|
-    with np.errstate(divide="ignore", invalid="ignore"):
-        normal_gap = np.where(is_point, -np.inf,  # a point has no normal
-                              (np.abs(cross) - (hl * np.abs(ey) + hw * np.abs(ex))) / np.sqrt(length_sq))
-        side = np.sign(cross)  # (N,) the line lies on this side (along the normal) of the box centre
-        cx, cy = -side * hl * np.sign(ey), side * hw * np.sign(ex)  # (N,) the corner farthest toward the line
-        t = np.clip(np.where(is_point, 0.0, ((cx - ax) * ex + (cy - ay) * ey) / length_sq), 0.0, 1.0)
+    length = np.sqrt(ex * ex + ey * ey)
+    cross = ex * ay - ey * ax  # (N,) the start's offset along the normal (-ey, ex), times the length
+    normal_gap = np.divide(np.abs(cross) - (hl * np.abs(ey) + hw * np.abs(ex)), length,
+                           out=np.full_like(length, -np.inf), where=length > 0)  # a point has no normal
     gap = np.maximum(np.maximum(np.maximum(np.minimum(ax, bx), -np.maximum(ax, bx)) - hl,
                                 np.maximum(np.minimum(ay, by), -np.maximum(ay, by)) - hw), normal_gap)
-    corner_sq = np.square(ax + t * ex - cx) + np.square(ay + t * ey - cy)
+    side = np.sign(cross)  # (N,) the line lies on this side (along the normal) of the box centre
+    corner_sq = _point_segment_sq(-side * hl * np.sign(ey), side * hw * np.sign(ex),  # the corner nearest the line
+                                  _Segments(ax, ay, bx, by))
     return gap, np.sqrt(np.minimum(np.minimum(_point_box_sq(ax, ay, hl, hw), _point_box_sq(bx, by, hl, hw)),
                                    corner_sq))
 
@@ -493,16 +504,17 @@ def _polylines(scene: Scene, layer: str) -> np.ndarray:
     return np.array([shapely.linestrings(line) for line in lines.lines()], dtype=object)
 
 
-def _segments(scene: Scene, layer: str) -> tuple[np.ndarray, np.ndarray]:
-    """Start and end points ``[S, 2]`` (global frame) of every segment of the layer's polylines."""
+def _segments(scene: Scene, layer: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Start and end points ``[S, 2]`` (global frame) of every segment of the layer's polylines, and the
+    polyline each belongs to ``[S]``."""
     lines = scene.map.get(layer)
     if lines is None or len(lines) == 0:
-        return np.zeros((0, 2)), np.zeros((0, 2))
-    points = np.asarray(lines.points, dtype=np.float64)
+        return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, dtype=np.int64)
+    points, offsets = np.asarray(lines.points, dtype=np.float64), np.asarray(lines.offsets)
     is_start = np.ones(len(points), dtype=bool)
-    is_start[np.asarray(lines.offsets)[1:] - 1] = False  # a polyline's last point starts no segment
+    is_start[offsets[1:] - 1] = False  # a polyline's last point starts no segment
     index = np.nonzero(is_start)[0]
-    return points[index], points[index + 1]
+    return points[index], points[index + 1], np.searchsorted(offsets, index, side="right") - 1
 
 
 def _split_segments(start: np.ndarray, end: np.ndarray,
@@ -581,7 +593,7 @@ class _MapGrid:
         gap = np.maximum(np.maximum(lower - centre[:, None], centre[:, None] - lower - self.cell), 0.0)
         gap_sq = np.square(gap)  # (D, 5, 2) per axis, from the disc centre to each cell
         disc, jx, jy = np.nonzero(gap_sq[:, :, None, 0] + gap_sq[:, None, :, 1] <= self.reach_sq[:, None, None])
-        ix, iy = first[disc, 0] + jx, first[disc, 1] + jy  # (E,) the cells listing each disc
+        ix, iy = first[:, 0].take(disc) + jx, first[:, 1].take(disc) + jy  # (E,) the cells listing each disc
         self.shape = (int(ix.max()) + 1, int(iy.max()) + 1) if len(disc) else (1, 1)  # (nx, ny)
         packed = np.sort((iy * self.shape[0] + ix) * max(len(centre), 1) + disc)  # (E,) by cell, then disc
         key, self.disc = np.divmod(packed, max(len(centre), 1))
@@ -625,6 +637,44 @@ def _per_query(count: int, query: np.ndarray, is_contact: np.ndarray, distance: 
     return out_contact, out_distance
 
 
+class _LaneLayer:
+    """One lane layer (centerlines, or the left or right boundaries) for the point distances of q_ctr (Sec. 4.3):
+    its segments on a grid, all lanes together or one group per lane (``by_lane``), searched within
+    ``LANE_SEARCH_M`` of each point; a point with no segment that near is measured by shapely."""
+
+    def __init__(self, scene: Scene, layer: str, by_lane: bool):
+        start, end, self.segment_lane = _segments(scene, layer)  # (S, 2), (S, 2), (S,)
+        self.segments = _Segments(*(np.ascontiguousarray(v) for v in (*start.T, *end.T)))
+        centre, radius, self.piece_segment = _split_segments(start, end, SEGMENT_PIECE_M)
+        self.grid = (_FrameGrid(centre, radius, self.segment_lane[self.piece_segment], 0.0, LANE_SEARCH_M)
+                     if by_lane else _MapGrid(centre, radius, 0.0, LANE_SEARCH_M))
+        self.lines = _polylines(scene, layer)  # (N,) LineStrings
+        self.tree = None if by_lane else shapely.STRtree(self.lines)
+
+    def nearest(self, x: np.ndarray, y: np.ndarray,
+                lane: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Distance ``[P]`` (m) from points ``x``, ``y [P]`` to the nearest polyline of the layer (to polyline
+        ``lane [P]`` where given), and that polyline ``[P]``: on a tie the lowest index, or shapely's choice for
+        a point measured by shapely."""
+        query, piece = self.grid.pairs(x, y) if lane is None else self.grid.pairs(x, y, lane)
+        segment = self.piece_segment.take(piece)  # (K,)
+        distance = np.sqrt(_point_segment_sq(x.take(query), y.take(query), self.segments.take(segment)))
+        best = np.full(len(x), np.inf)
+        np.minimum.at(best, query, distance)
+        owner = np.full(len(x), len(self.lines)) if lane is None else lane.copy()
+        is_best = distance == best.take(query)
+        np.minimum.at(owner, query[is_best], self.segment_lane.take(segment[is_best]))
+        far = np.nonzero(best > LANE_SEARCH_M)[0]  # nothing within the search radius: shapely over everything
+        if len(far):
+            points = shapely.points(x[far], y[far])
+            if lane is None:
+                (point, line), distance = self.tree.query_nearest(points, all_matches=False, return_distance=True)
+                owner[far[point]], best[far[point]] = line, distance
+            else:
+                best[far] = shapely.distance(points, self.lines[lane[far]])
+        return best, owner
+
+
 class SceneScorer:
     """Scores executed trajectories against one scene's agents and map (Eq. 8).
 
@@ -661,16 +711,15 @@ class SceneScorer:
         self.agent_grid = _FrameGrid(self.agent_xyyaw[:, :2], 0.5 * np.hypot(self.agent_length, self.agent_width),
                                      frame, self.ego_radius, config.delta_plus)
 
-        self.boundary_start, self.boundary_end = _segments(scene, "boundary")  # (S, 2) each
+        self.boundary_start, self.boundary_end, _ = _segments(scene, "boundary")  # (S, 2) each
         self.boundary = _Segments(*(np.ascontiguousarray(v) for v in (*self.boundary_start.T,
                                                                       *self.boundary_end.T)))
         piece_centre, piece_radius, self.boundary_piece = _split_segments(self.boundary_start, self.boundary_end,
                                                                           SEGMENT_PIECE_M)
         self.boundary_grid = _MapGrid(piece_centre, piece_radius, self.ego_radius, config.delta_plus)
-        centerline = _polylines(scene, "lane_centerline")
-        self.centerline_tree = shapely.STRtree(centerline) if len(centerline) else None
-        self.lane_left = _polylines(scene, "lane_left")
-        self.lane_right = _polylines(scene, "lane_right")
+        self.lanes = ({layer: _LaneLayer(scene, layer, by_lane=layer != "lane_centerline")
+                       for layer in ("lane_centerline", "lane_left", "lane_right")}
+                      if config.quality_term == "centering" and len(scene.map.get("lane_centerline", ())) else {})
 
     def _check_inputs(self, traj, start_frame, start_xyyaw, start_speed):
         traj = np.asarray(traj, dtype=np.float64)
@@ -725,10 +774,11 @@ class SceneScorer:
         return *obj, *_per_query(len(pose), index, is_contact, distance, cfg.delta_plus)
 
     def _lane_sides(self, centre: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Distances ``[P]`` from points ``[P, 2]`` to the left / right boundaries of their nearest lanes."""
-        points = shapely.points(centre)
-        _, lane = self.centerline_tree.query_nearest(points, all_matches=False)  # (P,) one lane per point
-        return shapely.distance(points, self.lane_left[lane]), shapely.distance(points, self.lane_right[lane])
+        """Distances ``[P]`` (m) from points ``[P, 2]`` to the left / right boundaries of their nearest lanes
+        (the lane of the nearest centerline)."""
+        x, y = np.ascontiguousarray(centre[:, 0]), np.ascontiguousarray(centre[:, 1])
+        _, lane = self.lanes["lane_centerline"].nearest(x, y)  # (P,)
+        return self.lanes["lane_left"].nearest(x, y, lane)[0], self.lanes["lane_right"].nearest(x, y, lane)[0]
 
     def score(self, traj: np.ndarray, start_frame: int | np.ndarray, start_xyyaw: np.ndarray,
               start_speed: np.ndarray) -> RewardTerms:
@@ -767,7 +817,7 @@ class SceneScorer:
             q_prog = q_prog * np.minimum.reduce(safety)
         q_comf = comfort_score(traj[..., :2], start_xyyaw[:, :2], start_speed, self.frame_rate, cfg.dv_max)
         q_ctr = np.full(M, np.nan)
-        if cfg.quality_term == "centering" and self.centerline_tree is not None and M:
+        if self.lanes and M:
             heading = np.stack([np.cos(traj[..., 2]), np.sin(traj[..., 2])], axis=-1)  # (M, n, 2)
             centre = traj[..., :2] + cfg.ego_shift * heading  # (M, n, 2) ego box centre
             d_left, d_right = self._lane_sides(centre.reshape(-1, 2))
