@@ -1,6 +1,7 @@
 """Throughput of ``SceneScorer.score`` on a dense random scene, beside the paths it replaces, in one run.
 
-Usage: ``python benchmarks/bench_scoring.py [--candidates 64] [--points 41] [--agents 60] [--repeats 25]``
+Usage: ``python benchmarks/bench_scoring.py [--candidates 64] [--points 41] [--agents 60] [--repeats 25]
+[--synthetic-scenes 8]``
 
 Times (process CPU time, median of ``--repeats`` rounds that run every path in turn; the per-pair loop
 once), for the same ego boxes:
@@ -16,7 +17,9 @@ once), for the same ego boxes:
   rectangle distances of ``box_box_clearance`` / ``box_segment_clearance``.
 
 Checks first that all agree: contact flags equal, clearances equal to 1e-6 m where below delta_plus and
-saturated at it elsewhere.
+saturated at it elsewhere. Then, at the scale of the GRPO stage (configs/grpo.yaml: a scorer built per scene
+and rollout, 4 decision steps x 4 sessions of 12 points), the cost of building and scoring on
+``--synthetic-scenes`` generated 20 s scenes, new beside the previous STRtree geometry.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ import numpy as np
 import shapely
 
 from roxdrive.scenes import CATEGORIES, EVERY_FRAME_CATEGORIES, Polylines, Scene
+from roxdrive.scenes.synthetic import generate_scene
 from roxdrive.scoring import SceneScorer, ScorerConfig, box_polygons, clearance
 
 RATE = 12.0
@@ -162,6 +166,33 @@ def cpu_times(fns: dict[str, Callable[[], object]], repeats: int) -> dict[str, f
     return {name: float(np.median(t)) for name, t in times.items()}
 
 
+def rollout_scale(scenes: list[Scene], config: ScorerConfig, rng: np.random.Generator, steps: int = 4,
+                  sessions: int = 4, chunk: int = 12) -> dict[str, float]:
+    """Process CPU time (s), summed over ``scenes``, of building a scorer per scene and scoring ``steps``
+    chunks of ``sessions`` trajectories (the expert's path plus noise), new and previous geometry."""
+    total = dict.fromkeys(("build new", "build previous", "score new", "score previous"), 0.0)
+    for scene in scenes:
+        tic = time.process_time()
+        scorer = SceneScorer(scene, config)
+        total["build new"] += time.process_time() - tic
+        tic = time.process_time()
+        baseline = StrtreeBaseline(scene, scorer)
+        total["build previous"] += time.process_time() - tic
+        expert = scene.ego_xyyaw()  # (T, 3)
+        for step in range(steps):
+            f = 10 + chunk * step
+            traj = expert[f + 1:f + 1 + chunk] + rng.normal(0, 0.5, (sessions, chunk, 3)) * [1.0, 1.0, 0.05]
+            start, speed = np.broadcast_to(expert[f], (sessions, 3)), np.full(sessions, 5.0)
+            frame = np.broadcast_to(f + 1 + np.arange(chunk), (sessions, chunk))
+            tic = time.process_time()
+            scorer.score(traj, f, start, speed)
+            total["score new"] += time.process_time() - tic
+            tic = time.process_time()
+            baseline.clearances(traj, frame)
+            total["score previous"] += time.process_time() - tic
+    return total
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--candidates", type=int, default=64)
@@ -170,6 +201,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=25)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--preset", choices=("nuscenes", "inhouse"), default="nuscenes")
+    parser.add_argument("--synthetic-scenes", type=int, default=8)
     args = parser.parse_args()
     rng = np.random.default_rng(args.seed)
     M, n = args.candidates, args.points
@@ -227,6 +259,14 @@ def main() -> None:
     print(f"SceneScorer.score: {brute_s / score_s:.0f}x the per-pair loop, "
           f"{times['previous score geometry: STRtrees + shapely'] / score_s:.1f}x the previous geometry, "
           f"{times[navsim] / score_s:.2f}x the NAVSIM-style query (ego polygons + agents + boundaries)")
+    if args.synthetic_scenes:
+        scenes = [generate_scene(args.seed, i, "train") for i in range(args.synthetic_scenes)]
+        rollouts = [rollout_scale(scenes, config, rng) for _ in range(3)]
+        cost = {name: float(np.median([r[name] for r in rollouts])) for name in rollouts[0]}
+        print(f"GRPO scale, {len(scenes)} synthetic scenes ({scenes[0].num_frames} frames), 4 steps x 4 sessions x "
+              f"12 points each, median of 3: build {cost['build new'] * 1e3:.1f} ms (previous "
+              f"{cost['build previous'] * 1e3:.1f}), score {cost['score new'] * 1e3:.1f} ms (previous geometry "
+              f"{cost['score previous'] * 1e3:.1f})")
 
 
 if __name__ == "__main__":
