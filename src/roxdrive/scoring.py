@@ -339,8 +339,8 @@ def box_segment_clearance(xyyaw: np.ndarray, length, width, shift: float, start:
     [..., 2]`` the segments' endpoints; all broadcast to ``[...]``, in one frame. Contact is the separating-axis
     test on the box's two axes and the segment's normal (gaps within ``GEOMETRY_TOL`` of 0 decided by shapely).
     The distance of a disjoint pair is the smallest of the two endpoint-to-box distances and the distance from
-    the segment to the box corner farthest toward the segment's line: where the nearest segment point is
-    interior, that corner attains it, or else an endpoint does. Returns ``is_contact [...]`` bool and
+    the segment to the box corner nearest the segment's line: where the nearest segment point is interior,
+    that corner attains it, or else an endpoint does. Returns ``is_contact [...]`` bool and
     ``distance [...]`` m (0 on contact).
     """
     shape, (pose, start, end), (length, width) = _flatten((xyyaw, start, end), (length, width))
@@ -535,16 +535,17 @@ def _ranges(first: np.ndarray, count: np.ndarray) -> np.ndarray:
     return np.repeat(first - np.cumsum(count) + count, count) + np.arange(count.sum())
 
 
-class _FrameGrid:
-    """Broad phase against discs that change every scene frame (the agent boxes): discs (centre, radius) sorted
-    by (frame, cell) of a uniform grid whose cells are as wide as the longest reach, so that a query disc meets
-    its candidates in the 3 x 3 cells around its centre at its frame. Building costs one sort of the discs.
+class _GroupedGrid:
+    """Broad phase against discs in groups, many of them (the agent boxes of every scene frame, the boundaries
+    of every lane): discs (centre, radius) sorted by (group, cell) of a uniform grid whose cells are as wide as
+    the longest reach, so that a query disc meets its candidates in the 3 x 3 cells around its centre in its
+    group. Building costs one sort of the discs.
 
-    ``centre [D, 2]`` (m), ``radius [D]`` (m), ``frame [D]`` ints >= 0; ``query_radius`` (m) the radius of every
+    ``centre [D, 2]`` (m), ``radius [D]`` (m), ``group [D]`` ints >= 0; ``query_radius`` (m) the radius of every
     query disc; ``margin`` (m) the largest gap between discs that still counts.
     """
 
-    def __init__(self, centre: np.ndarray, radius: np.ndarray, frame: np.ndarray, query_radius: float,
+    def __init__(self, centre: np.ndarray, radius: np.ndarray, group: np.ndarray, query_radius: float,
                  margin: float):
         self.x, self.y = np.ascontiguousarray(centre[:, 0]), np.ascontiguousarray(centre[:, 1])  # (D,) each
         self.reach_sq = np.square(query_radius + radius + margin)  # (D,) centre distance^2 that counts
@@ -552,19 +553,19 @@ class _FrameGrid:
         self.origin = (centre.min(axis=0) if len(centre) else np.zeros(2)) - self.cell  # disc cells >= 1
         cells = np.floor((centre - self.origin) / self.cell).astype(np.int64)  # (D, 2)
         self.shape = cells.max(axis=0) + 2 if len(centre) else np.array([3, 3])  # (nx, ny): a free border
-        key = (frame * self.shape[1] + cells[:, 1]) * self.shape[0] + cells[:, 0]  # (D,) frame, row, column
+        key = (group * self.shape[1] + cells[:, 1]) * self.shape[0] + cells[:, 0]  # (D,) group, row, column
         self.order = np.argsort(key, kind="stable")
         self.key = key[self.order]
 
-    def pairs(self, x: np.ndarray, y: np.ndarray, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Query discs centred at ``x``, ``y [Q]`` (m) at ``frame [Q]`` -> the pairs (query ``[K]``, disc
+    def pairs(self, x: np.ndarray, y: np.ndarray, group: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Query discs centred at ``x``, ``y [Q]`` (m) in ``group [Q]`` -> the pairs (query ``[K]``, disc
         ``[K]``) that come within ``margin`` of each other."""
         if len(self.key) == 0 or len(x) == 0:
             return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
         # a query beyond the border is moved onto it: its 3 x 3 block then holds a superset of its candidates
         ix = np.clip(np.floor((x - self.origin[0]) / self.cell).astype(np.int64), 1, self.shape[0] - 2)  # (Q,)
         iy = np.clip(np.floor((y - self.origin[1]) / self.cell).astype(np.int64), 1, self.shape[1] - 2)
-        row = ((frame * self.shape[1] + iy)[:, None] + np.arange(-1, 2)) * self.shape[0] + ix[:, None]  # (Q, 3)
+        row = ((group * self.shape[1] + iy)[:, None] + np.arange(-1, 2)) * self.shape[0] + ix[:, None]  # (Q, 3)
         lo, hi = np.searchsorted(self.key, np.stack([row - 1, row + 2])).reshape(2, -1)  # (3Q,) 3 columns each
         query = np.repeat(np.arange(len(x)), (hi - lo).reshape(-1, 3).sum(axis=1))  # (K',)
         target = self.order.take(_ranges(lo, hi - lo))
@@ -646,7 +647,7 @@ class _LaneLayer:
         start, end, self.segment_lane = _segments(scene, layer)  # (S, 2), (S, 2), (S,)
         self.segments = _Segments(*(np.ascontiguousarray(v) for v in (*start.T, *end.T)))
         centre, radius, self.piece_segment = _split_segments(start, end, SEGMENT_PIECE_M)
-        self.grid = (_FrameGrid(centre, radius, self.segment_lane[self.piece_segment], 0.0, LANE_SEARCH_M)
+        self.grid = (_GroupedGrid(centre, radius, self.segment_lane[self.piece_segment], 0.0, LANE_SEARCH_M)
                      if by_lane else _MapGrid(centre, radius, 0.0, LANE_SEARCH_M))
         self.lines = _polylines(scene, layer)  # (N,) LineStrings
         self.tree = None if by_lane else shapely.STRtree(self.lines)
@@ -678,12 +679,13 @@ class _LaneLayer:
 class SceneScorer:
     """Scores executed trajectories against one scene's agents and map (Eq. 8).
 
-    Construction validates the scene and indexes, on uniform grids (``_FrameGrid``, ``_MapGrid``), the boxes of the agents
-    checked at each frame (valid ``EVERY_FRAME_CATEGORIES`` agents always, other valid agents at their
-    keyframes) and the segments of the ``boundary`` polylines; an STRtree of the lane centerlines (with their
-    left / right boundaries) serves centering. ``score`` is then vectorised over any number of trajectories,
-    each with its own start frame (candidates and sessions flattened into M): the grids give the ego-target
-    pairs within ``delta_plus`` and ``box_box_clearance`` / ``box_segment_clearance`` measure them exactly.
+    Construction validates the scene and indexes on uniform grids the boxes of the agents checked at each
+    frame (valid ``EVERY_FRAME_CATEGORIES`` agents always, other valid agents at their keyframes;
+    ``_GroupedGrid``), the segments of the ``boundary`` polylines (``_MapGrid``) and, where centering is the
+    quality term, the lane centerlines and their left / right boundaries (``_LaneLayer``). ``score`` is then
+    vectorised over any number of trajectories, each with its own start frame (candidates and sessions
+    flattened into M): the grids give the ego-target pairs within ``delta_plus`` and ``box_box_clearance`` /
+    ``box_segment_clearance`` measure them exactly.
     """
 
     def __init__(self, scene: Scene, config: ScorerConfig | None = None):
@@ -708,8 +710,9 @@ class SceneScorer:
         self.agent_xyyaw = scene.agent_pose[agent, frame][:, [0, 1, 3]].astype(np.float64)  # (D, 3)
         self.agent_length, self.agent_width = (scene.agent_size[agent, i].astype(np.float64) for i in (0, 1))
         self.agent_boxes = _boxes(self.agent_xyyaw, self.agent_length, self.agent_width, 0.0)  # (D,)
-        self.agent_grid = _FrameGrid(self.agent_xyyaw[:, :2], 0.5 * np.hypot(self.agent_length, self.agent_width),
-                                     frame, self.ego_radius, config.delta_plus)
+        self.agent_grid = _GroupedGrid(self.agent_xyyaw[:, :2], 0.5 * np.hypot(self.agent_length,
+                                                                                self.agent_width),
+                                       frame, self.ego_radius, config.delta_plus)  # one group per frame
 
         self.boundary_start, self.boundary_end, _ = _segments(scene, "boundary")  # (S, 2) each
         self.boundary = _Segments(*(np.ascontiguousarray(v) for v in (*self.boundary_start.T,
