@@ -26,7 +26,7 @@ from factories import arc_scene
 from torch import nn
 
 from datamodules import DrivingDataModule
-from roxdrive.avfe import AVFE, InverseDynamicsVelocityField, TokenNormalizer
+from roxdrive.avfe import AVFE, InverseDynamicsVelocityField, TokenNormalizer, block_mean
 from roxdrive.checkpoints import STAGE_KEY, CheckpointError, load_checkpoint_file
 from roxdrive.flow import geo_gate, sample_sigma
 from roxdrive.geometry import compose_tokens, xyyaw_to_tokens
@@ -226,6 +226,26 @@ def test_estimate_is_seeded_and_resizes_frames_to_the_training_size():
     first = avfe.estimate(large, generator=torch.Generator().manual_seed(7))
     torch.testing.assert_close(first, avfe.estimate(small, generator=torch.Generator().manual_seed(7)))
     assert not torch.equal(first, avfe.estimate(small, generator=torch.Generator().manual_seed(8)))
+
+
+def test_packed_clips_encode_as_each_clip_alone():
+    """``encode_packed`` of clips of different lengths = the context formula run on each clip alone (frame features,
+    the motion CNN on [I_{l-1}, I_l - I_{l-1}], fuse), zeros past each clip; and ``block_mean`` is area resampling."""
+    torch.manual_seed(0)
+    field = InverseDynamicsVelocityField(d_model=16, num_heads=2, num_layers=1, channels=[8, 8]).eval()
+    clips = [torch.rand(t, 3, 8, 16) for t in (4, 2, 6)]
+    with torch.no_grad():
+        packed = field.encode_packed(torch.cat(clips), torch.tensor([3, 1, 5]))  # (3, 5, 16)
+        for b, clip in enumerate(clips):
+            f = field.frame_encoder(clip)  # (T_b, d)
+            m = field.motion_encoder(torch.cat([clip[:-1], clip[1:] - clip[:-1]], dim=1))  # (T_b - 1, d)
+            alone = field.fuse(torch.cat([f[:-1], f[1:], f[1:] - f[:-1], m], dim=-1))
+            torch.testing.assert_close(packed[b, : len(clip) - 1], alone, rtol=1e-5, atol=1e-6)
+            assert not packed[b, len(clip) - 1 :].any()
+    images = torch.rand(2, 3, 12, 20, dtype=F64)
+    for fh, fw in ((2, 2), (3, 4), (1, 5)):
+        area = torch.nn.functional.interpolate(images, size=(12 // fh, 20 // fw), mode="area")
+        torch.testing.assert_close(block_mean(images, fh, fw), area, rtol=0, atol=1e-12)
 
 
 # ------------------------------------------------------------------------------------- stage, end to end

@@ -1,5 +1,6 @@
-"""AVFEFilter eligibility and retention rules (a stand-in estimator replaces the AVFE), and the HardSceneQueue's
-admission rule, revision cadence, revision samples and state round trip."""
+"""AVFEFilter eligibility and retention rules (a stand-in estimator replaces the AVFE), its one batched AVFE call
+against one call per rollout length, and the HardSceneQueue's admission rule, revision cadence, revision samples
+and state round trip."""
 
 import pytest
 import torch
@@ -7,9 +8,12 @@ from factories import RATE, arc_scene
 
 from callbacks import AVFEFilter, HardScene, HardSceneQueue
 from datamodules import DrivingDataModule, ImitationBatch
-from roxdrive.faithfulness import avfe_eligible, judged_frames
+from roxdrive.avfe import AVFE, InverseDynamicsVelocityField
+from roxdrive.faithfulness import avfe_eligible, faithfulness_score, judged_frames
 from roxdrive.grpo import is_hard_scene, rank_entries, rollout_progress
 from roxdrive.scenes import write_index, write_scene
+
+IDENTITY_TOKEN = [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0]
 
 
 # ------------------------------------------------------------------------------------------- AVFE filter
@@ -46,10 +50,10 @@ def marker_estimator(local, calls, offset_session=None):
     """Stand-in AVFE: reads the session id from the marker pixel and returns its commanded poses (session
     ``offset_session`` read 2 m off to the left)."""
 
-    def estimate(video, steps, generator):
-        ids = (video[:, 0, 0, 0, 0] * 10).round().long()
-        calls.append((ids.tolist(), video.shape[1]))
-        out = local[ids, : video.shape[1] - 1].clone()
+    def estimate(clips, steps, generator):
+        ids = torch.stack([(clip[0, 0, 0, 0] * 10).round().long() for clip in clips])
+        calls.append((ids.tolist(), [len(clip) for clip in clips]))
+        out = local[ids, : max(len(clip) for clip in clips) - 1].clone()
         out[ids == offset_session, :, 1] += 2.0
         return out.float()
 
@@ -64,8 +68,8 @@ def test_filter_keeps_ineligible_and_thresholds_eligible_rollouts(rollouts):
     assert result.is_faithful.tolist() == [[True, False, True, True, True]]  # 2 (no WM frame) and 3 (slow) kept
     assert result.score[0, 0].item() == pytest.approx(0.0, abs=1e-6) and result.score[0, 1] > 0.75
     assert torch.isnan(result.score[0, 2]) and torch.isnan(result.score[0, 3])
-    # one AVFE batch per rollout length: the full rollouts read 1 + 6 frames, the stopped one 1 + 3
-    assert sorted(calls) == [([0, 1], 7), ([4], 4)]
+    # one AVFE call for every eligible rollout: the full rollouts read 1 + 6 frames, the stopped one 1 + 3
+    assert calls == [([0, 1, 4], [7, 7, 4])]
 
 
 def test_failed_sessions_are_not_sent_to_the_avfe(rollouts):
@@ -73,6 +77,46 @@ def test_failed_sessions_are_not_sent_to_the_avfe(rollouts):
     failed = dict(rollouts, is_session_failed=torch.tensor([[True, False, False, False, False]]))
     result = AVFEFilter.from_estimator(marker_estimator(rollouts["commanded"][0], calls)).faithful_mask(**failed)
     assert all(0 not in ids for ids, _ in calls) and not result.is_eligible[0, 0]
+
+
+def test_batched_avfe_verdicts_equal_one_call_per_rollout_length():
+    """The filter's one batched AVFE call (clips packed for the CNNs, tokens padded and masked in the Transformer)
+    gives the scores and verdicts of the old path: one unpadded ``estimate_trajectory`` call per rollout length, shortest first, from
+    the same seed; lengths repeat (grouped noise), one rollout is ineligible and one session failed."""
+    torch.manual_seed(0)
+    field = InverseDynamicsVelocityField(d_model=16, num_heads=2, num_layers=2, channels=[8, 8])
+    avfe = AVFE(field).freeze()
+    avfe.normalizer.set_statistics(torch.tensor([0.4] + IDENTITY_TOKEN[1:]), torch.full((9,), 0.05))
+    B, G, T = 2, 4, 12
+    video = torch.rand(B, G, 1 + T, 3, 16, 32, generator=torch.Generator().manual_seed(1))
+    commanded = straight(5.0, T).expand(B, G, T, 3).clone()
+    frames_executed = torch.tensor([[12, 5, 9, 12], [3, 9, 12, 7]])
+    consumed = torch.ones(B, G, dtype=torch.bool)
+    consumed[1, 2] = False  # ineligible: kept, not judged
+    failed = torch.zeros(B, G, dtype=torch.bool)
+    failed[0, 3] = True  # not sent to the AVFE
+    eligible = consumed & ~failed
+    # the old path, by hand: one call per length in increasing order, each on its rollouts' unpadded frames
+    generator, reference = torch.Generator().manual_seed(0), torch.full((B, G), float("nan"), dtype=torch.float64)
+    for t in torch.unique(frames_executed[eligible]).tolist():
+        b, g = torch.nonzero(eligible & (frames_executed == t), as_tuple=True)
+        estimated = avfe.estimate_trajectory(video[b, g, : t + 1], steps=4, generator=generator)  # (n, t, 3)
+        reference[b, g] = faithfulness_score(estimated.double(), commanded[b, g, :t])
+    scores = reference[eligible].sort().values
+    eta = float(scores[3:5].mean())  # between the 4th and 5th of 6 scores: both verdicts, no tie at eta
+    calls = []
+
+    def counted(clips, **kwargs):
+        calls.append([len(clip) - 1 for clip in clips])
+        return avfe.estimate_trajectory(clips, **kwargs)
+
+    result = AVFEFilter.from_estimator(counted, eta=eta, sampler_steps=4, seed=0).faithful_mask(
+        video, commanded, frames_executed, consumed, failed)
+    assert calls == [frames_executed[eligible].tolist()]  # every eligible rollout in one call
+    assert result.is_eligible.equal(eligible)
+    torch.testing.assert_close(result.score, reference, rtol=1e-4, atol=1e-6, equal_nan=True)
+    assert result.is_faithful.equal(~eligible | (reference <= eta))
+    assert 0 < int((result.is_faithful & eligible).sum()) < int(eligible.sum())  # both verdicts occur
 
 
 def test_terminal_rollouts_are_judged_up_to_their_first_terminal_point():

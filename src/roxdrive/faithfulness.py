@@ -147,7 +147,9 @@ def suppress_low_speed(
 
 
 # ------------------------------------------------------------------------------- the rollout filter
-#: estimate_trajectory(frames [N, T, 3, H, W], generator=...) -> [N, T-1, 3] ego poses in the first frame's frame
+#: estimate_trajectory(clips, steps=..., generator=...) -> [N, T_max, 3] (``AVFE.estimate_trajectory``): N clips
+#: [1 + T_n, 3, H, W] of different lengths, the ego poses of frames 1..T_n in each clip's first frame's frame,
+#: padding past T_n
 Estimator = Callable[..., Tensor]
 
 
@@ -222,8 +224,8 @@ def faithful_mask(estimator: Estimator, video: Tensor, commanded: Tensor, frames
         consumed_generated: ``[B, G]`` bool, the policy consumed a generated frame.
         is_session_failed: ``[B, G]`` bool, the world model failed (not sent to the AVFE, not eligible).
 
-    The estimator reads each eligible rollout's first ``1 + frames_executed`` frames (one batch per length)
-    and its estimate is compared with the commanded poses (``faithfulness_score``).
+    Every eligible rollout goes to the estimator in ONE call, as the clip of its first ``1 + frames_executed``
+    frames; its estimate is compared with the commanded poses (``faithfulness_score``) over its own length.
     """
     B, G = frames_executed.shape
     flat = lambda x: x.reshape(B * G, *x.shape[2:]).cpu()  # noqa: E731  (B, G, ...) -> (S, ...)
@@ -231,11 +233,15 @@ def faithful_mask(estimator: Estimator, video: Tensor, commanded: Tensor, frames
     is_eligible = avfe_eligible(flat(consumed_generated), commanded, executed, frame_rate, min_speed)
     is_eligible &= ~flat(is_session_failed)
     score = torch.full((B * G,), float("nan"), dtype=torch.float64)
-    for t in torch.unique(executed[is_eligible]).tolist():  # one estimator batch per rollout length
-        index = torch.nonzero(is_eligible & (executed == t)).flatten()
-        clip = video.reshape(B * G, *video.shape[2:])[index.to(video.device), : t + 1]  # (N, 1 + t, 3, H, W)
-        estimated = estimator(clip.to(device), steps=sampler_steps, generator=generator)  # (N, t, 3)
-        score[index] = faithfulness_score(estimated.double().cpu(), commanded[index, :t].double())
+    index = torch.nonzero(is_eligible).flatten()  # (N,) the eligible rollouts
+    if len(index):
+        lengths = executed[index]  # (N,)
+        videos = video.reshape(B * G, *video.shape[2:])  # (S, 1 + T, 3, H, W)
+        clips = [videos[s, : t + 1].to(device) for s, t in zip(index.tolist(), lengths.tolist(), strict=True)]
+        estimated = estimator(clips, steps=sampler_steps, generator=generator).double().cpu()  # (N, T_max, 3)
+        for t in torch.unique(lengths).tolist():  # S_g over each rollout's own frames
+            rows = torch.nonzero(lengths == t).flatten()
+            score[index[rows]] = faithfulness_score(estimated[rows, :t], commanded[index[rows], :t].double())
     is_faithful = ~is_eligible | (score <= eta)
     view = lambda x: x.view(B, G)  # noqa: E731  (S,) -> (B, G)
     return FilterResult(view(is_faithful), view(is_eligible), view(score))
