@@ -11,19 +11,30 @@ from __future__ import annotations
 
 import time
 from collections import defaultdict
-from typing import Any
+from typing import Any, Literal
 
 import lightning.pytorch as pl
 from lightning.pytorch.utilities import rank_zero_info
 
 from roxdrive.timing import Timer
 
+CLOCKS = {"wall": time.perf_counter, "process": time.process_time}
+
 
 class StageTimer(pl.Callback):
-    """Loop-level timing and the end-of-run summary (see the module docstring); no arguments."""
+    """Loop-level timing and the end-of-run summary (see the module docstring).
 
-    def __init__(self):
+    Args:
+        clock: ``wall`` (default, ``time.perf_counter``) or ``process`` (``time.process_time``: CPU seconds of the
+            process, what a step costs on a machine shared with other jobs; wall time there counts their load).
+            The module's timer is switched to the same clock in ``setup``, so sections and loop times add up.
+    """
+
+    def __init__(self, clock: Literal["wall", "process"] = "wall"):
         super().__init__()
+        if clock not in CLOCKS:
+            raise ValueError(f"StageTimer: clock={clock!r}: choose one of {', '.join(CLOCKS)}")
+        self.clock, self.clock_name = CLOCKS[clock], clock
         self.seconds: dict[str, float] = defaultdict(float)
         self.samples = 0
         self._marks: dict[str, float] = {}
@@ -34,9 +45,14 @@ class StageTimer(pl.Callback):
         timer = getattr(pl_module, "timer", None)
         return timer if isinstance(timer, Timer) else None
 
+    def setup(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
+        timer = self._module_timer(pl_module)
+        if timer is not None:
+            timer.clock = self.clock
+
     def on_train_batch_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule, batch: Any,
                              batch_idx: int) -> None:
-        now = time.perf_counter()
+        now = self.clock()
         if "batch_end" in self._marks:  # validation runs between batches too; it is timed on its own
             self.seconds["data"] += now - self._marks.pop("batch_end") - self._marks.pop("validation", 0.0)
         timer = self._module_timer(pl_module)
@@ -45,7 +61,7 @@ class StageTimer(pl.Callback):
 
     def on_train_batch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule, outputs: Any, batch: Any,
                            batch_idx: int) -> None:
-        now = time.perf_counter()
+        now = self.clock()
         step = now - self._marks["batch_start"]
         self.seconds["step"] += step
         timer = self._module_timer(pl_module)
@@ -55,10 +71,10 @@ class StageTimer(pl.Callback):
         self._marks["batch_end"] = now
 
     def on_validation_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
-        self._marks["validation_start"] = time.perf_counter()
+        self._marks["validation_start"] = self.clock()
 
     def on_validation_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
-        seconds = time.perf_counter() - self._marks.pop("validation_start")
+        seconds = self.clock() - self._marks.pop("validation_start")
         self.seconds["validation"] += seconds
         self._marks["validation"] = self._marks.get("validation", 0.0) + seconds
 
@@ -69,7 +85,8 @@ class StageTimer(pl.Callback):
         counts = dict(timer.counts) if timer is not None else {}
         total = sum(self.seconds.get(k, 0.0) for k in ("step", "data", "validation"))
         steps = self.seconds.get("step", 0.0)
-        lines = [f"{type(pl_module).__name__} timing on rank {pl_module.global_rank}: {self.samples} samples, "
+        lines = [f"{type(pl_module).__name__} timing ({self.clock_name} clock) on rank {pl_module.global_rank}: "
+                 f"{self.samples} samples, "
                  f"{self.samples / max(steps, 1e-9):.2f} samples/s in the steps, "
                  f"{self.samples / max(total, 1e-9):.2f} samples/s overall ({total:.1f} s)"]
         lines += [f"  {n} {name}: {n / max(inner.get('update', steps), 1e-9):.2f} {name}/s inside the update"

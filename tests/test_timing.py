@@ -51,3 +51,25 @@ def test_stage_timer_times_steps_data_and_the_module_sections():
     assert 0 <= stage_timer.seconds["framework"] <= stage_timer.seconds["step"]
     summary = stage_timer.summary(module)
     assert "TimedBoring timing" in summary and "update" in summary and "samples/s" in summary
+
+
+def test_stage_timer_process_clock_counts_cpu_seconds_not_sleep():
+    """``clock="process"`` times CPU seconds of the process (a shared machine's measure), for the loop and, switched
+    in setup, the module's sections alike; a sleep costs none of them."""
+
+    class SleepyBoring(TimedBoring):
+        def training_step(self, batch, batch_idx):
+            with self.timer.section("sleep"):
+                time.sleep(0.05)
+            return super().training_step(batch, batch_idx)
+
+    stage_timer, module = StageTimer(clock="process"), SleepyBoring()
+    trainer = pl.Trainer(max_steps=2, logger=False, enable_progress_bar=False, enable_model_summary=False,
+                         enable_checkpointing=False, limit_val_batches=0, accelerator="cpu",
+                         callbacks=[stage_timer])
+    trainer.fit(module)
+    assert module.timer.clock is time.process_time
+    assert module.timer.totals["sleep"] < 0.05 and stage_timer.seconds["step"] >= module.timer.totals["update"]
+    assert "process clock" in stage_timer.summary(module)
+    with pytest.raises(ValueError, match="clock"):
+        StageTimer(clock="gpu")

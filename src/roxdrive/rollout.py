@@ -220,7 +220,8 @@ def drive(planner: nn.Module, world_model: WorldModel, scenes: list[Scene], sess
           scorer_config: ScorerConfig, choose: Chooser, history_frames: int, history_stride: int,
           timer: Timer | None = None) -> tuple[RolloutRecord, Sessions]:
     """Drive open ``sessions`` (B scenes x G) for ``steps`` decision steps; the record and the final sessions
-    (terminal sessions deactivated). ``timer`` sections: ``rollout_policy`` (planner and choice), ``world_model``."""
+    (terminal sessions deactivated). ``timer`` sections: ``rollout_policy`` (planner and choice), ``world_model``,
+    ``scoring`` (``SceneScorer.score``)."""
     chunk, B, G, L = world_model.chunk_frames, len(scenes), sessions.group_size, steps
     scorers = [SceneScorer(scene, scorer_config) for scene in scenes]
     S, device = len(sessions), device_of(planner)
@@ -250,8 +251,9 @@ def drive(planner: nn.Module, world_model: WorldModel, scenes: list[Scene], sess
         speed0 = before.scorer_speed()
         for b in torch.unique(before.scene_index[valid]).tolist():
             idx = torch.nonzero(valid & (before.scene_index == b)).flatten()
-            scored = scorers[b].score(result.executed[idx].numpy(), before.frame[idx].numpy(),
-                                      before.ego_xyyaw[idx].numpy(), speed0[idx].numpy())
+            with section(timer, "scoring"):
+                scored = scorers[b].score(result.executed[idx].numpy(), before.frame[idx].numpy(),
+                                          before.ego_xyyaw[idx].numpy(), speed0[idx].numpy())
             for name in (*TERM_FIELDS, *FLAG_FIELDS):
                 terms[name][idx] = torch.as_tensor(getattr(scored, name)).to(terms[name].dtype)
             terminal_index[idx] = torch.as_tensor(scored.terminal_index, dtype=torch.long)
@@ -299,7 +301,7 @@ def rollout(planner: nn.Module, world_model: WorldModel, scenes: list[Scene], st
         scorer_config: the scorer preset (default ``ScorerConfig.nuscenes()``).
         select, temperature, generator: see ``select_candidates``.
         history_frames, history_stride: the planner's observation window (as in the DataModule).
-        timer: optional; times ``world_model`` (reset and steps) and ``rollout_policy``.
+        timer: optional; times ``world_model`` (reset and steps), ``rollout_policy`` and ``scoring``.
     """
     cfg = scorer_config if scorer_config is not None else ScorerConfig.nuscenes()
     start_frames = torch.as_tensor(start_frames, dtype=torch.long).reshape(-1)

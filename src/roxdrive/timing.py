@@ -3,32 +3,34 @@
 A stage wraps the parts of its step in ``timer.section(name)``; ``pop`` hands the seconds since the last pop
 to the per-update log and adds them to ``totals``, which ``callbacks.StageTimer`` prints at the end of a run
 beside the loop's own time (framework, data loading, validation). ``count`` adds to a throughput counter
-(e.g. the scene rollouts of a GRPO update).
+(e.g. the scene rollouts of a GRPO update). ``clock`` is wall time by default; ``time.process_time`` (CPU seconds
+of the process) measures the same on a machine shared with other jobs.
 """
 
 from __future__ import annotations
 
 import time
 from collections import defaultdict
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import AbstractContextManager, contextmanager, nullcontext
 
 
 class Timer:
-    """Seconds per named section since the last ``pop`` (``seconds``) and over the run (``totals``)."""
+    """Seconds of ``clock`` per named section since the last ``pop`` (``seconds``) and over the run (``totals``)."""
 
-    def __init__(self):
+    def __init__(self, clock: Callable[[], float] = time.perf_counter):
+        self.clock = clock
         self.seconds: dict[str, float] = defaultdict(float)
         self.totals: dict[str, float] = defaultdict(float)
         self.counts: dict[str, int] = defaultdict(int)
 
     @contextmanager
     def section(self, name: str) -> Iterator[None]:
-        start = time.perf_counter()
+        start = self.clock()
         try:
             yield
         finally:
-            self.seconds[name] += time.perf_counter() - start
+            self.seconds[name] += self.clock() - start
 
     def count(self, name: str, n: int) -> None:
         """Add ``n`` to the run's counter ``name`` (its rate per second is printed in the run's summary)."""

@@ -550,6 +550,7 @@ class GRPOModule(pl.LightningModule):
         seconds = self.timer.pop()
         sessions = int(present.sum())
         self.timer.count("rollouts", sessions)
+        self.timer.count("session_chunks", int(record.is_valid.sum()))  # valid steps: the chunks driven
         stats |= {f"time/{k}": torch.tensor(v) for k, v in seconds.items()}
         stats["time/rollouts_per_s"] = torch.tensor(sessions / max(seconds.get("update", 0.0), 1e-9))
         self.log_dict({k: torch.as_tensor(v, dtype=torch.float32).detach().cpu() for k, v in stats.items()},
