@@ -221,9 +221,10 @@ def drive(planner: nn.Module, world_model: WorldModel, scenes: list[Scene], sess
           timer: Timer | None = None) -> tuple[RolloutRecord, Sessions]:
     """Drive open ``sessions`` (B scenes x G) for ``steps`` decision steps; the record and the final sessions
     (terminal sessions deactivated). ``timer`` sections: ``rollout_policy`` (planner and choice), ``world_model``,
-    ``scoring`` (``SceneScorer.score``)."""
+    ``scoring`` (building the ``SceneScorer`` of each scene, ``SceneScorer.score``)."""
     chunk, B, G, L = world_model.chunk_frames, len(scenes), sessions.group_size, steps
-    scorers = [SceneScorer(scene, scorer_config) for scene in scenes]
+    with section(timer, "scoring"):  # each scene's agent polygons and trees, built at every call
+        scorers = [SceneScorer(scene, scorer_config) for scene in scenes]
     S, device = len(sessions), device_of(planner)
     rec: dict[str, list[Tensor]] = {name: [] for name in ("index", "log_prob", "logits", "executed", "executed_ego",
                                                          "start_xyyaw", "start_frame", "is_valid", "obs_frames",
