@@ -1,6 +1,6 @@
 """Where the time of a GRPO update goes: world model, policy, scoring, AVFE, backward, framework.
 
-Usage: ``python benchmarks/bench_grpo.py [--config configs/grpo.yaml] [--updates 5] [--warmup 1] [--clock process]
+Usage: ``python benchmarks/bench_grpo.py [--config configs/grpo_paper.yaml] [--updates 5] [--warmup 1] [--clock process]
 [--world-model config|precomputed] [--avfe-reference] [override ...]``
 
 Builds the model, the data and the ``AVFEFilter`` / ``HardSceneQueue`` callbacks from the stage config exactly as
@@ -208,7 +208,7 @@ class Breakdown(pl.Callback):
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--config", default="configs/grpo.yaml")
+    parser.add_argument("--config", default="configs/grpo_paper.yaml")
     parser.add_argument("--updates", type=int, default=5, help="timed updates")
     parser.add_argument("--warmup", type=int, default=1, help="updates run first and not in the breakdown")
     parser.add_argument("--clock", choices=("process", "wall"), default="process")
