@@ -216,15 +216,20 @@ def _check_horizon(scenes: list[Scene], start_frames: Tensor, steps: int, chunk:
 
 
 # ------------------------------------------------------------------------------------------- engine
+def scene_scorers(scenes: list[Scene], scorer_config: ScorerConfig, timer: Timer | None = None) -> list[SceneScorer]:
+    """The ``SceneScorer`` of each scene (its agent boxes and grids; timed as ``scoring``), built once per rollout
+    and shared by every ``drive`` call of it."""
+    with section(timer, "scoring"):
+        return [SceneScorer(scene, scorer_config) for scene in scenes]
+
+
 def drive(planner: nn.Module, world_model: WorldModel, scenes: list[Scene], sessions: Sessions, steps: int,
-          scorer_config: ScorerConfig, choose: Chooser, history_frames: int, history_stride: int,
+          scorers: list[SceneScorer], choose: Chooser, history_frames: int, history_stride: int,
           timer: Timer | None = None) -> tuple[RolloutRecord, Sessions]:
-    """Drive open ``sessions`` (B scenes x G) for ``steps`` decision steps; the record and the final sessions
-    (terminal sessions deactivated). ``timer`` sections: ``rollout_policy`` (planner and choice), ``world_model``,
-    ``scoring`` (building the ``SceneScorer`` of each scene, ``SceneScorer.score``)."""
+    """Drive open ``sessions`` (B scenes x G) for ``steps`` decision steps, scoring with ``scorers``
+    (``scene_scorers``); the record and the final sessions (terminal sessions deactivated). ``timer`` sections:
+    ``rollout_policy`` (planner and choice), ``world_model``, ``scoring`` (``SceneScorer.score``)."""
     chunk, B, G, L = world_model.chunk_frames, len(scenes), sessions.group_size, steps
-    with section(timer, "scoring"):  # each scene's agent polygons and trees, built at every call
-        scorers = [SceneScorer(scene, scorer_config) for scene in scenes]
     S, device = len(sessions), device_of(planner)
     rec: dict[str, list[Tensor]] = {name: [] for name in ("index", "log_prob", "logits", "executed", "executed_ego",
                                                          "start_xyyaw", "start_frame", "is_valid", "obs_frames",
@@ -310,8 +315,8 @@ def rollout(planner: nn.Module, world_model: WorldModel, scenes: list[Scene], st
     with section(timer, "world_model"):
         sessions = world_model.reset(scenes, start_frames, group_size)
     choose = partial(select_candidates, select=select, temperature=temperature, generator=generator)
-    record, _ = drive(planner, world_model, scenes, sessions, steps, cfg, choose, history_frames, history_stride,
-                      timer)
+    record, _ = drive(planner, world_model, scenes, sessions, steps, scene_scorers(scenes, cfg, timer), choose,
+                      history_frames, history_stride, timer)
     return record
 
 
@@ -334,10 +339,11 @@ def tree_rollout(planner: nn.Module, world_model: WorldModel, scenes: list[Scene
     choose = partial(enumerate_candidates, branches=b, temperature=temperature, generator=generator)
     with section(timer, "world_model"):
         sessions = world_model.reset(scenes, start_frames, b)
+    scorers = scene_scorers(scenes, scorer_config, timer)
     for stage in range(Lh):
         if stage:
             sessions = fork_sessions(sessions, b)  # every branch of the last stage, ``b`` ways again
-        record, sessions = drive(enum, world_model, scenes, sessions, 1, scorer_config, choose, history_frames,
+        record, sessions = drive(enum, world_model, scenes, sessions, 1, scorers, choose, history_frames,
                                  history_stride, timer)
         stages.append(record)
     G = b**Lh
@@ -378,13 +384,14 @@ def first_decision_rollout(planner: nn.Module, world_model: WorldModel, scenes: 
     _check_horizon(scenes, start_frames, steps, world_model.chunk_frames)
     with section(timer, "world_model"):
         sessions = world_model.reset(scenes, start_frames, G)
+    scorers = scene_scorers(scenes, scorer_config, timer)
     enumerate_first = partial(enumerate_candidates, branches=G, temperature=temperature, generator=generator)
-    first, sessions = drive(EnumeratingPlanner(planner, G), world_model, scenes, sessions, 1, scorer_config,
+    first, sessions = drive(EnumeratingPlanner(planner, G), world_model, scenes, sessions, 1, scorers,
                             enumerate_first, history_frames, history_stride, timer)
     record = first
     if Lh > 1:
         greedy = partial(select_candidates, select="argmax", temperature=temperature)
-        rest, _ = drive(planner, world_model, scenes, sessions, Lh - 1, scorer_config, greedy, history_frames,
+        rest, _ = drive(planner, world_model, scenes, sessions, Lh - 1, scorers, greedy, history_frames,
                         history_stride, timer)
         steps_of = {f.name: torch.cat([getattr(first, f.name), getattr(rest, f.name)], dim=2) for f in fields(first)
                     if isinstance(getattr(first, f.name), Tensor) and getattr(first, f.name).dim() >= 3
