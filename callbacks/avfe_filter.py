@@ -113,3 +113,35 @@ class AVFEFilter(pl.Callback):
         return faithful_mask(self.estimator, video, commanded, frames_executed, consumed_generated, is_session_failed,
                              self.eta, self.min_speed, self.frame_rate, self.sampler_steps, self.generator,
                              self._device())
+
+
+class OracleFilter(pl.Callback):
+    """The filter ablation's upper bound: keeps exactly the sessions the world model drew as faithful.
+
+    It reads the world model's own error draw (``RolloutRecord.is_faithful``, the embedded world model's
+    ``is_faithful`` state), so it measures what a perfect AVFE would buy and, against ``AVFEFilter``, what the
+    AVFE's own errors cost (docs/results.md; the paper has no such row). Every rollout counts as judged
+    (``is_eligible`` all True, ``score`` NaN). A training world model that draws no faithfulness is refused in
+    ``on_fit_start``: the oracle would keep everything and look like the unfiltered run.
+    """
+
+    def setup(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
+        """Attach to the GRPO module (``pl_module.avfe_filter``)."""
+        if not hasattr(pl_module, "avfe_filter"):
+            raise ValueError(f"OracleFilter is a callback of the GRPO stage; {type(pl_module).__name__} has no "
+                             "avfe_filter to attach to")
+        pl_module.avfe_filter = self
+
+    def on_fit_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        """Refuse a training world model that draws no faithfulness (its sessions would all count as faithful)."""
+        if not hasattr(pl_module.world_model, "unfaithful_prob"):
+            raise ValueError("OracleFilter needs a world model that reports which sessions it drew unfaithful "
+                             f"(roxdrive.world_model.EmbeddedWorldModel); got {type(pl_module.world_model).__name__}")
+
+    def teardown(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
+        pl_module.avfe_filter = None
+
+    def filter(self, record: RolloutRecord) -> FilterResult:
+        """``is_faithful [B, G]`` = the world model's own draw; failed sessions are dropped by the GRPO module."""
+        truth = record.is_faithful
+        return FilterResult(truth.clone(), torch.ones_like(truth), torch.full(truth.shape, float("nan")))

@@ -5,7 +5,9 @@
   DS = 1_safe (5 q_prog + 3 q_comf + q_obj + q_lane) / 10.
 * ``compare_planners`` gives the table of several planners on the same episodes and world model, each paired
   with the first: the episodes it turns from failed to safe and back, and the exact sign test of those flips
-  (``sign_test_pvalue``), so a before/after table says whether a change is beyond the noise.
+  (``sign_test_pvalue``), so a before/after table says whether a change is beyond the noise. Its two halves,
+  ``closed_loop_outcomes`` (one planner's row and per-episode failures) and ``paired_flips`` (two planners'
+  outcomes paired), let a sweep evaluate each policy once and pair them later (``benchmarks/ablations.py``).
 
 Tables, BEV pictures, the action-following study (Table 2) and the command line are in ``roxdrive.reports``;
 ``python -m roxdrive.evaluation {action-following, closed-loop} ...`` runs ``roxdrive.reports.main``.
@@ -14,7 +16,7 @@ Tables, BEV pictures, the action-following study (Table 2) and the command line 
 from __future__ import annotations
 
 import math
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 import torch
@@ -218,36 +220,59 @@ def sign_test_pvalue(n_fewer: int, n_more: int) -> float:
     return min(1.0, 2.0 * tail)
 
 
+class PlannerOutcomes(NamedTuple):
+    """One planner's closed-loop table row and its per-episode outcomes ``[E]`` (``closed_loop_outcomes``)."""
+
+    metrics: dict[str, float]
+    is_counted: Tensor  #: bool: the episode ran and was scored
+    is_failed: Tensor  #: bool: the episode ended unsafe (a collision or a lane violation)
+
+
+def closed_loop_outcomes(planner: nn.Module, world_model: WorldModel, scenes: list[Scene], start_frames: Tensor,
+                         steps: int, scorer_config: ScorerConfig | None = None, batch_size: int = 8,
+                         history_frames: int = 3, history_stride: int = 4) -> PlannerOutcomes:
+    """Drive ``planner`` greedily on the episodes (Sec. 5): its metrics row and which episodes failed."""
+    start_frames = torch.as_tensor(start_frames, dtype=torch.long)
+    evaluator = ClosedLoopEvaluator(world_model, steps, scorer_config, history_frames=history_frames,
+                                    history_stride=history_stride)
+    planner.eval()
+    counted, failed = [], []
+    for lo in range(0, len(scenes), batch_size):
+        episode = episode_summary(evaluator(planner, scenes[lo:lo + batch_size], start_frames[lo:lo + batch_size]))
+        counted.append(episode["is_counted"].flatten())
+        failed.append(~episode["is_safe"].flatten())
+    return PlannerOutcomes({k: float(v) for k, v in evaluator.metrics.compute().items()}, torch.cat(counted),
+                           torch.cat(failed))
+
+
+def paired_flips(reference: PlannerOutcomes, other: PlannerOutcomes) -> dict[str, float]:
+    """``other`` paired with ``reference`` over the episodes both drove: ``closed_loop/fewer_failures`` (the
+    reference failed, ``other`` is safe), ``closed_loop/more_failures`` (the reverse) and
+    ``closed_loop/sign_test_p``, their ``sign_test_pvalue``."""
+    if reference.is_counted.shape != other.is_counted.shape:
+        raise ValueError(f"paired outcomes need the same episodes: {reference.is_counted.numel()} and "
+                         f"{other.is_counted.numel()} episodes")
+    both = reference.is_counted & other.is_counted
+    fewer = int((both & reference.is_failed & ~other.is_failed).sum())
+    more = int((both & ~reference.is_failed & other.is_failed).sum())
+    return {"closed_loop/fewer_failures": float(fewer), "closed_loop/more_failures": float(more),
+            "closed_loop/sign_test_p": sign_test_pvalue(fewer, more)}
+
+
 def compare_planners(planners: dict[str, nn.Module], make_world_model, scenes: list[Scene], start_frames: Tensor,
                      steps: int, scorer_config: ScorerConfig | None = None, batch_size: int = 8,
                      history_frames: int = 3, history_stride: int = 4) -> dict[str, dict[str, float]]:
     """The closed-loop table (one row per planner) on the same episodes, each planner against a fresh world model
     from ``make_world_model()`` (same seed: the same sessions are unfaithful for every planner).
 
-    Every planner after the first is paired with it over the episodes both drove: ``closed_loop/fewer_failures``
-    (the first failed, this one is safe), ``closed_loop/more_failures`` (the reverse) and
-    ``closed_loop/sign_test_p``, their ``sign_test_pvalue``.
+    Every planner after the first is paired with it over the episodes both drove (``paired_flips``).
     """
-    start_frames = torch.as_tensor(start_frames, dtype=torch.long)
-    rows, outcomes = {}, []
-    for name, planner in planners.items():
-        evaluator = ClosedLoopEvaluator(make_world_model(), steps, scorer_config, history_frames=history_frames,
-                                        history_stride=history_stride)
-        planner.eval()
-        counted, failed = [], []
-        for lo in range(0, len(scenes), batch_size):
-            episode = episode_summary(evaluator(planner, scenes[lo:lo + batch_size], start_frames[lo:lo + batch_size]))
-            counted.append(episode["is_counted"].flatten())
-            failed.append(~episode["is_safe"].flatten())
-        rows[name] = {k: float(v) for k, v in evaluator.metrics.compute().items()}
-        outcomes.append((name, torch.cat(counted), torch.cat(failed)))
-    _, ref_counted, ref_failed = outcomes[0]
-    for name, counted, failed in outcomes[1:]:
-        both = ref_counted & counted
-        fewer, more = int((both & ref_failed & ~failed).sum()), int((both & ~ref_failed & failed).sum())
-        rows[name] |= {"closed_loop/fewer_failures": float(fewer), "closed_loop/more_failures": float(more),
-                       "closed_loop/sign_test_p": sign_test_pvalue(fewer, more)}
-    return rows
+    outcomes = {name: closed_loop_outcomes(planner, make_world_model(), scenes, start_frames, steps, scorer_config,
+                                           batch_size, history_frames, history_stride)
+                for name, planner in planners.items()}
+    reference = next(iter(outcomes.values()))
+    return {name: out.metrics | (paired_flips(reference, out) if i else {})
+            for i, (name, out) in enumerate(outcomes.items())}
 
 
 if __name__ == "__main__":

@@ -1,0 +1,521 @@
+"""The paper's ablations on the embedded benchmark, each a paired comparison on held-out episodes (docs/results.md).
+
+Usage: ``python benchmarks/ablations.py [--only ROW ...] [--seeds 0 1 2] [--updates 40] [--jobs 2]
+[-- FIT OVERRIDES ...]``
+
+One fixed protocol for every GRPO row:
+
+* the pretrained planner and the AVFE of the default configs (``runs/pretrain``, ``runs/avfe``: run
+  ``configs/pretrain.yaml`` and ``configs/avfe.yaml`` first);
+* training: ``configs/grpo.yaml`` (the recipe that lowers held-out failures, docs/grpo.md) with the embedded world
+  model drawing 30 % of its sessions unfaithful (``unfaithful_prob 0.3``, the paper's setting has a filter to
+  test), ``--updates`` updates, no validation during training; a row's variant changes only its own knob;
+* evaluation: the held-out benchmark of ``configs/eval.yaml`` (400 greedy episodes of generator seed 1, which no
+  stage draws from) against the faithful embedded world model, every trained policy paired episode by episode
+  with its row's reference variant of the same seed and with the pretrained planner.
+
+Each run (row variant x seed) writes ``<results>/<run id>.json`` (its metrics, its per-episode outcomes, its wall
+time and its config); a run whose file exists is not trained again, so an interrupted sweep continues where it
+stopped, and a variant shared by two rows (eta = inf is "all rollouts") is trained once. After every run
+``docs/results.md`` is written again from every file there: one table per row with the mean and the spread over
+seeds, the per-seed paired tests, the verdict on the paper's claim (``claim_verdict``) and each run's command.
+
+Rows (``--only``): ``filter`` (all rollouts / AVFE at eta 0.75 / the oracle filter), ``eta`` ({0.5, 0.75, 1.0,
+1.5, inf}), ``group_size_budget`` (G in {2, 4, 6, 8} at 64 rollouts per update), ``group_size_scenes`` (G in
+{2, 4, 6, 8} at 8 scenes per update), ``hard_scene`` (the hard-scene queue on / off, on stored training scenes),
+``l_geo`` (the AVFE stage: RF only vs RF + L_geo, ``benchmarks/avfe_ablation.py`` per seed, its own budget
+``--l-geo-steps``). Arguments after ``--`` are appended to every GRPO ``fit`` (the tiny test budget uses them).
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import csv
+import hashlib
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+import yaml
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from roxdrive.checkpoints import load_planner  # noqa: E402
+from roxdrive.evaluation import PlannerOutcomes, closed_loop_outcomes, paired_flips, sign_test_pvalue  # noqa: E402
+from roxdrive.reports import config_episodes, embedded_world_model  # noqa: E402
+from roxdrive.scoring import ScorerConfig  # noqa: E402
+
+#: the significance level of a direction claim (every seed's paired test must be below it).
+ALPHA = 0.05
+#: the table columns: (closed_loop metric, header, decimals).
+COLUMNS = (("failures", "failures", 1), ("at_fault_failures", "at-fault failures", 1), ("obj_collisions", "collisions", 1),
+           ("lane_violations", "lane violations", 1), ("progress", "progress", 3), ("driving_score", "DS", 3))
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One arm of an ablation: ``changes`` maps dotted config paths to values (``callbacks`` adds callbacks)."""
+
+    name: str
+    changes: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Claim:
+    """The paper says ``better`` has fewer held-out failures than ``worse`` (variant names of the row)."""
+
+    better: str
+    worse: str
+    source: str
+
+
+@dataclass(frozen=True)
+class Row:
+    """One ablation table: its variants, the one the others are paired with, and the paper's claims."""
+
+    key: str
+    title: str
+    paper: str
+    reference: str
+    variants: tuple[Variant, ...]
+    claims: tuple[Claim, ...]
+
+
+def avfe_filter(eta: float) -> dict:
+    return {"class_path": "callbacks.AVFEFilter", "init_args": {"eta": eta}}
+
+
+HARD_SCENE_QUEUE = {"class_path": "callbacks.HardSceneQueue",
+                    "init_args": {"size": 4, "every_n_updates": 4, "max_steps_per_scene": 10, "alpha": 1.0,
+                                  "gradient_clip": 30.0}}
+ALL_ROLLOUTS = Variant("all rollouts")
+AVFE_075 = Variant("AVFE, eta 0.75", {"callbacks": [avfe_filter(0.75)]})
+STORED = {"data.init_args.train_stream": False}
+
+
+def group_size(G: int, scenes: int) -> Variant:
+    return Variant(f"G = {G}", {"model.init_args.group_size": G, "model.init_args.scenes_per_update": scenes})
+
+
+ROWS = {row.key: row for row in (
+    Row("filter", "AVFE filter vs all rollouts vs the oracle filter",
+        "Table 'RL w. All Rollouts' / 'RL w. AVFE': failures 237 + 672 -> 189 + 562, DS 0.562 -> 0.588",
+        "all rollouts",
+        (ALL_ROLLOUTS, AVFE_075, Variant("oracle filter", {"callbacks": [{"class_path": "callbacks.OracleFilter"}]})),
+        (Claim("AVFE, eta 0.75", "all rollouts", "paper: the AVFE filter lowers failures"),
+         Claim("oracle filter", "all rollouts", "the upper bound: dropping exactly the unfaithful sessions"),
+         Claim("oracle filter", "AVFE, eta 0.75", "what the AVFE's own errors cost"))),
+    Row("eta", "the AVFE threshold eta", "best near eta = 0.75", "AVFE, eta 0.75",
+        (Variant("eta 0.5", {"callbacks": [avfe_filter(0.5)]}), AVFE_075,
+         Variant("eta 1.0", {"callbacks": [avfe_filter(1.0)]}), Variant("eta 1.5", {"callbacks": [avfe_filter(1.5)]}),
+         Variant("eta inf (= all rollouts)", ALL_ROLLOUTS.changes)),
+        tuple(Claim("AVFE, eta 0.75", other, "paper: eta 0.75 is the best threshold")
+              for other in ("eta 0.5", "eta 1.0", "eta 1.5", "eta inf (= all rollouts)"))),
+    Row("group_size_budget", "group size G at a fixed rollout budget (scenes x G = 64 per update)",
+        "DS 0.552 / 0.580 / 0.588 at G = 2 / 4 / 6; failures fall with G", "G = 8",
+        (group_size(2, 32), group_size(4, 16), group_size(6, 11), group_size(8, 8)),
+        (Claim("G = 6", "G = 2", "paper: failures fall with G"),)),
+    Row("group_size_scenes", "group size G at a fixed number of scenes (8 per update)",
+        "DS 0.552 / 0.580 / 0.588 at G = 2 / 4 / 6; failures fall with G", "G = 8",
+        (group_size(2, 8), group_size(4, 8), group_size(6, 8), group_size(8, 8)),
+        (Claim("G = 6", "G = 2", "paper: failures fall with G"),)),
+    Row("hard_scene", "hard-scene revision (Eq. 12) on / off, on the stored training scenes",
+        "part of the method (Sec. 4.3, Algorithm 1)", "queue off",
+        (Variant("queue off", STORED), Variant("queue on", STORED | {"callbacks": [HARD_SCENE_QUEUE]})),
+        (Claim("queue on", "queue off", "paper: hard-scene revision is part of the method"),)),
+)}
+L_GEO = "l_geo"
+ROW_KEYS = (*ROWS, L_GEO)
+
+
+# ------------------------------------------------------------------------------------------- configs
+def set_path(config: dict, path: str, value: Any) -> None:
+    """``config[a][b][c] = value`` for ``path = "a.b.c"`` (the nested dicts must exist)."""
+    *parents, leaf = path.split(".")
+    node = config
+    for key in parents:
+        node = node[key]
+    node[leaf] = value
+
+
+def run_config(base: dict, variant: Variant, seed: int, updates: int, run_dir: Path, planner: str, avfe: str) -> dict:
+    """The ``train.py fit`` config of one run: ``base`` with the protocol's settings and the variant's changes."""
+    config = copy.deepcopy(base)
+    config["seed_everything"] = seed
+    model = config["model"]["init_args"]
+    model["planner_checkpoint"] = planner
+    model["seed"] = seed
+    model["world_model"]["init_args"] |= {"unfaithful_prob": 0.3, "seed": seed}
+    config["trainer"] |= {"max_steps": updates, "limit_val_batches": 0, "max_time": None,
+                          "logger": {"class_path": "lightning.pytorch.loggers.CSVLogger",
+                                     "init_args": {"save_dir": str(run_dir), "name": "", "version": ""}}}
+    callbacks = [copy.deepcopy(c) for c in variant.changes.get("callbacks", [])]
+    for callback in callbacks:
+        if callback["class_path"] == "callbacks.AVFEFilter":
+            callback["init_args"]["checkpoint"] = avfe
+    config["trainer"]["callbacks"] = callbacks + [
+        {"class_path": "lightning.pytorch.callbacks.ModelCheckpoint",
+         "init_args": {"dirpath": str(run_dir / "checkpoints"), "save_last": True, "enable_version_counter": False,
+                       "every_n_train_steps": updates}}]
+    for path, value in variant.changes.items():
+        if path != "callbacks":
+            set_path(config, path, value)
+    return config
+
+
+def run_id(config: dict, fit_overrides: list[str]) -> str:
+    """A run's identity: the same ``train.py fit`` config (its run folder and logger left out) and overrides are the
+    same run, whichever row or variant name asks for it (G = 8 at 8 scenes is the base config's "all rollouts")."""
+    config = copy.deepcopy(config)
+    config["trainer"]["callbacks"][-1]["init_args"]["dirpath"] = None
+    config["trainer"]["logger"] = None
+    key = json.dumps({"config": config, "overrides": fit_overrides}, sort_keys=True)
+    return hashlib.sha1(key.encode()).hexdigest()[:12]
+
+
+# ---------------------------------------------------------------------------------------- evaluation
+class HeldOut:
+    """The held-out episodes of an eval config (the first ``episodes`` of them, all by default)."""
+
+    def __init__(self, eval_config: Path, episodes: int | None):
+        self.dm, scenes, starts, self.steps, self.chunk = config_episodes(eval_config)
+        self.scenes, self.starts = scenes[:episodes], starts[:episodes]
+
+    def outcomes(self, checkpoint: str | Path) -> PlannerOutcomes:
+        return closed_loop_outcomes(load_planner(checkpoint), embedded_world_model(self.dm, self.chunk), self.scenes,
+                                    self.starts, self.steps, ScorerConfig.nuscenes(),
+                                    history_frames=self.dm.history_frames, history_stride=self.dm.history_stride)
+
+
+def outcome_record(outcomes: PlannerOutcomes) -> dict:
+    """JSON-ready outcomes: the metrics row and the per-episode flags as strings of 0 / 1."""
+    return {"metrics": outcomes.metrics, "is_counted": "".join("1" if v else "0" for v in outcomes.is_counted.tolist()),
+            "is_failed": "".join("1" if v else "0" for v in outcomes.is_failed.tolist())}
+
+
+def record_outcomes(record: dict) -> PlannerOutcomes:
+    """The inverse of ``outcome_record``."""
+
+    def bits(text: str) -> torch.Tensor:
+        return torch.tensor([c == "1" for c in text], dtype=torch.bool)
+
+    return PlannerOutcomes(record["metrics"], bits(record["is_counted"]), bits(record["is_failed"]))
+
+
+# -------------------------------------------------------------------------------------------- verdicts
+def claim_verdict(pairs: list[tuple[int, int]], alpha: float = ALPHA) -> str:
+    """The verdict on "better has fewer failures than worse" from per-seed flips ``(fewer, more)`` of ``better``
+    paired with ``worse``: ``reproduced`` when every seed's exact sign test has p < alpha in the claimed direction,
+    ``not reproduced`` when every seed's is significant against it, otherwise ``inconclusive (p >= 0.05)``."""
+    if not pairs:
+        return "not measured"
+    significant = [sign_test_pvalue(fewer, more) < alpha for fewer, more in pairs]
+    if all(significant) and all(fewer > more for fewer, more in pairs):
+        return "reproduced"
+    if all(significant) and all(fewer < more for fewer, more in pairs):
+        return "not reproduced"
+    return f"inconclusive (p >= {alpha:g})"
+
+
+def spread(values: list[float], decimals: int) -> str:
+    """``mean (min-max)`` over seeds, or the value alone for one seed."""
+    if not values:
+        return "-"
+    mean = sum(values) / len(values)
+    if len(values) == 1:
+        return f"{mean:.{decimals}f}"
+    return f"{mean:.{decimals}f} ({min(values):.{decimals}f}-{max(values):.{decimals}f})"
+
+
+# ---------------------------------------------------------------------------------------------- report
+def grpo_table(row: Row, results: dict[tuple[str, int], dict], pretrained: PlannerOutcomes | None,
+               seeds: list[int], updates: int) -> list[str]:
+    """One row's markdown: the variants (mean and spread over seeds), the per-seed pairings, the claims."""
+    lines = [f"## {row.title} (`--only {row.key}`)", "", f"Paper: {row.paper}. Every variant is paired, seed by "
+             f"seed, with **{row.reference}** of the same seed (flips: episodes it turns failed -> safe / safe -> "
+             "failed) and with the pretrained planner.", "",
+             "| variant | knob | seeds | " + " | ".join(h for _, h, _ in COLUMNS)
+             + " | failures per seed | vs reference: fewer / more, p | vs pretrained: fewer / more, p "
+             "| rollouts kept in training | wall time per seed |", "|" + "---|" * (len(COLUMNS) + 8)]
+    if pretrained is not None:
+        lines.append("| pretrained planner | - | - | " + " | ".join(
+            f"{pretrained.metrics[f'closed_loop/{k}']:.{d}f}" for k, _, d in COLUMNS) + " | - | - | - | - | - |")
+    reference = {s: record_outcomes(results[(row.reference, s)]) for s in seeds if (row.reference, s) in results}
+    for variant in row.variants:
+        runs = {s: results[(variant.name, s)] for s in seeds if (variant.name, s) in results}
+        if not runs:
+            lines.append(f"| {variant.name} | {knob(variant)} | not run | " + " | ".join("-" for _ in COLUMNS)
+                         + " | - | - | - | - | - |")
+            continue
+        outs = {s: record_outcomes(r) for s, r in runs.items()}
+        cells = [spread([o.metrics[f"closed_loop/{k}"] for o in outs.values()], d) for k, _, d in COLUMNS]
+
+        def pairing(base: dict[int, PlannerOutcomes]) -> str:
+            parts = []
+            for s, o in outs.items():
+                if s in base:
+                    flips = paired_flips(base[s], o)
+                    parts.append(f"{flips['closed_loop/fewer_failures']:.0f} / {flips['closed_loop/more_failures']:.0f}"
+                                 f", {flips['closed_loop/sign_test_p']:.2g}")
+            return "; ".join(parts) or "-"
+
+        vs_ref = "(reference)" if variant.name == row.reference else pairing(reference)
+        vs_pre = pairing({s: pretrained for s in outs}) if pretrained is not None else "-"
+        per_seed = ", ".join(f"{o.metrics['closed_loop/failures']:.0f} (s{s})" for s, o in outs.items())
+        kept = [r["train"]["train/kept_fraction"] for r in runs.values() if "train/kept_fraction" in r.get("train", {})]
+        wall = ", ".join(f"{r['wall_s'] / 60:.1f} min" for r in runs.values())
+        lines.append(f"| {variant.name} | {knob(variant)} | {', '.join(map(str, runs))} | " + " | ".join(cells)
+                     + f" | {per_seed} | {vs_ref} | {vs_pre} | {spread(kept, 2)} | {wall} |")
+    lines += ["", "| claim | source | per-seed flips of the better one vs the other (fewer / more, p) | verdict |",
+              "|---|---|---|---|"]
+    for claim in row.claims:
+        pairs = []
+        for s in seeds:
+            if (claim.better, s) in results and (claim.worse, s) in results:
+                flips = paired_flips(record_outcomes(results[(claim.worse, s)]),
+                                     record_outcomes(results[(claim.better, s)]))
+                pairs.append((int(flips["closed_loop/fewer_failures"]), int(flips["closed_loop/more_failures"])))
+        shown = "; ".join(f"{f} / {m}, {sign_test_pvalue(f, m):.2g}" for f, m in pairs) or "-"
+        lines.append(f"| {claim.better} < {claim.worse} | {claim.source} | {shown} | **{claim_verdict(pairs)}** |")
+    lines += ["", f"Command: `python benchmarks/ablations.py --only {row.key} --seeds {' '.join(map(str, seeds))} "
+              f"--updates {updates}`; each run's config is `runs/ablations/<run id>/config.yaml`.", ""]
+    return lines
+
+
+def knob(variant: Variant) -> str:
+    """The variant's changes to the protocol's base config, in short."""
+    parts = [f"{path.split('.')[-1]} {value}" for path, value in variant.changes.items() if path != "callbacks"]
+    for callback in variant.changes.get("callbacks", []):
+        eta = callback.get("init_args", {}).get("eta")
+        parts.append(callback["class_path"].split(".")[-1] + (f" eta {eta}" if eta is not None else ""))
+    return ", ".join(parts) or "(base)"
+
+
+def l_geo_table(results: list[dict]) -> list[str]:
+    """The AVFE ablation (Table 1) over seeds: ADE / FDE of RF only and RF + L_geo, per seed and the verdict."""
+    lines = ["## L_geo vs RF only (`--only l_geo`)", "",
+             "Paper (Table 1): 3 s ADE -22.4 %, 6 s ADE -25.2 % with L_geo. Validation split of the embedded dataset, "
+             "SE(3) composition, seeded sampler.", ""]
+    if not results:
+        return lines + ["Not run yet.", ""]
+    keys = (("val/ade_3s", "3 s ADE"), ("val/ade_6s", "6 s ADE"), ("val/fde_6s", "6 s FDE"))
+    lines += ["| method | seeds | " + " | ".join(h for _, h in keys) + " | wall time per seed |", "|---|---|---|---|---|---|"]
+    methods = list(results[0]["metrics"])
+    for method in methods:
+        cells = [spread([r["metrics"][method][k] for r in results], 3) for k, _ in keys]
+        wall = ", ".join(f"{r['metrics'][method]['fit_seconds'] / 60:.1f} min" for r in results)
+        lines.append(f"| {method} | {', '.join(str(r['seed']) for r in results)} | " + " | ".join(cells) + f" | {wall} |")
+    rf, geo = methods[0], methods[1]
+    lower = [r["metrics"][geo]["val/ade_3s"] < r["metrics"][rf]["val/ade_3s"] for r in results]
+    verdict = ("reproduced" if all(lower) and len(results) >= 3 else
+               "not reproduced" if not any(lower) and len(results) >= 3 else "inconclusive")
+    lines += ["", f"Claim: L_geo lowers the 3 s ADE in every seed: {sum(lower)} of {len(results)} seeds -> "
+              f"**{verdict}** (a direction needs all of at least 3 seeds).", "",
+              "Commands: " + "; ".join(f"`{r['command']}`" for r in results), ""]
+    return lines
+
+
+def write_report(args: argparse.Namespace, pretrained: dict | None) -> None:
+    """Write ``args.doc`` from every result file in ``args.results``: every row with a result or in ``--only``."""
+    results: dict[tuple[str, int], dict] = {}
+    l_geo = []
+    for path in sorted(args.results.glob("*.json")):
+        record = json.loads(path.read_text())
+        if record.get("kind") == "grpo" and record["updates"] == args.updates and record["episodes"] == args.n_episodes:
+            for name in record["variant_names"]:
+                results[(name, record["seed"])] = record
+        elif record.get("kind") == L_GEO and record["steps"] == args.l_geo_steps:
+            l_geo.append(record)
+    pre = record_outcomes(pretrained) if pretrained is not None else None
+    lines = ["# Ablations on the embedded benchmark", "",
+             "Written by `python benchmarks/ablations.py` (docs of the protocol: its docstring). Training: "
+             f"`configs/grpo.yaml`, {args.updates} updates, the embedded world model with 30 % unfaithful sessions; "
+             f"evaluation: {args.n_episodes} held-out greedy episodes of `configs/eval.yaml` (generator seed 1) against "
+             "the faithful embedded world model. Failures are all failures (collision or lane violation), not only "
+             "at-fault ones. Failures and the other columns give the mean over seeds and (min-max); a claim is "
+             f"reproduced only when the exact sign test of every seed's paired flips has p < {ALPHA:g} in its "
+             "direction, not reproduced when every seed's is significant against it, inconclusive otherwise.", ""]
+    seeds = sorted({s for _, s in results})
+    present = {key for record in results.values() for key in record["row_keys"]} | ({L_GEO} if l_geo else set())
+    for key in (k for k in ROW_KEYS if k in present or k in args.only):
+        if key == L_GEO:
+            lines += l_geo_table(sorted(l_geo, key=lambda r: r["seed"]))
+        else:
+            lines += grpo_table(ROWS[key], results, pre, seeds, args.updates)
+    args.doc.parent.mkdir(parents=True, exist_ok=True)
+    args.doc.write_text("\n".join(lines).rstrip() + "\n")
+
+
+# ------------------------------------------------------------------------------------------------ runs
+def train_and_evaluate(job: dict, args: argparse.Namespace, threads: int) -> dict:
+    """Train one GRPO run (``train.py fit`` in a subprocess) and evaluate its last checkpoint on the held-out
+    episodes (a second subprocess, so that every run is timed alone); returns the result record."""
+    run_dir = Path(job["run_dir"])
+    run_dir.mkdir(parents=True, exist_ok=True)
+    config_path = run_dir / "config.yaml"
+    config_path.write_text(yaml.safe_dump(job["config"], sort_keys=False))
+    env = os.environ | {"OMP_NUM_THREADS": str(threads), "WANDB_MODE": "offline"}
+    log = open(run_dir / "log.txt", "w")
+    start = time.perf_counter()
+    subprocess.run([sys.executable, str(REPO / "train.py"), "fit", "--config", str(config_path), *args.fit_overrides],
+                   check=True, cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT)
+    train_s = time.perf_counter() - start
+    evaluated = run_dir / "outcomes.json"
+    subprocess.run([sys.executable, __file__, "--evaluate", str(run_dir / "checkpoints" / "last.ckpt"), str(evaluated),
+                    "--eval-config", str(args.eval_config), *(["--episodes", str(args.episodes)] if args.episodes else [])],
+                   check=True, cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT)
+    return job["record"] | json.loads(evaluated.read_text()) | {
+        "train": training_means(run_dir / "metrics.csv"), "train_s": train_s, "wall_s": time.perf_counter() - start}
+
+
+#: the per-update training statistics a run's record keeps (means over its updates).
+TRAIN_STATS = ("train/kept_fraction", "train/faithful_fraction", "train/avfe_rejected_faithful",
+               "train/avfe_caught_unfaithful", "train/return_mean")
+
+
+def training_means(metrics_csv: Path) -> dict[str, float]:
+    """The mean over updates of each of ``TRAIN_STATS`` in a run's CSVLogger file (the keys it logged)."""
+    with open(metrics_csv, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    out = {}
+    for key in TRAIN_STATS:
+        values = [float(r[key]) for r in rows if r.get(key) not in (None, "")]
+        if values:
+            out[key] = sum(values) / len(values)
+    return out
+
+
+def l_geo_run(seed: int, args: argparse.Namespace, threads: int) -> dict:
+    """Both AVFE variants of one seed (``benchmarks/avfe_ablation.py``)."""
+    out = args.runs / f"l_geo_seed{seed}.json"
+    command = [sys.executable, str(REPO / "benchmarks/avfe_ablation.py"), "--seed", str(seed), "--max-steps",
+               str(args.l_geo_steps), "--json", str(out), *args.l_geo_args]
+    args.runs.mkdir(parents=True, exist_ok=True)
+    with open(args.runs / f"l_geo_seed{seed}.log", "w") as log:
+        subprocess.run(command, check=True, cwd=REPO, env=os.environ | {"OMP_NUM_THREADS": str(threads)}, stdout=log,
+                       stderr=subprocess.STDOUT)
+    return {"kind": L_GEO, "seed": seed, "steps": args.l_geo_steps, "metrics": json.loads(out.read_text()),
+            "command": f"python benchmarks/avfe_ablation.py --seed {seed} --max-steps {args.l_geo_steps}"}
+
+
+def repo_relative(path: str | Path) -> str:
+    """``path`` relative to the repository when it lies inside it (result files stay valid in another clone)."""
+    path = Path(path)
+    return str(path.resolve().relative_to(REPO)) if path.resolve().is_relative_to(REPO) else str(path)
+
+
+def evaluate_main(checkpoint: str, out: str, args: argparse.Namespace) -> None:
+    """``--evaluate CKPT OUT``: the held-out outcomes of one checkpoint, written as JSON."""
+    record = outcome_record(HeldOut(args.eval_config, args.episodes).outcomes(checkpoint))
+    Path(out).write_text(json.dumps(record))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--only", nargs="+", choices=ROW_KEYS, default=list(ROW_KEYS), help="rows to run")
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--updates", type=int, default=40, help="GRPO updates of every run")
+    parser.add_argument("--jobs", type=int, default=2, help="runs trained at once (each at cores / jobs threads)")
+    parser.add_argument("--base-config", type=Path, default=REPO / "configs/grpo.yaml")
+    parser.add_argument("--eval-config", type=Path, default=REPO / "configs/eval.yaml")
+    parser.add_argument("--episodes", type=int, default=None, help="first N held-out episodes (default: all)")
+    parser.add_argument("--planner-checkpoint", default="runs/pretrain/checkpoints/last.ckpt")
+    parser.add_argument("--avfe-checkpoint", default="runs/avfe/checkpoints/last.ckpt")
+    parser.add_argument("--l-geo-steps", type=int, default=2000, help="AVFE optimizer steps of each L_geo run")
+    parser.add_argument("--l-geo-args", nargs="*", default=[], help="extra arguments of benchmarks/avfe_ablation.py")
+    parser.add_argument("--results", type=Path, default=REPO / "benchmarks/results/ablations")
+    parser.add_argument("--runs", type=Path, default=REPO / "runs/ablations")
+    parser.add_argument("--doc", type=Path, default=REPO / "docs/results.md")
+    parser.add_argument("--evaluate", nargs=2, metavar=("CKPT", "OUT"), help=argparse.SUPPRESS)
+    parser.add_argument("fit_overrides", nargs="*", help="arguments appended to every GRPO `train.py fit` (after --)")
+    args = parser.parse_args()
+    if args.evaluate:
+        evaluate_main(*args.evaluate, args)
+        return
+    t0 = time.perf_counter()
+    for path in (args.planner_checkpoint, *([args.avfe_checkpoint] if {"filter", "eta"} & set(args.only) else [])):
+        if not (REPO / path).exists() and not Path(path).exists():
+            parser.error(f"{path} does not exist: run `python train.py fit --config configs/pretrain.yaml` and "
+                         "`python train.py fit --config configs/avfe.yaml` first")
+    args.results.mkdir(parents=True, exist_ok=True)
+    base = yaml.safe_load(args.base_config.read_text())
+    pretrained_file = args.results / "pretrained.json"
+    held_out = HeldOut(args.eval_config, args.episodes)
+    args.n_episodes = len(held_out.scenes)
+    pretrained = json.loads(pretrained_file.read_text()) if pretrained_file.exists() else None
+    identity = {"episodes": args.n_episodes, "planner": repo_relative(args.planner_checkpoint),
+                "eval_config": repo_relative(args.eval_config)}
+    if pretrained is None or any(pretrained.get(k) != v for k, v in identity.items()):
+        pretrained = outcome_record(held_out.outcomes(args.planner_checkpoint)) | identity
+        pretrained_file.write_text(json.dumps(pretrained))
+
+    jobs: dict[str, dict] = {}
+    for key in (k for k in args.only if k != L_GEO):
+        row = ROWS[key]
+        for seed in args.seeds:
+            for variant in row.variants:
+                config = run_config(base, variant, seed, args.updates, args.runs, args.planner_checkpoint,
+                                    args.avfe_checkpoint)
+                rid = run_id(config, args.fit_overrides)
+                job = jobs.setdefault(rid, {"id": rid, "run_dir": str(args.runs / rid), "record": {
+                    "kind": "grpo", "id": rid, "seed": seed, "updates": args.updates, "episodes": args.n_episodes,
+                    "variant_names": [], "row_keys": [], "changes": variant.changes}})
+                for names, name in (("variant_names", variant.name), ("row_keys", key)):
+                    if name not in job["record"][names]:
+                        job["record"][names].append(name)
+                job["config"] = run_config(base, variant, seed, args.updates, args.runs / rid, args.planner_checkpoint,
+                                           args.avfe_checkpoint)
+    done = {p.stem for p in args.results.glob("*.json")}
+    pending = [job for rid, job in jobs.items() if rid not in done]
+    for rid in set(jobs) & done:  # a run another row already trained: it now answers to this row's names too
+        path, record = args.results / f"{rid}.json", jobs[rid]["record"]
+        stored = json.loads(path.read_text())
+        for names in ("variant_names", "row_keys"):
+            stored[names] = list(dict.fromkeys(stored[names] + record[names]))
+        path.write_text(json.dumps(stored, indent=1))
+    l_geo_seeds = [s for s in args.seeds if L_GEO in args.only and f"l_geo_seed{s}_{args.l_geo_steps}" not in done]
+    threads = max(1, (os.cpu_count() or 1) // max(1, args.jobs))
+    lock = threading.Lock()
+    print(f"{len(pending)} GRPO runs and {len(l_geo_seeds)} L_geo seeds to run ({len(jobs) - len(pending)} GRPO runs "
+          f"already in {args.results}), {args.jobs} at a time at {threads} thread(s) each", flush=True)
+
+    def finish(name: str, record: dict) -> None:
+        with lock:
+            (args.results / f"{name}.json").write_text(json.dumps(record, indent=1))
+            write_report(args, pretrained)
+            print(f"done {name}: {record.get('variant_names', ['l_geo'])} seed {record['seed']} "
+                  f"({(time.perf_counter() - t0) / 60:.1f} min)", flush=True)
+
+    failed: list[str] = []
+
+    def attempt(name: str, work) -> None:
+        try:
+            finish(name, work())
+        except subprocess.CalledProcessError as error:  # one broken run must not lose the others
+            failed.append(name)
+            print(f"FAILED {name}: {' '.join(map(str, error.cmd[:4]))} ... exited {error.returncode}; its log is in "
+                  f"{args.runs}", flush=True)
+
+    with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:
+        for job in pending:
+            pool.submit(attempt, job["id"], lambda job=job: train_and_evaluate(job, args, threads))
+        for seed in l_geo_seeds:
+            pool.submit(attempt, f"l_geo_seed{seed}_{args.l_geo_steps}", lambda seed=seed: l_geo_run(seed, args, threads))
+    write_report(args, pretrained)
+    print(f"{args.doc} written; total wall time {(time.perf_counter() - t0) / 60:.1f} min")
+    if failed:
+        sys.exit(f"{len(failed)} run(s) failed: {', '.join(failed)}")
+
+
+if __name__ == "__main__":
+    main()

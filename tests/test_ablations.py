@@ -1,0 +1,148 @@
+"""benchmarks/ablations.py: the claim verdicts and pairings on hand numbers, the oracle filter, the run configs and
+their identities, and the driver end to end on a tiny world (2 rows, 2 updates, 8 episodes)."""
+
+import importlib.util
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+from closed_loop_scenes import TINY_CAMERA, straight_scene
+from grpo_world import CHUNK, N, STEPS, make_world
+
+from callbacks import OracleFilter
+from roxdrive.evaluation import PlannerOutcomes, paired_flips
+from roxdrive.scenes import write_index, write_scene
+
+REPO = Path(__file__).resolve().parents[1]
+spec = importlib.util.spec_from_file_location("ablations", REPO / "benchmarks/ablations.py")
+ablations = importlib.util.module_from_spec(spec)
+sys.modules["ablations"] = ablations  # dataclasses look their module up
+spec.loader.exec_module(ablations)
+
+
+def outcomes(failed: str, counted: str | None = None) -> PlannerOutcomes:
+    bits = lambda text: torch.tensor([c == "1" for c in text])  # noqa: E731
+    return PlannerOutcomes({}, bits(counted or "1" * len(failed)), bits(failed))
+
+
+def test_paired_flips_count_only_episodes_both_drove():
+    # episodes: ref failed / other safe at 0 and 2 (2 is not counted for other), the reverse at 3
+    ref, other = outcomes("10101"), outcomes("00011", counted="11011")
+    flips = paired_flips(ref, other)
+    assert (flips["closed_loop/fewer_failures"], flips["closed_loop/more_failures"]) == (1, 1)
+    assert flips["closed_loop/sign_test_p"] == 1.0
+    with pytest.raises(ValueError, match="same episodes"):
+        paired_flips(ref, outcomes("1"))
+
+
+def test_claim_verdict_needs_every_seed_significant_in_one_direction():
+    # 10 / 0: p = 2 / 2^10 = 0.00195; 6 / 1: p = 2 * 8 / 128 = 0.125
+    assert math.isclose(2 / 2**10, ablations.sign_test_pvalue(10, 0))
+    assert ablations.claim_verdict([(10, 0), (12, 1)]) == "reproduced"
+    assert ablations.claim_verdict([(0, 10), (1, 12)]) == "not reproduced"
+    assert ablations.claim_verdict([(10, 0), (6, 1)]) == "inconclusive (p >= 0.05)"
+    assert ablations.claim_verdict([(10, 0), (0, 10)]) == "inconclusive (p >= 0.05)"
+    assert ablations.claim_verdict([]) == "not measured"
+
+
+def test_spread_is_mean_and_range():
+    assert ablations.spread([26.0, 18.0, 31.0], 1) == "25.0 (18.0-31.0)"
+    assert ablations.spread([0.5], 3) == "0.500" and ablations.spread([], 1) == "-"
+
+
+def test_oracle_filter_keeps_exactly_the_world_models_faithful_sessions():
+    class Record:
+        is_faithful = torch.tensor([[True, False, True], [False, False, True]])
+
+    result = OracleFilter().filter(Record())
+    assert torch.equal(result.is_faithful, Record.is_faithful) and bool(result.is_eligible.all())
+    assert torch.isnan(result.score).all()
+
+
+def test_run_config_applies_the_protocol_and_only_the_variants_knob(tmp_path):
+    base = yaml.safe_load((REPO / "configs/grpo.yaml").read_text())
+    row = ablations.ROWS["filter"]
+    config = ablations.run_config(base, row.variants[1], 2, 40, tmp_path / "run", "p.ckpt", "a.ckpt")
+    model = config["model"]["init_args"]
+    assert model["world_model"]["init_args"] == {"chunk_frames": 12, "unfaithful_prob": 0.3, "seed": 2}
+    assert model["planner_checkpoint"] == "p.ckpt" and model["seed"] == 2 and config["seed_everything"] == 2
+    assert config["trainer"]["max_steps"] == 40 and config["trainer"]["limit_val_batches"] == 0
+    first, last = config["trainer"]["callbacks"]
+    assert first == {"class_path": "callbacks.AVFEFilter", "init_args": {"eta": 0.75, "checkpoint": "a.ckpt"}}
+    assert last["init_args"]["dirpath"] == str(tmp_path / "run" / "checkpoints")
+    assert base["model"]["init_args"]["world_model"]["init_args"]["unfaithful_prob"] == 0.0  # base untouched
+    # the same config is the same run whichever row names it: G = 8 at 8 scenes is the base's "all rollouts"
+    same = [ablations.run_config(base, v, 0, 40, tmp_path / name, "p", "a") for v, name in
+            ((ablations.ALL_ROLLOUTS, "x"), (ablations.ROWS["group_size_scenes"].variants[-1], "y"))]
+    assert ablations.run_id(same[0], []) == ablations.run_id(same[1], [])
+    assert ablations.run_id(same[0], []) != ablations.run_id(same[0], ["--model.init_args.lr", "1e-4"])
+    assert ablations.run_id(same[0], []) != ablations.run_id(config, [])
+
+
+def tiny_configs(root: Path, world: dict) -> tuple[Path, Path]:
+    """A GRPO base config and a held-out eval config on the tiny world (a held-out test scene is added)."""
+    write_scene(straight_scene("e_car", car_x=18.0, split="test", T=120), Path(world["data"]) / "e_car.npz")
+    write_index(Path(world["data"]))
+    camera = {"height": TINY_CAMERA.height, "width": TINY_CAMERA.width}
+    data = {"class_path": "datamodules.DrivingDataModule",
+            "init_args": {"source": "scenes", "root": world["data"], "task": "closed_loop", "batch_size": 2,
+                          "num_workers": 0, "image_height": camera["height"], "image_width": camera["width"],
+                          "future_frames": N, "rollout_frames": CHUNK * STEPS, "window_stride": 30}}
+    base = {"model": {"class_path": "roxdrive.stages.grpo.GRPOModule",
+                      "init_args": {"planner_checkpoint": "set by the driver",
+                                    "world_model": {"class_path": "roxdrive.world_model.EmbeddedWorldModel",
+                                                    "init_args": {"camera": camera, "chunk_frames": CHUNK}},
+                                    "group_size": 2, "steps": STEPS, "val_episodes_per_scene": 1,
+                                    "picture_every_n_updates": 0}},
+            "data": data, "trainer": {"accelerator": "cpu", "devices": 1, "num_sanity_val_steps": 0,
+                                      "enable_progress_bar": False}}
+    held_out = {"model": {"class_path": "roxdrive.stages.evaluation.ClosedLoopEvalModule",
+                          "init_args": {"planner": "unused", "preset": "embedded", "episodes_per_scene": 8,
+                                        "episode_stride": 6}},
+                "data": data}
+    (root / "base.yaml").write_text(yaml.safe_dump(base))
+    (root / "eval.yaml").write_text(yaml.safe_dump(held_out))
+    return root / "base.yaml", root / "eval.yaml"
+
+
+def test_the_driver_writes_paired_tables_end_to_end(tmp_path):
+    world = make_world(tmp_path)
+    base, held_out = tiny_configs(tmp_path, world)
+    out = tmp_path / "out"
+    command = [sys.executable, str(REPO / "benchmarks/ablations.py"), "--only", "filter", "hard_scene", "--seeds", "0",
+               "--updates", "2", "--episodes", "8", "--jobs", "2", "--base-config", str(base), "--eval-config",
+               str(held_out), "--planner-checkpoint", world["planner"], "--avfe-checkpoint", world["avfe"],
+               "--results", str(out / "results"), "--runs", str(out / "runs"), "--doc", str(out / "results.md")]
+    res = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    assert "5 GRPO runs" in res.stdout and "total wall time" in res.stdout
+
+    records = [json.loads(p.read_text()) for p in (out / "results").glob("*.json") if p.stem != "pretrained"]
+    assert len(records) == 5 and all(r["episodes"] == 8 and len(r["is_failed"]) == 8 for r in records)
+    by_name = {name: r for r in records for name in r["variant_names"]}
+    assert set(by_name) == {"all rollouts", "AVFE, eta 0.75", "oracle filter", "queue off", "queue on"}
+    config = yaml.safe_load((out / "runs" / by_name["oracle filter"]["id"] / "config.yaml").read_text())
+    assert config["trainer"]["callbacks"][0]["class_path"] == "callbacks.OracleFilter"
+
+    doc = (out / "results.md").read_text()
+    assert "## AVFE filter vs all rollouts vs the oracle filter (`--only filter`)" in doc
+    assert "## hard-scene revision (Eq. 12) on / off" in doc and "8 held-out greedy episodes" in doc
+    # every pairing in the doc is recomputed here from the stored per-episode outcomes
+    ref = ablations.record_outcomes(by_name["all rollouts"])
+    for name in ("AVFE, eta 0.75", "oracle filter"):
+        mine = ablations.record_outcomes(by_name[name])
+        fewer = sum(r and not m for r, m in zip(ref.is_failed.tolist(), mine.is_failed.tolist(), strict=True))
+        more = sum(m and not r for r, m in zip(ref.is_failed.tolist(), mine.is_failed.tolist(), strict=True))
+        p = min(1.0, 2 * sum(math.comb(fewer + more, i) for i in range(min(fewer, more) + 1)) / 2 ** (fewer + more))
+        line = next(ln for ln in doc.splitlines() if ln.startswith(f"| {name} |"))
+        assert f"| {fewer} / {more}, {p:.2g} |" in line
+    assert doc.count("| **inconclusive (p >= 0.05)** |") + doc.count("| **reproduced** |") \
+        + doc.count("| **not reproduced** |") == 4  # three filter claims, one hard-scene claim
+
+    again = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0 and "0 GRPO runs" in again.stdout  # finished runs are not trained again
