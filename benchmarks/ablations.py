@@ -1,7 +1,7 @@
 """The paper's ablations on the embedded benchmark, each a paired comparison on held-out episodes (docs/results.md).
 
-Usage: ``python benchmarks/ablations.py [--only ROW ...] [--seeds 0 1 2] [--updates 40] [--jobs 2]
-[-- FIT OVERRIDES ...]``
+Usage: ``python benchmarks/ablations.py [--only ROW ...] [--seeds 0 1 2] [--updates 40] [--jobs 2] [--report]
+[-- FIT OVERRIDES ...]`` (``--report`` only rewrites docs/results.md from the stored results)
 
 One fixed protocol for every GRPO row:
 
@@ -275,7 +275,9 @@ def grpo_table(row: Row, results: dict[tuple[str, int], dict], pretrained: Plann
         kept = [r["train"]["train/kept_fraction"] for r in runs.values() if "train/kept_fraction" in r.get("train", {})]
         wall = ", ".join(f"{r['wall_s'] / 60:.1f} min" for r in runs.values())
         lines.append(f"| {variant.name} | {knob(variant)} | {', '.join(map(str, runs))} | " + " | ".join(cells)
-                     + f" | {per_seed} | {vs_ref} | {vs_pre} | {spread(kept, 2)} | {wall} |")
+                     + f" | {per_seed} | {vs_ref} | {vs_pre} | {spread(kept, 2)}"
+                     + (f" ({len(kept)} of {len(runs)} seeds logged)" if kept and len(kept) < len(runs) else "")
+                     + f" | {wall} |")
     lines += ["", "| claim | source | per-seed flips of the better one vs the other (fewer / more, p) | verdict |",
               "|---|---|---|---|"]
     for claim in row.claims:
@@ -436,11 +438,21 @@ def main() -> None:
     parser.add_argument("--results", type=Path, default=REPO / "benchmarks/results/ablations")
     parser.add_argument("--runs", type=Path, default=REPO / "runs/ablations")
     parser.add_argument("--doc", type=Path, default=REPO / "docs/results.md")
+    parser.add_argument("--report", action="store_true", help="only write --doc from the stored results")
     parser.add_argument("--evaluate", nargs=2, metavar=("CKPT", "OUT"), help=argparse.SUPPRESS)
     parser.add_argument("fit_overrides", nargs="*", help="arguments appended to every GRPO `train.py fit` (after --)")
     args = parser.parse_args()
     if args.evaluate:
         evaluate_main(*args.evaluate, args)
+        return
+    pretrained_file = args.results / "pretrained.json"
+    if args.report:
+        if not pretrained_file.exists():
+            parser.error(f"--report: {pretrained_file} does not exist (no ablation has run into --results)")
+        pretrained = json.loads(pretrained_file.read_text())
+        args.n_episodes = pretrained["episodes"]
+        write_report(args, pretrained)
+        print(f"{args.doc} written from {args.results}")
         return
     t0 = time.perf_counter()
     for path in (args.planner_checkpoint, *([args.avfe_checkpoint] if {"filter", "eta"} & set(args.only) else [])):
@@ -449,7 +461,6 @@ def main() -> None:
                          "`python train.py fit --config configs/avfe.yaml` first")
     args.results.mkdir(parents=True, exist_ok=True)
     base = yaml.safe_load(args.base_config.read_text())
-    pretrained_file = args.results / "pretrained.json"
     held_out = HeldOut(args.eval_config, args.episodes)
     args.n_episodes = len(held_out.scenes)
     pretrained = json.loads(pretrained_file.read_text()) if pretrained_file.exists() else None

@@ -146,3 +146,6 @@ def test_the_driver_writes_paired_tables_end_to_end(tmp_path):
 
     again = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=300)
     assert again.returncode == 0 and "0 GRPO runs" in again.stdout  # finished runs are not trained again
+    report = subprocess.run([*command[:-1], str(out / "again.md"), "--report"], cwd=REPO, capture_output=True,
+                            text=True, timeout=120)
+    assert report.returncode == 0 and (out / "again.md").read_text() == doc  # the report alone, from the files
