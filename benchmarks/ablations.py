@@ -386,7 +386,10 @@ TRAIN_STATS = ("train/kept_fraction", "train/faithful_fraction", "train/avfe_rej
 
 
 def training_means(metrics_csv: Path) -> dict[str, float]:
-    """The mean over updates of each of ``TRAIN_STATS`` in a run's CSVLogger file (the keys it logged)."""
+    """The mean over updates of each of ``TRAIN_STATS`` in a run's CSVLogger file (the keys it logged; none when
+    the run logged nothing, e.g. fewer updates than ``log_every_n_steps``)."""
+    if not metrics_csv.exists():
+        return {}
     with open(metrics_csv, newline="") as fh:
         rows = list(csv.DictReader(fh))
     out = {}
@@ -512,10 +515,9 @@ def main() -> None:
     def attempt(name: str, work) -> None:
         try:
             finish(name, work())
-        except subprocess.CalledProcessError as error:  # one broken run must not lose the others
+        except Exception as error:  # one broken run must not lose the others, nor fail unreported
             failed.append(name)
-            print(f"FAILED {name}: {' '.join(map(str, error.cmd[:4]))} ... exited {error.returncode}; its log is in "
-                  f"{args.runs}", flush=True)
+            print(f"FAILED {name}: {type(error).__name__}: {error}; its log is in {args.runs}", flush=True)
 
     with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:
         for job in pending:

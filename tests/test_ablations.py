@@ -100,7 +100,7 @@ def tiny_configs(root: Path, world: dict) -> tuple[Path, Path]:
                                     "group_size": 2, "steps": STEPS, "val_episodes_per_scene": 1,
                                     "picture_every_n_updates": 0}},
             "data": data, "trainer": {"accelerator": "cpu", "devices": 1, "num_sanity_val_steps": 0,
-                                      "enable_progress_bar": False}}
+                                      "enable_progress_bar": False, "log_every_n_steps": 1}}
     held_out = {"model": {"class_path": "roxdrive.stages.evaluation.ClosedLoopEvalModule",
                           "init_args": {"planner": "unused", "preset": "embedded", "episodes_per_scene": 8,
                                         "episode_stride": 6}},
@@ -124,6 +124,7 @@ def test_the_driver_writes_paired_tables_end_to_end(tmp_path):
 
     records = [json.loads(p.read_text()) for p in (out / "results").glob("*.json") if p.stem != "pretrained"]
     assert len(records) == 5 and all(r["episodes"] == 8 and len(r["is_failed"]) == 8 for r in records)
+    assert all(0 <= r["train"]["train/kept_fraction"] <= 1 for r in records)  # the training log is summarised
     by_name = {name: r for r in records for name in r["variant_names"]}
     assert set(by_name) == {"all rollouts", "AVFE, eta 0.75", "oracle filter", "queue off", "queue on"}
     config = yaml.safe_load((out / "runs" / by_name["oracle filter"]["id"] / "config.yaml").read_text())
