@@ -367,15 +367,16 @@ def train_and_evaluate(job: dict, args: argparse.Namespace, threads: int) -> dic
     config_path = run_dir / "config.yaml"
     config_path.write_text(yaml.safe_dump(job["config"], sort_keys=False))
     env = os.environ | {"OMP_NUM_THREADS": str(threads), "WANDB_MODE": "offline"}
-    log = open(run_dir / "log.txt", "w")
     start = time.perf_counter()
-    subprocess.run([sys.executable, str(REPO / "train.py"), "fit", "--config", str(config_path), *args.fit_overrides],
-                   check=True, cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT)
-    train_s = time.perf_counter() - start
     evaluated = run_dir / "outcomes.json"
-    subprocess.run([sys.executable, __file__, "--evaluate", str(run_dir / "checkpoints" / "last.ckpt"), str(evaluated),
-                    "--eval-config", str(args.eval_config), *(["--episodes", str(args.episodes)] if args.episodes else [])],
-                   check=True, cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT)
+    with open(run_dir / "log.txt", "w") as log:
+        subprocess.run([sys.executable, str(REPO / "train.py"), "fit", "--config", str(config_path),
+                        *args.fit_overrides], check=True, cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT)
+        train_s = time.perf_counter() - start
+        subprocess.run([sys.executable, __file__, "--evaluate", str(run_dir / "checkpoints" / "last.ckpt"),
+                        str(evaluated), "--eval-config", str(args.eval_config),
+                        *(["--episodes", str(args.episodes)] if args.episodes else [])],
+                       check=True, cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT)
     return job["record"] | json.loads(evaluated.read_text()) | {
         "train": training_means(run_dir / "metrics.csv"), "train_s": train_s, "wall_s": time.perf_counter() - start}
 
@@ -481,14 +482,15 @@ def main() -> None:
                 config = run_config(base, variant, seed, args.updates, args.runs, args.planner_checkpoint,
                                     args.avfe_checkpoint)
                 rid = run_id(config, args.fit_overrides)
-                job = jobs.setdefault(rid, {"id": rid, "run_dir": str(args.runs / rid), "record": {
-                    "kind": "grpo", "id": rid, "seed": seed, "updates": args.updates, "episodes": args.n_episodes,
-                    "variant_names": [], "row_keys": [], "changes": variant.changes}})
+                if rid not in jobs:
+                    jobs[rid] = {"id": rid, "run_dir": str(args.runs / rid), "record": {
+                        "kind": "grpo", "id": rid, "seed": seed, "updates": args.updates, "episodes": args.n_episodes,
+                        "variant_names": [], "row_keys": [], "changes": variant.changes},
+                        "config": run_config(base, variant, seed, args.updates, args.runs / rid,
+                                             args.planner_checkpoint, args.avfe_checkpoint)}
                 for names, name in (("variant_names", variant.name), ("row_keys", key)):
-                    if name not in job["record"][names]:
-                        job["record"][names].append(name)
-                job["config"] = run_config(base, variant, seed, args.updates, args.runs / rid, args.planner_checkpoint,
-                                           args.avfe_checkpoint)
+                    if name not in jobs[rid]["record"][names]:
+                        jobs[rid]["record"][names].append(name)
     done = {p.stem for p in args.results.glob("*.json")}
     pending = [job for rid, job in jobs.items() if rid not in done]
     for rid in set(jobs) & done:  # a run another row already trained: it now answers to this row's names too
