@@ -260,7 +260,7 @@ def grpo_table(row: Row, results: dict[tuple[str, int], dict], pretrained: Plann
         outs = {s: record_outcomes(r) for s, r in runs.items()}
         cells = [spread([o.metrics[f"closed_loop/{k}"] for o in outs.values()], d) for k, _, d in COLUMNS]
 
-        def pairing(base: dict[int, PlannerOutcomes]) -> str:
+        def pairing(base: dict[int, PlannerOutcomes], outs: dict[int, PlannerOutcomes] = outs) -> str:
             parts = []
             for s, o in outs.items():
                 if s in base:
@@ -303,6 +303,25 @@ def knob(variant: Variant) -> str:
     return ", ".join(parts) or "(base)"
 
 
+def validation_curve_table(results: list[dict], methods: list[str]) -> list[str]:
+    """Mean 3 s ADE over seeds at every validated step, and its change over the last quarter of the budget."""
+    curves = {m: [r["metrics"][m].get("val_curve", []) for r in results] for m in methods}
+    steps = sorted({point[0] for runs in curves.values() for run in runs for point in run})
+    if not steps:
+        return ["No validation curve recorded (`--l-geo-args --val-every 0`)."]
+    at = {m: {step: [p[1] for run in runs for p in run if p[0] == step] for step in steps} for m, runs in curves.items()}
+    lines = ["Validation curve, 3 s ADE (m), mean over seeds:", "",
+             "| step | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
+    lines += [f"| {step} | " + " | ".join(spread(at[m][step], 3) for m in methods) + " |" for step in steps]
+    last, quarter = steps[-1], min(steps, key=lambda s: abs(s - 0.75 * steps[-1]))
+    if quarter < last:
+        change = {m: sum(at[m][last]) / len(at[m][last]) / (sum(at[m][quarter]) / len(at[m][quarter])) - 1
+                  for m in methods if at[m][last] and at[m][quarter]}
+        lines += ["", f"Change of the mean 3 s ADE from step {quarter} to step {last}: "
+                  + ", ".join(f"{m} {100 * c:+.1f} %" for m, c in change.items()) + "."]
+    return lines
+
+
 def l_geo_table(results: list[dict]) -> list[str]:
     """The AVFE ablation (Table 1) over seeds: ADE / FDE of RF only and RF + L_geo, per seed and the verdict."""
     lines = ["## L_geo vs RF only (`--only l_geo`)", "",
@@ -317,6 +336,7 @@ def l_geo_table(results: list[dict]) -> list[str]:
         cells = [spread([r["metrics"][method][k] for r in results], 3) for k, _ in keys]
         wall = ", ".join(f"{r['metrics'][method]['fit_seconds'] / 60:.1f} min" for r in results)
         lines.append(f"| {method} | {', '.join(str(r['seed']) for r in results)} | " + " | ".join(cells) + f" | {wall} |")
+    lines += ["", *validation_curve_table(results, methods)]
     rf, geo = methods[0], methods[1]
     lower = [r["metrics"][geo]["val/ade_3s"] < r["metrics"][rf]["val/ade_3s"] for r in results]
     verdict = ("reproduced" if all(lower) and len(results) >= 3 else

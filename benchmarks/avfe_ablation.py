@@ -1,16 +1,18 @@
 """AVFE ablation in the shape of the paper's Table 1: plain RF fine-tuning (lambda_geo = 0) against
 RF + geometry-aware supervision (lambda_geo = 1e-3), same seed, data order and budget.
 
-    python benchmarks/avfe_ablation.py [--root data/synthetic] [--max-steps 1000] [--window-frames 73]
+    python benchmarks/avfe_ablation.py [--root data/synthetic] [--max-steps 1000] [--window-frames 73] [--val-every 250]
 
-Both runs use the model and data settings of ``configs/avfe.yaml`` (read from it), except the window:
-73 frames = 72 action tokens = 6 s, so the 3 s / 6 s ADE and 6 s FDE of Table 1 are all covered. Each run
-seeds everything with ``--seed``, trains ``--max-steps`` optimizer steps with the stage's own
-``AVFEModule`` / ``DrivingDataModule`` / Lightning ``Trainer`` (no validation during training), then
-validates once on the validation split with the seeded Euler sampler. Prints one row per method (SE(3)
-composition, strict SE(2), rotation errors) plus the dataset-mean token baseline, and the training
-throughput: windows/s of the optimizer steps alone, and of the whole fit including data loading and
-first-time rendering.
+Both runs use the model and data settings of ``configs/avfe.yaml`` (read from it), except the window and
+the horizons: 73 frames = 72 action tokens = 6 s, with the paper's L_geo horizons (0.5, 1, 2, 4, 6 s) and
+Table 1's metrics (3 s / 6 s ADE, 6 s FDE). Each run seeds everything with ``--seed``, trains
+``--max-steps`` optimizer steps with the stage's own ``AVFEModule`` / ``DrivingDataModule`` / Lightning
+``Trainer``, validating every ``--val-every`` steps (the recorded validation curve shows whether the budget
+has flattened; both variants validate at the same steps, so they still see the same data order), then
+validates once more on the validation split with the seeded Euler sampler. Prints one row per method
+(SE(3) composition, strict SE(2), rotation errors) plus the dataset-mean token baseline, and the training
+throughput: windows/s of the optimizer steps alone, and of the whole fit including data loading,
+first-time rendering and the validations along the curve.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ import time
 from pathlib import Path
 
 import lightning.pytorch as pl
+import lightning.pytorch.callbacks as plc
 import yaml
 
 from callbacks import StageTimer
@@ -29,6 +32,8 @@ from roxdrive.avfe import InverseDynamicsVelocityField
 from roxdrive.stages.avfe import AVFEModule
 
 REPO = Path(__file__).resolve().parents[1]
+PAPER_HORIZONS_S = [0.5, 1.0, 2.0, 4.0, 6.0]  # L_geo horizons of Eq. 7 (Sec. 5.1), all inside the 6 s window
+PAPER_METRIC_HORIZONS_S = [3.0, 6.0]  # Table 1: ADE at 3 s and 6 s, FDE at 6 s
 
 
 def stage_settings(config: Path) -> tuple[dict, dict]:
@@ -37,20 +42,35 @@ def stage_settings(config: Path) -> tuple[dict, dict]:
     return dict(cfg["model"].get("init_args", {})), dict(cfg["data"].get("init_args", {}))
 
 
+class ValidationCurve(plc.Callback):
+    """Records ``(step, 3 s ADE, 6 s ADE)`` after every validation during ``fit``."""
+
+    def __init__(self) -> None:
+        self.points: list[list[float]] = []
+
+    def on_validation_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        if not trainer.sanity_checking:
+            metrics = trainer.callback_metrics
+            self.points.append([trainer.global_step, float(metrics["val/ade_3s"]), float(metrics["val/ade_6s"])])
+
+
 def run(lambda_geo: float, args: argparse.Namespace) -> dict:
-    """Train one variant and validate it; returns the ``val/*`` metrics and the throughput."""
+    """Train one variant and validate it; returns the ``val/*`` metrics, the throughput and the validation curve."""
     model_kw, data_kw = stage_settings(args.config)
     data_kw.update(root=args.root, window_frames=args.window_frames, batch_size=args.batch_size,
                    num_workers=args.num_workers)
-    model_kw.update(lambda_geo=lambda_geo, plot_windows=0)
+    model_kw.update(lambda_geo=lambda_geo, plot_windows=0, horizons_s=PAPER_HORIZONS_S,
+                    metric_horizons_s=PAPER_METRIC_HORIZONS_S)
     pl.seed_everything(args.seed, verbose=False)
     data = DrivingDataModule(**data_kw)
     network = model_kw.pop("velocity_field", {}).get("init_args", {})
     module = AVFEModule(InverseDynamicsVelocityField(**network), **model_kw)
-    timer = StageTimer()
+    timer, curve = StageTimer(), ValidationCurve()
+    validation = (dict(check_val_every_n_epoch=None, val_check_interval=args.val_every,
+                       limit_val_batches=args.limit_val_batches) if args.val_every > 0 else dict(limit_val_batches=0))
     trainer = pl.Trainer(accelerator="cpu", devices=1, max_steps=args.max_steps, max_epochs=-1, logger=False,
                         enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
-                        limit_val_batches=0, num_sanity_val_steps=0, callbacks=[timer])
+                        num_sanity_val_steps=0, callbacks=[timer, curve], **validation)
     start = time.perf_counter()
     trainer.fit(module, data)
     fit_seconds = time.perf_counter() - start
@@ -59,7 +79,7 @@ def run(lambda_geo: float, args: argparse.Namespace) -> dict:
                           enable_model_summary=False, limit_val_batches=args.limit_val_batches)
     (metrics,) = evaluator.validate(module, data, verbose=False)
     return {**metrics, "step_windows_per_s": timer.samples / timer.seconds["step"],
-            "fit_windows_per_s": timer.samples / fit_seconds, "fit_seconds": fit_seconds}
+            "fit_windows_per_s": timer.samples / fit_seconds, "fit_seconds": fit_seconds, "val_curve": curve.points}
 
 
 def table(results: dict[str, dict]) -> str:
@@ -91,6 +111,8 @@ def main() -> None:
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--num-workers", type=int, default=1)
     parser.add_argument("--limit-val-batches", type=float, default=1.0)
+    parser.add_argument("--val-every", type=int, default=250,
+                        help="also validate every N optimizer steps and record the curve (0: only at the end)")
     parser.add_argument("--lambda-geo", type=float, default=1e-3, help="L_geo weight of the second run (paper 1e-3)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", type=Path, default=None, help="also write every metric to this file")

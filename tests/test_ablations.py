@@ -12,7 +12,7 @@ import pytest
 import torch
 import yaml
 from closed_loop_scenes import TINY_CAMERA, straight_scene
-from grpo_world import CHUNK, N, STEPS, make_world
+from grpo_world import CHUNK, STEPS, N, make_world
 
 from callbacks import OracleFilter
 from roxdrive.evaluation import PlannerOutcomes, paired_flips
@@ -53,6 +53,31 @@ def test_claim_verdict_needs_every_seed_significant_in_one_direction():
 def test_spread_is_mean_and_range():
     assert ablations.spread([26.0, 18.0, 31.0], 1) == "25.0 (18.0-31.0)"
     assert ablations.spread([0.5], 3) == "0.500" and ablations.spread([], 1) == "-"
+
+
+def l_geo_record(seed: int, rf: list[float], geo: list[float]) -> dict:
+    """One seed of ``l_geo_run``: 3 s ADE at steps 100 .. 400 per method; the final metrics are the last point."""
+    def method(curve: list[float]) -> dict:
+        return {"val/ade_3s": curve[-1], "val/ade_6s": 2 * curve[-1], "val/fde_6s": 4 * curve[-1], "fit_seconds": 60.0,
+                "val_curve": [[100 * (i + 1), ade, 2 * ade] for i, ade in enumerate(curve)]}
+    return {"kind": "l_geo", "seed": seed, "steps": 400, "command": f"c{seed}",
+            "metrics": {"RF only (lambda_geo=0)": method(rf), "RF + L_geo (0.001)": method(geo)}}
+
+
+def test_l_geo_table_gives_the_curve_its_flattening_and_the_verdict():
+    records = [l_geo_record(0, [3.0, 2.0, 1.6, 1.5], [3.0, 2.0, 1.5, 1.4]),
+               l_geo_record(1, [3.0, 2.0, 1.8, 1.72], [3.0, 2.0, 1.7, 1.6]),
+               l_geo_record(2, [3.0, 2.0, 1.4, 1.34], [3.0, 2.0, 1.3, 1.2])]
+    text = "\n".join(ablations.l_geo_table(records))
+    assert "| 300 | 1.600 (1.400-1.800) | 1.500 (1.300-1.700) |" in text
+    assert "| 400 | 1.520 (1.340-1.720) | 1.400 (1.200-1.600) |" in text
+    # the last quarter of a 400-step budget starts at step 300: 1.52 / 1.6 - 1 = -5.0 %, 1.4 / 1.5 - 1 = -6.67 %
+    assert "from step 300 to step 400: RF only (lambda_geo=0) -5.0 %, RF + L_geo (0.001) -6.7 %" in text
+    assert "3 of 3 seeds -> **reproduced**" in text
+    records[1] = l_geo_record(1, [3.0, 2.0, 1.8, 1.6], [3.0, 2.0, 1.7, 1.7])  # L_geo higher in seed 1
+    assert "2 of 3 seeds -> **inconclusive**" in "\n".join(ablations.l_geo_table(records))
+    flipped = [l_geo_record(r["seed"], [1.0], [1.1]) for r in records]
+    assert "0 of 3 seeds -> **not reproduced**" in "\n".join(ablations.l_geo_table(flipped))
 
 
 def test_oracle_filter_keeps_exactly_the_world_models_faithful_sessions():
