@@ -3,7 +3,8 @@
 Builds a gently curving two-lane road (drivable ring, boundaries, divider) with the ego driving its
 right lane at 12 m/s, 24 vehicles and 6 pedestrians/cyclists moving along it, then times the
 construction of a ``SceneRenderer`` and ``front()`` / ``bev()`` at the default configs in batches of
-48 frames over the whole scene, with the unfused reference front view (``roxdrive.render_reference``)
+48 frames over the whole scene, with ``front`` whose boxes take the batched tensor path (``_box_hits_tensor``,
+what the CPU ran before the compiled loop) and the unfused reference front view (``roxdrive.render_reference``)
 timed alternately in the same run, at each ``--threads`` count, and checks that the two agree.
 ``--root DIR`` times the first ``--scenes`` train scenes of a dataset instead.
 Run: ``python benchmarks/bench_render.py [--threads 1 2] [--root data/synthetic --scenes 4]``.
@@ -12,12 +13,15 @@ Run: ``python benchmarks/bench_render.py [--threads 1 2] [--root data/synthetic 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import time
+from collections.abc import Iterator
 
 import numpy as np
 import torch
 
+import roxdrive.render as rendering
 from roxdrive.render import BEVConfig, CameraConfig, SceneRenderer
 from roxdrive.render_reference import reference_front
 from roxdrive.scenes import Polylines, Scene, SceneIndex
@@ -72,7 +76,25 @@ def bench_scene(seconds: float = 20.0, rate: float = 12.0, num_agents: int = 30,
                  agent_keyframe=valid.copy(), map=road_map)
 
 
-RENDERS = ("front", "reference front", "bev")
+RENDERS = ("front", "front, tensor boxes", "reference front", "bev")
+
+
+@contextlib.contextmanager
+def tensor_boxes() -> Iterator[None]:
+    """Inside, boxes are ray-cast by the batched tensor ops (``_box_hits_tensor``: the GPU path, and the CPU
+    path before the compiled loop ``_box_hits_cpu``)."""
+    compiled = rendering._box_hits_cpu
+    rendering._box_hits_cpu = rendering._box_hits_tensor
+    try:
+        yield
+    finally:
+        rendering._box_hits_cpu = compiled
+
+
+def front_tensor_boxes(renderer: SceneRenderer, ego: torch.Tensor, frames: torch.Tensor) -> torch.Tensor:
+    """``renderer.front`` under ``tensor_boxes``."""
+    with tensor_boxes():
+        return renderer.front(ego, frames)
 
 
 def time_renderer(scene: Scene, batch: int, repeats: int) -> dict[str, float]:
@@ -85,14 +107,24 @@ def time_renderer(scene: Scene, batch: int, repeats: int) -> dict[str, float]:
     out["raster_mib"] = renderer.raster_nbytes / 2**20
     ego = torch.from_numpy(scene.ego_xyyaw())
     frames = torch.arange(scene.num_frames)
-    renders = dict(zip(RENDERS, (renderer.front, lambda e, f: reference_front(renderer, e, f), renderer.bev),
-                       strict=True))
+    renders = dict(zip(RENDERS, (renderer.front, lambda e, f: front_tensor_boxes(renderer, e, f),
+                                 lambda e, f: reference_front(renderer, e, f), renderer.bev), strict=True))
     diff = (renders["front"](ego, frames) - renders["reference front"](ego, frames)).abs()
     out["max_diff"], out["flipped"] = diff.max().item(), (diff.amax(1) > 1e-5).float().mean().item()
     for name, render in renders.items():
         render(ego[:batch], frames[:batch])  # warm-up
         out[name], out[f"{name}_cpu"] = math.inf, math.inf
+    pair_frame, table, _ = renderer._box_pairs(*renderer._check_inputs(ego, frames))
+    rect = rendering._box_rectangles(table[:, 8:11], table[:, :2], table[:, 5:8], renderer.camera)
+    casts = {"boxes compiled": rendering._box_hits_cpu, "boxes tensor ops": rendering._box_hits_tensor}
+    for name in casts:
+        out[name], out[f"{name}_cpu"] = math.inf, math.inf
     for _ in range(repeats):
+        for name, cast in casts.items():  # the box ray-cast alone, every frame's pairs in one call
+            start, cpu = time.perf_counter(), time.process_time()
+            cast(renderer, len(frames), pair_frame, table[:, :8], *rect)
+            out[name] = min(out[name], time.perf_counter() - start)
+            out[f"{name}_cpu"] = min(out[f"{name}_cpu"], time.process_time() - cpu)
         for name, render in renders.items():
             start, cpu = time.perf_counter(), time.process_time()
             for lo in range(0, scene.num_frames, batch):
@@ -119,8 +151,7 @@ def main() -> None:
         scenes = [bench_scene()]
     frames = sum(scene.num_frames for scene in scenes)
     camera, bev = CameraConfig(), BEVConfig()  # the defaults SceneRenderer uses
-    shapes = {"front": f"3x{camera.height}x{camera.width}", "reference front": f"3x{camera.height}x{camera.width}",
-              "bev": f"6x{bev.size}x{bev.size}"}
+    shapes = {name: f"3x{camera.height}x{camera.width}" for name in RENDERS[:3]} | {"bev": f"6x{bev.size}x{bev.size}"}
     for threads in args.threads:
         torch.set_num_threads(threads)
         totals: dict[str, float] = {}
@@ -137,10 +168,14 @@ def main() -> None:
               f"{100 * totals['flipped']:.3f} %")
         for name in RENDERS:
             # CPU time (all threads) is the figure to trust on a shared machine, where wall time waits
-            print(f"  {name:16s} {frames / totals[name]:7.1f} frames/s wall, {totals[name + '_cpu'] / frames * 1e3:5.2f} "
+            print(f"  {name:19s} {frames / totals[name]:7.1f} frames/s wall, {totals[name + '_cpu'] / frames * 1e3:5.2f} "
                   f"CPU-ms/frame (output {shapes[name]})")
-        print(f"  front speed-up over the reference: {totals['reference front'] / totals['front']:.2f}x wall, "
-              f"{totals['reference front_cpu'] / totals['front_cpu']:.2f}x CPU")
+        print(f"  box ray-cast alone: compiled {totals['boxes compiled_cpu'] * 1e3:.1f} CPU-ms, tensor ops "
+              f"{totals['boxes tensor ops_cpu'] * 1e3:.1f} CPU-ms for every frame "
+              f"({totals['boxes tensor ops_cpu'] / totals['boxes compiled_cpu']:.1f}x)")
+        for old in ("front, tensor boxes", "reference front"):
+            print(f"  front speed-up over {old}: {totals[old] / totals['front']:.2f}x wall, "
+                  f"{totals[old + '_cpu'] / totals['front_cpu']:.2f}x CPU")
 
 
 if __name__ == "__main__":

@@ -5,8 +5,9 @@ Generates B synthetic scenes (``roxdrive.scenes.synthetic.generate_scene``, 20 s
 scene at frame 24 (a share ``--unfaithful-prob`` of them unfaithful) and steps them with the expert's own future
 for ``--steps`` chunks of ``--chunk`` frames. The renderers are built and the expert actions computed before any
 timing, so only the world model is timed. In the same run, alternating with the rollouts, it times drawing the
-frames those steps drew (the same shown poses and scene frames) with one ``front_views`` call per step, and with
-the unfused reference renderer (``roxdrive.render_reference``, one call per scene and step): ``step`` divided by
+frames those steps drew (the same shown poses and scene frames) with one ``front_views`` call per step, the same
+with the boxes ray-cast by batched tensor ops (``bench_render.tensor_boxes``: the path before the compiled loop),
+and with the unfused reference renderer (``roxdrive.render_reference``, one call per scene and step): ``step`` divided by
 the direct ``front_views`` time is the world model's own overhead.
 
 Usage: ``python benchmarks/bench_world_model.py [--scenes 4] [--group 8] [--steps 4] [--chunk 12]
@@ -19,6 +20,7 @@ import argparse
 import time
 
 import torch
+from bench_render import tensor_boxes
 
 from roxdrive.geometry import ego_to_global_xyyaw
 from roxdrive.render import CameraConfig, front_views
@@ -76,11 +78,13 @@ def main() -> None:
         return t1 - t0, time.process_time() - t1
 
     rollout(record=True)  # warm-up, and the frames to draw directly
-    best = dict(reset=float("inf"), step=float("inf"), direct=float("inf"), reference=float("inf"))
+    best = dict(reset=float("inf"), step=float("inf"), direct=float("inf"), tensor=float("inf"), reference=float("inf"))
     for _ in range(args.repeats):
         reset_s, step_s = rollout(record=False)
         best["reset"], best["step"] = min(best["reset"], reset_s), min(best["step"], step_s)
         best["direct"] = min(best["direct"], cpu_seconds(lambda: [front_views(renderers, *d) for d in draws]))
+        with tensor_boxes():
+            best["tensor"] = min(best["tensor"], cpu_seconds(lambda: [front_views(renderers, *d) for d in draws]))
         best["reference"] = min(best["reference"], cpu_seconds(lambda: [
             reference_front(renderers[b], pose[index == b], frame[index == b])
             for index, pose, frame in draws for b in range(args.scenes)]))
@@ -93,9 +97,10 @@ def main() -> None:
     print(f"  reset                       {best['reset']:8.3f} s  ({observed} context frames, "
           f"{observed / best['reset']:7.1f} frames/s)")
     for name, label in (("step", f"{args.steps} steps x {args.chunk}"), ("direct", "same frames, front_views"),
-                        ("reference", "same frames, reference")):
+                        ("tensor", "same, tensor-op boxes"), ("reference", "same frames, reference")):
         print(f"  {label:27s} {best[name]:8.3f} s  ({generated} frames, {generated / best[name]:7.1f} frames/s)")
     print(f"  step / drawing directly     {best['step'] / best['direct']:8.2f} x")
+    print(f"  tensor-op boxes / compiled  {best['tensor'] / best['direct']:8.2f} x")
     print(f"  reference / front_views     {best['reference'] / best['direct']:8.2f} x")
 
 

@@ -9,6 +9,7 @@ import pytest
 import shapely
 import torch
 
+import roxdrive.render as rendering
 from roxdrive.render import (
     BEV_CHANNELS,
     CATEGORY_COLORS,
@@ -503,6 +504,58 @@ def test_front_views_batches_several_scenes_like_one_renderer_each():
         front_views([a, SceneRenderer(road_scene(), camera=BIG)], which, ego, frame)
     with pytest.raises(ValueError, match="scene_index"):
         front_views([a, b], torch.tensor([0, 2, 0, 0]), ego, frame)
+
+
+@pytest.mark.parametrize("threads", [1, 2, 3])
+def test_compiled_box_hits_equal_the_tensor_path_bit_for_bit(threads):
+    """The CPU loop (``_box_hits_cpu``) and the batched tensor ops the GPU runs (``_box_hits_tensor``) find the
+    same nearest hit, range and face at every pixel, for pairs of several scenes in any image order, with the
+    images split among 1-3 threads (ties: a box given twice is hit at equal ranges; the lower pair wins)."""
+    a, b = SceneRenderer(road_scene(CROWD)), SceneRenderer(road_scene(CROWD[:2] + CROWD[:2], scene_id="twice"))
+    ego = poses([0.0, EGO_Y, 0.0], [3.0, EGO_Y, 2.9], [1.0, EGO_Y, 0.05], [20.0, 10.0, -1.2], [0.5, 0.0, -0.3])
+    frame, which = torch.tensor([0, 2, 1, 1, 0]), torch.tensor([1, 0, 1, 0, 0])
+    pairs = []
+    for i, r in enumerate((a, b)):
+        idx = (which == i).nonzero().squeeze(1)
+        pair_frame, table, _ = r._box_pairs(*r._check_inputs(ego[idx], frame[idx]))
+        pairs.append((idx[pair_frame], table))
+    pair_frame, table = (torch.cat(x) for x in zip(*pairs, strict=True))
+    rect = rendering._box_rectangles(table[:, 8:11], table[:, :2], table[:, 5:8], a.camera)
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        compiled = rendering._box_hits_cpu(a, len(ego), pair_frame, table[:, :8], *rect)
+    finally:
+        torch.set_num_threads(before)
+    tensor = rendering._box_hits_tensor(a, len(ego), pair_frame, table[:, :8], *rect)
+    assert len(compiled[0]) > 1000  # boxes cover a good part of the images
+    for got, want in zip(compiled, tensor, strict=True):
+        assert got.dtype == want.dtype and torch.equal(got, want)
+    hit_pairs = compiled[2] // 6
+    for image in (which == 1).nonzero().squeeze(1).tolist():  # each box of scene "twice" is given twice, in order
+        own = (pair_frame == image).nonzero().squeeze(1)  # its pairs: the two boxes, then their copies
+        hit = set(hit_pairs[pair_frame[hit_pairs] == image].tolist())
+        assert len(own) == 4 and hit and hit <= set(own[:2].tolist())
+
+
+def test_front_with_compiled_boxes_equals_the_tensor_path_bit_for_bit(monkeypatch):
+    scene = generate_scene(0, 0, "test")  # 64 agents
+    renderer, frames = SceneRenderer(scene), torch.arange(0, scene.num_frames, 7)
+    ego = torch.from_numpy(scene.ego_xyyaw()[frames.numpy()])
+    compiled = renderer.front(ego, frames)
+    monkeypatch.setattr(rendering, "_box_hits_cpu", rendering._box_hits_tensor)
+    assert torch.equal(compiled, renderer.front(ego, frames))
+
+
+def test_in_threads_covers_every_item_once():
+    for n, threads in ((0, 2), (1, 3), (5, 2), (7, 3)):
+        seen, before = [], torch.get_num_threads()
+        torch.set_num_threads(threads)
+        try:
+            rendering.in_threads(n, lambda a, b, seen=seen: seen.extend(range(a, b)))
+        finally:
+            torch.set_num_threads(before)
+        assert sorted(seen) == list(range(n))
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")

@@ -17,9 +17,11 @@ on a straight road changes the frames (without them inverse dynamics would be un
   level, sampled trilinearly from a mip-map at the pixel's ground footprint (so distant markings do not
   alias into flicker). Agents are 3D boxes intersected exactly (slab method) with the rays of the
   pixels inside each box's projected bounding rectangle (of its part beyond ``NEAR_CLIP``,
-  ``_box_rectangles``), vectorized over all (image, agent, pixel) triples of all scenes at once; the
-  nearest hit wins against other boxes and against the ground; faces are shaded by category colour and
-  face normal. Rays above the horizon or beyond ``far`` see a sky gradient over the ray's elevation
+  ``_box_rectangles``), all boxes of all images of all scenes in one pass: on CPU one numba-compiled
+  loop over each rectangle's pixels (``_box_hits_kernel``, images split among the intra-op threads), on
+  other devices batched tensor ops over (pair, pixel) triples (``_box_hits_tensor``); the two give
+  bit-identical hits. The nearest hit wins against other boxes and against the ground; faces are shaded by
+  category colour and face normal. Rays above the horizon or beyond ``far`` see a sky gradient over the ray's elevation
   (horizon colour at 0, zenith colour from ``SKY_ZENITH_SIN``; fixed to the camera, so it never moves
   with the ego), and surfaces fade into it over the far half of the range (fog), so nothing pops at
   ``far``. ``roxdrive.render_reference`` keeps the unfused path this replaced, as the reference the
@@ -45,10 +47,12 @@ see its edge pixels stretched outward (border padding).
 from __future__ import annotations
 
 import math
+import threading
 import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 import shapely
 import torch
@@ -926,21 +930,38 @@ def _draw_boxes(r: SceneRenderer, out: Tensor, pair_frame: Tensor, table: Tensor
 
     The pixels of each pair's rectangle (``_box_rectangles``) are ray-cast by the slab method of
     ``ray_box_intersection`` (rays rotated into box axes; entry = the largest near-plane distance, a hit when it
-    is positive and below the smallest far-plane distance) in chunks of about ``_CHUNK_BOX_TRIPLES`` (pair,
-    pixel) triples per thread. ``best[n HW + p]`` packs (range bits, pair, face), so one amin picks the nearest hit and
-    breaks ties by the lower agent index, whatever the batch.
+    is positive and below the smallest far-plane distance), and each pixel keeps its nearest hit, ties broken by
+    the lower pair (agent) index, whatever the batch: on CPU by one compiled loop (``_box_hits_cpu``), elsewhere
+    by batched tensor ops (``_box_hits_tensor``); both give the same hits.
     """
     cam, hw, device = r.camera, r.camera.height * r.camera.width, out.device
     if len(pair_frame) == 0:
         return
     r0, c0, n_rows, n_cols = _box_rectangles(table[:, 8:11], table[:, :2], table[:, 5:8], cam)  # [Q]
+    hits = _box_hits_cpu if device.type == "cpu" else _box_hits_tensor
+    pixel, t, slot = hits(r, out.shape[0], pair_frame, table[:, :8].float(), r0, c0, n_rows, n_cols)
+    colour = torch.index_select(face_colour.reshape(-1, 3), 0, slot)
+    fog = ((t - FOG_START * cam.far) / ((1 - FOG_START) * cam.far)).clamp(0, 1).unsqueeze(-1)
+    colour = torch.lerp(colour, torch.index_select(r._sky, 0, pixel % hw), fog)
+    flat = (pixel + 2 * hw * (pixel // hw))[:, None] + torch.arange(3, device=device) * hw  # [H, 3] in out
+    out.view(-1).index_copy_(0, flat.reshape(-1), colour.clamp_(0, 1).reshape(-1))
+
+
+def _box_hits_tensor(r: SceneRenderer, n: int, pair_frame: Tensor, box: Tensor, r0: Tensor, c0: Tensor,
+                     n_rows: Tensor, n_cols: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """The nearest box hit of every box pixel: flat (image, pixel) index ``[H]``, range ``[H]`` (m) and face slot
+    (pair * 6 + face) ``[H]``, by batched tensor ops over (pair, pixel) triples in chunks of about
+    ``_CHUNK_BOX_TRIPLES`` per thread. ``best[n HW + p]`` packs (range bits, pair, face), so one amin picks the
+    nearest hit and breaks ties by the lower pair. ``box [Q, 8]``: cos, sin of the box yaw in the ego frame, the
+    optical centre in box axes, the half extents (``SceneRenderer._box_pairs``)."""
+    cam, hw, device = r.camera, r.camera.height * r.camera.width, box.device
     area = n_rows * n_cols
     first = torch.cumsum(area, 0) - area  # [Q] first triple of each pair
     ints = torch.stack([first, r0 * cam.width + c0, cam.width - n_cols, pair_frame * hw], -1)  # [Q, 4]
-    floats = torch.cat([table[:, :8], 1 / n_cols.clamp(min=1).float()[:, None]], -1)  # [Q, 9]
+    floats = torch.cat([box, 1 / n_cols.clamp(min=1).float()[:, None]], -1)  # [Q, 9]
     pixels = torch.cat([r._rays, r._box_limit[:, None]], -1)  # [HW, 4] ray, range limit
     tiny = torch.finfo(torch.float32).tiny ** 0.5
-    best = torch.full((out.shape[0] * hw,), _NO_HIT, dtype=torch.int64, device=device)
+    best = torch.full((n * hw,), _NO_HIT, dtype=torch.int64, device=device)
     chunk = torch.div(first, _CHUNK_BOX_TRIPLES * torch.get_num_threads(), rounding_mode="floor")
     bounds = torch.unique_consecutive(chunk, return_counts=True)[1].cumsum(0).tolist()
     for lo, hi in zip([0, *bounds[:-1]], bounds, strict=True):
@@ -969,9 +990,95 @@ def _draw_boxes(r: SceneRenderer, out: Tensor, pair_frame: Tensor, table: Tensor
     pixel = (best != _NO_HIT).nonzero().squeeze(1)  # [H] flat (image, pixel) of every box pixel
     key = torch.index_select(best, 0, pixel)
     t = (key >> 32).to(torch.int32).view(torch.float32)
-    slot = ((key >> 3) & ((1 << 29) - 1)) * 6 + (key & 7)  # pair * 6 + face
-    colour = torch.index_select(face_colour.reshape(-1, 3), 0, slot)
-    fog = ((t - FOG_START * cam.far) / ((1 - FOG_START) * cam.far)).clamp(0, 1).unsqueeze(-1)
-    colour = torch.lerp(colour, torch.index_select(r._sky, 0, pixel % hw), fog)
-    flat = (pixel + 2 * hw * (pixel // hw))[:, None] + torch.arange(3, device=device) * hw  # [H, 3] in out
-    out.view(-1).index_copy_(0, flat.reshape(-1), colour.clamp_(0, 1).reshape(-1))
+    return pixel, t, ((key >> 3) & ((1 << 29) - 1)) * 6 + (key & 7)
+
+
+def _box_hits_cpu(r: SceneRenderer, n: int, pair_frame: Tensor, box: Tensor, r0: Tensor, c0: Tensor,
+                  n_rows: Tensor, n_cols: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """``_box_hits_tensor`` on CPU by ``_box_hits_kernel``: one pass over each pair's rectangle, no triples; the
+    images are split among the intra-op threads (``in_threads``), each writing its own part of the output."""
+    c = lambda x, dtype: np.ascontiguousarray(x.numpy(), dtype=dtype)  # noqa: E731
+    order = torch.argsort(pair_frame, stable=True)
+    first = c(torch.searchsorted(pair_frame[order], torch.arange(n + 1)), np.int64)  # [n + 1] pairs of each image
+    room = np.zeros(len(order) + 1, dtype=np.int64)  # hits of pairs order[:j] fit in room[j] (their total area)
+    np.cumsum(c((n_rows * n_cols)[order], np.int64), out=room[1:])
+    pixel, t, key = (np.empty(int(room[-1]), dtype=dtype) for dtype in (np.int64, np.float32, np.int64))
+    args = (first, room, c(order, np.int64), c(pair_frame, np.int64), c(r0, np.int64), c(c0, np.int64),
+            c(n_rows, np.int64), c(n_cols, np.int64), c(box, np.float32), c(r._rays, np.float32),
+            c(r._box_limit, np.float32), r.camera.width, pixel, t, key)
+    parts: dict[int, slice] = {}
+
+    def work(a: int, b: int) -> None:
+        parts[a] = slice(int(room[first[a]]), int(room[first[a]]) + _box_hits_kernel(a, b, *args))
+
+    in_threads(n, work)
+    keep = [parts[a] for a in sorted(parts)]
+    pixel, t, key = (np.concatenate([x[part] for part in keep]) for x in (pixel, t, key))
+    return torch.from_numpy(pixel), torch.from_numpy(t), torch.from_numpy((key >> 3) * 6 + (key & 7))
+
+
+@numba.njit(cache=True, nogil=True)
+def _box_hits_kernel(start, stop, first, room, order, pair_frame, r0, c0, n_rows, n_cols, box, rays, limit, width,
+                     out_pixel, out_t, out_key):
+    """Images ``start:stop``: for each of their pairs ``order[first[i]:first[i + 1]]`` (a box in image i) and each
+    pixel of its rectangle, the slab test of ``_box_hits_tensor`` in float32, the same operations in the same
+    order; each pixel keeps the smallest (range, key), key = pair * 8 + face. Writes the hits in flat (image,
+    pixel) order from ``room[first[start]]`` on and returns their count."""
+    tiny = np.float32(np.finfo(np.float32).tiny ** 0.5)
+    one, zero, inf = np.float32(1.0), np.float32(0.0), np.float32(np.inf)
+    hw = rays.shape[0]
+    best_t, best_key = np.full(hw, inf, dtype=np.float32), np.zeros(hw, dtype=np.int64)
+    m = m0 = room[first[start]]
+    for image in range(start, stop):
+        if first[image] == first[image + 1]:
+            continue
+        row_lo, row_hi = hw, -1
+        for j in range(first[image], first[image + 1]):
+            q = order[j]
+            if n_rows[q] > 0 and n_cols[q] > 0:
+                row_lo, row_hi = min(row_lo, r0[q]), max(row_hi, r0[q] + n_rows[q])
+            cos, sin = box[q, 0], box[q, 1]
+            for row in range(r0[q], r0[q] + n_rows[q]):
+                for p in range(row * width + c0[q], row * width + c0[q] + n_cols[q]):
+                    rx, ry, rz = rays[p, 0], rays[p, 1], rays[p, 2]
+                    enter, leave, face = zero, zero, 0
+                    for axis in range(3):
+                        d = cos * rx + sin * ry if axis == 0 else (cos * ry - sin * rx if axis == 1 else rz)
+                        if abs(d) < tiny:
+                            d = tiny
+                        inv = one / d
+                        o, half = box[q, 2 + axis], box[q, 5 + axis]
+                        signed = half if d >= zero else -half
+                        near, far = -(signed + o) * inv, (signed - o) * inv
+                        axis_face = 2 * axis + (1 if d < zero else 0)
+                        if axis == 0:
+                            enter, leave, face = near, far, axis_face
+                        else:
+                            if near > enter:
+                                face = axis_face
+                            enter, leave = max(enter, near), min(leave, far)
+                    if enter <= leave and enter > zero and enter < limit[p]:
+                        key = q * 8 + face
+                        if enter < best_t[p] or (enter == best_t[p] and key < best_key[p]):
+                            best_t[p], best_key[p] = enter, key
+        for p in range(max(row_lo, 0) * width, max(row_hi, 0) * width):  # the rows any rectangle covers
+            if best_t[p] < inf:
+                out_pixel[m], out_t[m], out_key[m] = image * hw + p, best_t[p], best_key[p]
+                m += 1
+                best_t[p] = inf
+    return m - m0
+
+
+def in_threads(n: int, work) -> None:
+    """Run ``work(start, stop)`` over [0, n) split into contiguous parts, one per intra-op thread
+    (``torch.get_num_threads``), each part in its own short-lived thread (the compiled loops release the GIL)."""
+    parts = max(1, min(torch.get_num_threads(), n))
+    bounds = [n * i // parts for i in range(parts + 1)]
+    if parts == 1:
+        work(0, n)
+        return
+    threads = [threading.Thread(target=work, args=(a, b)) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
