@@ -1,7 +1,7 @@
 """Where the time of a GRPO update goes: world model, policy, scoring, AVFE, backward, framework.
 
 Usage: ``python benchmarks/bench_grpo.py [--config configs/grpo_paper.yaml] [--updates 5] [--warmup 1] [--clock process]
-[--world-model config|precomputed] [--avfe-reference] [override ...]``
+[--world-model config|precomputed] [--avfe-reference] [--tensor-boxes] [override ...]``
 
 Builds the model, the data and the ``AVFEFilter`` / ``HardSceneQueue`` callbacks from the stage config exactly as
 ``python train.py fit`` would (extra arguments are CLI overrides, e.g. ``--model.init_args.group_size 6``), then
@@ -9,28 +9,34 @@ runs ``--warmup + --updates`` RL updates without logger, checkpoints or validati
 summary and the breakdown of the ``--updates`` timed updates (the warm-up ones excluded) in ms per update and
 shares:
 
-* world model: ``reset`` and ``step`` of every rollout (``world_model`` section);
+* mining: ``scene_selection: greedy_failures``'s greedy rollout of every candidate window (``mining``: its world
+  model, policy and scoring together);
+* world model: ``reset`` and ``step`` of every other rollout (``world_model`` section);
 * policy: the planner's forward passes: in the rollout (with the candidate choice), the loss's re-run with
   gradients and pi_ref, the hard-scene revision (``rollout_policy``, ``policy``, ``revision``);
 * scoring: building each scene's ``SceneScorer`` and scoring every executed chunk (``scoring``);
 * AVFE: the AVFE filter, Algorithm 2 (``avfe``);
 * backward: zero_grad, backward, clipping and the AdamW step (``backward``);
 * framework: the rest of the step: observations, the rollout record, returns, advantages, loss assembly,
-  logging and Lightning's loop.
+  logging and Lightning's loop;
+* data, outside the step: the loader's time between two updates (the training stream generates its scenes there).
 
 ``--world-model precomputed`` swaps the config's world model for ``PrecomputedWorldModel``, a zero-cost stand-in
 that returns frames rendered before each update, so the framework's own cost shows: it is printed per
 session-chunk (one session advanced by one decision step), with the stand-in's step, all base-class bookkeeping
 (``SessionWorldModel.step``), counted as framework. ``--avfe-reference`` also runs Algorithm 2 the old way on every
 update's rollouts, one AVFE call per rollout length on the same frames and noise, and prints both AVFE shares and
-how many verdicts differ. ``--clock process`` (the default) times CPU seconds of this process, the measure that
-holds on a machine shared with other jobs (run at 1 thread: ``OMP_NUM_THREADS=1``); ``--clock wall`` on a quiet
-one. Needs the pretrain and AVFE checkpoints the config names.
+how many verdicts differ. ``--tensor-boxes`` ray-casts the renderer's boxes by the batched tensor ops (the path
+before the compiled loop, ``bench_render.tensor_boxes``; the frames are bit-identical). ``--clock process`` (the
+default) times CPU seconds of this process, the measure that holds on a machine shared with other jobs (run at 1
+thread: ``OMP_NUM_THREADS=1``); ``--clock wall`` on a quiet one. Needs the pretrain and AVFE checkpoints the config
+names.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 from collections import defaultdict
 from pathlib import Path
@@ -42,6 +48,8 @@ from torch import Tensor
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from bench_render import tensor_boxes  # noqa: E402
+
 import train  # noqa: E402
 from callbacks import AVFEFilter, HardSceneQueue, StageTimer  # noqa: E402
 from roxdrive.faithfulness import Estimator, FilterResult  # noqa: E402
@@ -51,8 +59,9 @@ from roxdrive.timing import Timer, section  # noqa: E402
 from roxdrive.world_model import EmbeddedWorldModel, Sessions, SessionWorldModel  # noqa: E402
 
 #: rows of the breakdown: (row, the update's timer sections it sums)
-ROWS = (("world model", ("world_model",)), ("policy", ("rollout_policy", "policy", "revision")),
-        ("scoring", ("scoring",)), ("AVFE", ("avfe",)), ("backward", ("backward",)))
+ROWS = (("mining", ("mining",)), ("world model", ("world_model",)),
+        ("policy", ("rollout_policy", "policy", "revision")), ("scoring", ("scoring",)), ("AVFE", ("avfe",)),
+        ("backward", ("backward",)))
 
 
 class PrecomputedWorldModel(SessionWorldModel):
@@ -164,10 +173,13 @@ class Breakdown(pl.Callback):
                              batch_idx: int) -> None:
         self._totals, self._counts = dict(pl_module.timer.totals), dict(pl_module.timer.counts)
         self._start = pl_module.timer.clock()
+        if self.seen >= self.warmup and self.seen:  # the loader's time since the previous update ended
+            self.seconds["data"] += self._start - self._end
 
     def on_train_batch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule, outputs: Any, batch: Any,
                            batch_idx: int) -> None:
-        step = pl_module.timer.clock() - self._start
+        self._end = pl_module.timer.clock()
+        step = self._end - self._start
         self.seen += 1
         if self.seen <= self.warmup:
             return
@@ -192,6 +204,9 @@ class Breakdown(pl.Callback):
                  "", "| part | ms per update | share |", "|---|---|---|"]
         lines += [f"| {row} | {ms:.1f} | {100 * ms / step:.1f} % |" for row, ms in rows.items()]
         lines.append(f"| **update (step)** | **{step:.1f}** | 100 % |")
+        data = per.get("data", 0.0)
+        lines += ["", f"data between updates (the loader: the training stream generates its scenes here): {data:.1f} ms "
+                      f"per update; update + data: {step + data:.1f} ms"]
         if standin:
             bookkeeping = rows["world model"] - per.get("generate", 0.0)  # SessionWorldModel.step, not the lookups
             overhead = rows["framework"] + bookkeeping
@@ -214,7 +229,14 @@ def main() -> None:
     parser.add_argument("--clock", choices=("process", "wall"), default="process")
     parser.add_argument("--world-model", choices=("config", "precomputed"), default="config")
     parser.add_argument("--avfe-reference", action="store_true")
+    parser.add_argument("--tensor-boxes", action="store_true", help="boxes by tensor ops (the old CPU path)")
     args, overrides = parser.parse_known_args()
+    with tensor_boxes() if args.tensor_boxes else contextlib.nullcontext():
+        run(args, overrides, parser)
+
+
+def run(args: argparse.Namespace, overrides: list[str], parser: argparse.ArgumentParser) -> None:
+    """Build the stage as ``train.py fit`` would, run the updates and print the breakdown."""
     cli = train.main(["--config", args.config, *overrides], run=False)
     model = cli.model
     callbacks = [c for c in cli.trainer.callbacks if isinstance(c, (AVFEFilter, HardSceneQueue))]

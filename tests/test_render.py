@@ -547,6 +547,19 @@ def test_front_with_compiled_boxes_equals_the_tensor_path_bit_for_bit(monkeypatc
     assert torch.equal(compiled, renderer.front(ego, frames))
 
 
+def test_camera_constants_are_computed_once_per_camera_and_equal_a_fresh_computation(monkeypatch):
+    a, b = SceneRenderer(road_scene([CAR])), SceneRenderer(road_scene(CROWD[:2], scene_id="other"))
+    assert a._rays is b._rays and a._box_limit is b._box_limit  # shared: the second renderer computed nothing
+    other = SceneRenderer(road_scene([CAR]), camera=BIG)
+    coarse = SceneRenderer(road_scene([CAR]), raster_resolution=0.4)
+    assert other._rays is not a._rays and coarse._ground_level is not a._ground_level
+    monkeypatch.setattr(rendering, "_CAMERA_CONSTANTS", type(rendering._CAMERA_CONSTANTS)())
+    fresh = rendering.camera_constants(a.camera, a.resolution)
+    assert fresh["_rays"] is not a._rays
+    for name, value in fresh.items():
+        assert torch.equal(value, getattr(a, name)) if torch.is_tensor(value) else value == getattr(a, name)
+
+
 def test_in_threads_covers_every_item_once():
     for n, threads in ((0, 2), (1, 3), (5, 2), (7, 3)):
         seen, before = [], torch.get_num_threads()

@@ -49,8 +49,9 @@ from __future__ import annotations
 import math
 import threading
 import zlib
+from collections import OrderedDict
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import astuple, dataclass
 
 import numba
 import numpy as np
@@ -572,33 +573,9 @@ class SceneRenderer:
         self._agent_group = torch.tensor([group[c] for c in category], dtype=torch.long)  # [A]
 
     def _build_camera(self, camera: CameraConfig) -> None:
-        """Per-pixel constants of ``front``: rays, sky, ground hits and their mip levels."""
-        rays = pixel_rays(camera).reshape(-1, 3)  # [HW, 3] float64, ego frame
-        self._rays = rays.float()
-        self._camera_origin = torch.tensor([camera.mount_x, 0.0, camera.mount_z])
-        up = (rays[:, 2:] / SKY_ZENITH_SIN).clamp(0, 1).float()  # sky colour: a function of ray elevation
-        horizon, zenith = torch.tensor(SKY_HORIZON), torch.tensor(SKY_ZENITH)
-        self._sky = horizon + up * (zenith - horizon)  # [HW, 3]
-        v, u = torch.meshgrid(torch.arange(camera.height, dtype=torch.float64) + 0.5,
-                              torch.arange(camera.width, dtype=torch.float64) + 0.5, indexing="ij")
-        uv = torch.stack([u, v], -1).reshape(-1, 2)
-        hit, t = _ground_hits(uv, camera)
-        self._ground_pixels = ((t <= camera.far) & torch.isfinite(t)).nonzero().squeeze(-1)  # [P]
-        self._ground_local = hit[self._ground_pixels].float()  # [P, 2] ego x, y of the ground point
-        self._ground_range = t[self._ground_pixels].float()  # [P] m
-        half = torch.tensor([[0.5, 0.0], [0.0, 0.5]], dtype=torch.float64)
-        uvg = uv[self._ground_pixels]
-        du = (_ground_hits(uvg + half[0], camera)[0] - _ground_hits(uvg - half[0], camera)[0]).norm(dim=-1)
-        dv = (_ground_hits(uvg + half[1], camera)[0] - _ground_hits(uvg - half[1], camera)[0]).norm(dim=-1)
-        footprint = (du * dv).sqrt().nan_to_num(math.inf, math.inf)  # m; inf where a neighbour is sky
-        level = torch.log2(footprint / self.resolution).clamp(0, MIP_LEVELS - 1).float()  # [P]
-        order = torch.argsort(level, stable=True)  # level-0 pixels first: they need one bilinear sample
-        self._ground_pixels, self._ground_local = self._ground_pixels[order], self._ground_local[order]
-        self._ground_range, self._ground_level = self._ground_range[order], level[order]
-        self._ground_sharp = int((level == 0).sum())  # the first ones sample level 0 alone
-        far, ground = camera.far, self._ground_pixels
-        self._box_limit = torch.full((len(rays),), float(far))  # [HW] a box hit counts nearer than this (m)
-        self._box_limit[ground] = self._ground_range.clamp(max=far)
+        """Per-pixel constants of ``front``: rays, sky, ground hits and their mip levels (``camera_constants``,
+        computed once per camera and raster resolution and shared, read-only, by every renderer)."""
+        vars(self).update(camera_constants(camera, self.resolution))
 
     def _build_ground_taps(self) -> None:
         """Per-pixel constants of the fused ground sample of ``front_views``.
@@ -827,6 +804,48 @@ def _ground_hits(uv: Tensor, camera: CameraConfig) -> tuple[Tensor, Tensor]:
     t = torch.where(down, camera.mount_z / -rays[..., 2].clamp(max=-1e-9), torch.full_like(rays[..., 2], math.inf))
     hit = torch.tensor([camera.mount_x, 0.0]) + t.unsqueeze(-1) * rays[..., :2]
     return hit, t
+
+
+_CAMERA_CONSTANTS: OrderedDict[tuple, dict[str, Tensor | int]] = OrderedDict()  # camera_constants, newest last
+
+
+def camera_constants(camera: CameraConfig, resolution: float) -> dict[str, Tensor | int]:
+    """The scene-independent per-pixel constants of ``SceneRenderer.front`` for ``camera`` at raster
+    ``resolution`` (m/px), as ``SceneRenderer`` attributes: rays, sky, ground pixels with their ego-frame ground
+    points, ranges and mip levels, the box range limit. Kept for the last 8 (camera, resolution) pairs, so a
+    renderer of a new scene does not recompute them; the tensors are shared and never written after this."""
+    key = (*astuple(camera), float(resolution))
+    if key in _CAMERA_CONSTANTS:
+        _CAMERA_CONSTANTS.move_to_end(key)
+        return _CAMERA_CONSTANTS[key]
+    rays = pixel_rays(camera).reshape(-1, 3)  # [HW, 3] float64, ego frame
+    up = (rays[:, 2:] / SKY_ZENITH_SIN).clamp(0, 1).float()  # sky colour: a function of ray elevation
+    horizon, zenith = torch.tensor(SKY_HORIZON), torch.tensor(SKY_ZENITH)
+    v, u = torch.meshgrid(torch.arange(camera.height, dtype=torch.float64) + 0.5,
+                          torch.arange(camera.width, dtype=torch.float64) + 0.5, indexing="ij")
+    uv = torch.stack([u, v], -1).reshape(-1, 2)
+    hit, t = _ground_hits(uv, camera)
+    ground = ((t <= camera.far) & torch.isfinite(t)).nonzero().squeeze(-1)  # [P]
+    half = torch.tensor([[0.5, 0.0], [0.0, 0.5]], dtype=torch.float64)
+    uvg = uv[ground]
+    du = (_ground_hits(uvg + half[0], camera)[0] - _ground_hits(uvg - half[0], camera)[0]).norm(dim=-1)
+    dv = (_ground_hits(uvg + half[1], camera)[0] - _ground_hits(uvg - half[1], camera)[0]).norm(dim=-1)
+    footprint = (du * dv).sqrt().nan_to_num(math.inf, math.inf)  # m; inf where a neighbour is sky
+    level = torch.log2(footprint / resolution).clamp(0, MIP_LEVELS - 1).float()  # [P]
+    order = torch.argsort(level, stable=True)  # level-0 pixels first: they need one bilinear sample
+    ground, ground_range = ground[order], t[ground].float()[order]
+    box_limit = torch.full((len(rays),), float(camera.far))  # [HW] a box hit counts nearer than this (m)
+    box_limit[ground] = ground_range.clamp(max=camera.far)
+    constants = {"_rays": rays.float(), "_camera_origin": torch.tensor([camera.mount_x, 0.0, camera.mount_z]),
+                 "_sky": horizon + up * (zenith - horizon),  # [HW, 3]
+                 "_ground_pixels": ground, "_ground_local": hit[ground].float(),  # [P, 2] ego x, y of the ground
+                 "_ground_range": ground_range, "_ground_level": level[order],  # [P] m, [P]
+                 "_ground_sharp": int((level == 0).sum()),  # the first ones sample level 0 alone
+                 "_box_limit": box_limit}
+    _CAMERA_CONSTANTS[key] = constants
+    while len(_CAMERA_CONSTANTS) > 8:
+        _CAMERA_CONSTANTS.popitem(last=False)
+    return constants
 
 
 _CORNER_SIGNS = torch.tensor([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=torch.float32)
