@@ -348,16 +348,34 @@ def l_geo_table(results: list[dict]) -> list[str]:
 
 
 def write_report(args: argparse.Namespace, pretrained: dict | None) -> None:
-    """Write ``args.doc`` from every result file in ``args.results``: every row with a result or in ``--only``."""
-    results: dict[tuple[str, int], dict] = {}
+    """Write ``args.doc`` from every result file in ``args.results``: every row with a result or in ``--only``.
+
+    Each (row, variant, seed) finds its run by the run's identity (``run_id`` of its ``run_config``), so two rows
+    whose variants share a name (G = 2 at a fixed budget and at fixed scenes) never read each other's runs."""
+    stored: dict[str, dict] = {}
     l_geo = []
     for path in sorted(args.results.glob("*.json")):
         record = json.loads(path.read_text())
         if record.get("kind") == "grpo" and record["updates"] == args.updates and record["episodes"] == args.n_episodes:
-            for name in record["variant_names"]:
-                results[(name, record["seed"])] = record
+            stored[path.stem] = record
         elif record.get("kind") == L_GEO and record["steps"] == args.l_geo_steps:
             l_geo.append(record)
+    base = yaml.safe_load(args.base_config.read_text())
+    seeds = sorted({record["seed"] for record in stored.values()})
+
+    def row_results(row: Row) -> dict[tuple[str, int], dict]:
+        """``(variant name, seed) -> record`` of the runs of ``row`` that are stored."""
+        found = {}
+        for variant in row.variants:
+            for seed in seeds:
+                config = run_config(base, variant, seed, args.updates, args.runs, args.planner_checkpoint,
+                                    args.avfe_checkpoint)
+                record = stored.get(run_id(config, args.fit_overrides))
+                if record is not None:
+                    found[(variant.name, seed)] = record
+        return found
+
+    results = {key: row_results(row) for key, row in ROWS.items()}
     pre = record_outcomes(pretrained) if pretrained is not None else None
     lines = ["# Ablations on the embedded benchmark", "",
              "Written by `python benchmarks/ablations.py` (docs of the protocol: its docstring). Training: "
@@ -367,13 +385,12 @@ def write_report(args: argparse.Namespace, pretrained: dict | None) -> None:
              "at-fault ones. Failures and the other columns give the mean over seeds and (min-max); a claim is "
              f"reproduced only when the exact sign test of every seed's paired flips has p < {ALPHA:g} in its "
              "direction, not reproduced when every seed's is significant against it, inconclusive otherwise.", ""]
-    seeds = sorted({s for _, s in results})
-    present = {key for record in results.values() for key in record["row_keys"]} | ({L_GEO} if l_geo else set())
+    present = {key for key, found in results.items() if found} | ({L_GEO} if l_geo else set())
     for key in (k for k in ROW_KEYS if k in present or k in args.only):
         if key == L_GEO:
             lines += l_geo_table(sorted(l_geo, key=lambda r: r["seed"]))
         else:
-            lines += grpo_table(ROWS[key], results, pre, seeds, args.updates)
+            lines += grpo_table(ROWS[key], results[key], pre, seeds, args.updates)
     args.doc.parent.mkdir(parents=True, exist_ok=True)
     args.doc.write_text("\n".join(lines).rstrip() + "\n")
 

@@ -1,6 +1,7 @@
 """benchmarks/ablations.py: the claim verdicts and pairings on hand numbers, the oracle filter, the run configs and
 their identities, and the driver end to end on a tiny world (2 rows, 2 updates, 8 episodes)."""
 
+import argparse
 import importlib.util
 import json
 import math
@@ -107,6 +108,34 @@ def test_run_config_applies_the_protocol_and_only_the_variants_knob(tmp_path):
     assert ablations.run_id(same[0], []) == ablations.run_id(same[1], [])
     assert ablations.run_id(same[0], []) != ablations.run_id(same[0], ["--model.init_args.lr", "1e-4"])
     assert ablations.run_id(same[0], []) != ablations.run_id(config, [])
+
+
+def test_report_finds_each_rows_runs_by_identity_not_by_variant_name(tmp_path):
+    """G = 2 is a variant of both G rows (8 scenes / 32 scenes per update): only the row whose run is stored shows
+    it; G = 8 at 8 scenes is the same run in both rows."""
+    base_config = REPO / "configs/grpo.yaml"
+    base = yaml.safe_load(base_config.read_text())
+    args = argparse.Namespace(results=tmp_path / "results", runs=tmp_path / "runs", doc=tmp_path / "results.md",
+                              updates=40, n_episodes=4, l_geo_steps=2000, only=[], base_config=base_config,
+                              planner_checkpoint="p.ckpt", avfe_checkpoint="a.ckpt", fit_overrides=[])
+    args.results.mkdir()
+    scenes_row = ablations.ROWS["group_size_scenes"]
+    for variant, failed in ((scenes_row.variants[0], "1100"), (scenes_row.variants[-1], "1000")):  # G = 2, G = 8
+        config = ablations.run_config(base, variant, 0, 40, args.runs, "p.ckpt", "a.ckpt")
+        rid = ablations.run_id(config, [])
+        record = ablations.outcome_record(outcomes(failed)) | {
+            "kind": "grpo", "id": rid, "seed": 0, "updates": 40, "episodes": 4, "variant_names": [variant.name],
+            "row_keys": ["group_size_scenes"], "wall_s": 60.0}
+        record["metrics"] = {f"closed_loop/{k}": float(failed.count("1")) for k, _, _ in ablations.COLUMNS}
+        (args.results / f"{rid}.json").write_text(json.dumps(record))
+    ablations.write_report(args, None)
+    doc = args.doc.read_text()
+    budget = doc[doc.index("(`--only group_size_budget`)"):doc.index("(`--only group_size_scenes`)")]
+    scenes = doc[doc.index("(`--only group_size_scenes`)"):]
+    assert "| G = 2 | group_size 2, scenes_per_update 32 | not run |" in budget
+    assert "| G = 8 | group_size 8, scenes_per_update 8 | 0 | 1.0 |" in budget
+    assert "| G = 2 | group_size 2, scenes_per_update 8 | 0 | 2.0 |" in scenes
+    assert "| G = 6 < G = 2 | paper: failures fall with G | - | **not measured** |" in budget
 
 
 def tiny_configs(root: Path, world: dict) -> tuple[Path, Path]:
