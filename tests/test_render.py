@@ -11,8 +11,12 @@ import torch
 
 import roxdrive.render as rendering
 from roxdrive.render import (
+    ASPHALT,
     BEV_CHANNELS,
     CATEGORY_COLORS,
+    CURB,
+    OFFROAD,
+    PAINT,
     SKY_HORIZON,
     SKY_ZENITH,
     SKY_ZENITH_SIN,
@@ -189,6 +193,17 @@ def test_mipmap_levels_are_box_averages():
     assert chain[1][0, 0, 0] == 30 and chain[1][1, 2, 0] == 140 and chain[1][0, 2, 0] == (40 + 90) // 2
 
 
+@pytest.mark.parametrize("shape", [(37, 53, 4), (36, 1, 3), (1, 9, 2), (2, 2, 1)])
+def test_mipmap_levels_equal_padded_box_sums_computed_by_numpy(shape):
+    raster = torch.randint(0, 256, shape, generator=torch.Generator().manual_seed(3), dtype=torch.uint8)
+    chain, level = build_mipmaps(raster, 8), raster.numpy()
+    for got in chain[1:]:  # the twin: pad odd edges by repetition, sum 2 x 2 windows in uint16, round half up
+        x = np.pad(level, ((0, level.shape[0] % 2), (0, level.shape[1] % 2), (0, 0)), mode="edge").astype(np.uint16)
+        level = ((x[0::2, 0::2] + x[1::2, 0::2] + x[0::2, 1::2] + x[1::2, 1::2] + 2) // 4).astype(np.uint8)
+        assert np.array_equal(got.numpy(), level)
+    assert min(chain[-1].shape[:2]) == 1 or len(chain) == 8
+
+
 def test_mip_chain_sample_blends_bilinear_samples_of_two_levels():
     gen = torch.Generator().manual_seed(2)
     raster = torch.randint(0, 256, (37, 53, 3), generator=gen, dtype=torch.uint8)
@@ -217,6 +232,35 @@ def test_value_noise_is_world_anchored_and_seeded():
     assert a.shape == (len(ys), len(xs)) and a.min() >= 0 and a.max() <= 1 and a.std() > 0.1
     assert np.array_equal(a[10:, 40:], b)
     assert not np.allclose(a, value_noise(xs, ys, 0.6, seed=8))
+
+
+def test_value_noise_equals_the_separable_numpy_blend():
+    xs, ys, spacing, seed = np.arange(-3.1, 17, 0.2), np.arange(40.05, 52, 0.2), 0.6, 11
+    u, v = xs / spacing, ys / spacing
+    ix, iy = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
+    fx, fy = (u - ix).astype(np.float32), (v - iy).astype(np.float32)
+    fx, fy = fx * fx * (3 - 2 * fx), fy * fy * (3 - 2 * fy)
+    lattice = rendering._hash_unit(np.arange(ix.min(), ix.max() + 2)[None, :],
+                                   np.arange(iy.min(), iy.max() + 2)[:, None], seed)
+    jx, jy = ix - ix.min(), iy - iy.min()
+    along_x = lattice[:, jx] * (1 - fx) + lattice[:, jx + 1] * fx
+    twin = along_x[jy] * (1 - fy)[:, None] + along_x[jy + 1] * fy[:, None]
+    assert np.array_equal(value_noise(xs, ys, spacing, seed), twin)
+
+
+def test_colour_raster_equals_the_layered_numpy_composition():
+    rng = np.random.default_rng(5)
+    tex = rng.random((31, 45), dtype=np.float32)
+    drv, curb, dash = (rng.random((31, 45)) < share for share in (0.6, 0.2, 0.1))
+    palette = np.array([[255 * c for c in colours] for colours in (OFFROAD, ASPHALT, CURB, PAINT)], np.float32)
+    rgb = np.zeros((31, 45, 4), dtype=np.uint8)
+    rendering._colour_raster(tex, drv, curb, dash, palette, rgb)
+    ground, road = np.float32(0.7) + np.float32(0.6) * tex, np.float32(0.8) + np.float32(0.4) * tex
+    for i in range(3):  # the twin: ground by the drivable mask, then curbs over it, then paint over both
+        value = np.where(drv, palette[1, i] * road, palette[0, i] * ground)
+        value[curb], value[dash] = palette[2, i], palette[3, i]
+        assert np.array_equal(rgb[..., i], np.clip(np.rint(value), 0, 255).astype(np.uint8))
+    assert not rgb[..., 3].any()
 
 
 def test_fill_polygons_matches_point_in_polygon_at_pixel_centres():

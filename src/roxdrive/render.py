@@ -282,11 +282,47 @@ def build_mipmaps(raster: Tensor, levels: int) -> list[Tensor]:
     """
     chain = [raster]
     while len(chain) < levels and min(chain[-1].shape[:2]) > 1:
-        prev = chain[-1].numpy()
-        x = np.pad(prev, ((0, prev.shape[0] % 2), (0, prev.shape[1] % 2), (0, 0)), mode="edge").astype(np.uint16)
-        total = x[0::2, 0::2] + x[1::2, 0::2] + x[0::2, 1::2] + x[1::2, 1::2]
-        chain.append(torch.from_numpy(((total + 2) // 4).astype(np.uint8)))
+        chain.append(torch.from_numpy(_mip_level(np.ascontiguousarray(chain[-1].numpy()))))
     return chain
+
+
+@numba.njit(cache=True, nogil=True)
+def _mip_level(prev):
+    """The next mip level of ``prev [H, W, C]`` uint8: (the sum of each 2 x 2 window, edge-padded, + 2) // 4."""
+    height, width, channels = prev.shape
+    out = np.empty(((height + 1) // 2, (width + 1) // 2, channels), dtype=np.uint8)
+    for i in range(out.shape[0]):
+        r0, r1 = 2 * i, min(2 * i + 1, height - 1)
+        for j in range(out.shape[1]):
+            c0, c1 = 2 * j, min(2 * j + 1, width - 1)
+            for c in range(channels):
+                total = (np.int32(prev[r0, c0, c]) + np.int32(prev[r1, c0, c]) + np.int32(prev[r0, c1, c])
+                         + np.int32(prev[r1, c1, c]))
+                out[i, j, c] = (total + 2) // 4
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _colour_raster(tex, drivable, curb, dash, palette, rgb):
+    """RGB of every raster pixel into ``rgb [H, W, 4]``: paint on dashes, else curb, else asphalt (drivable) or
+    off-road, the ground ones modulated by the texture ``tex [H, W]`` (asphalt 0.8 + 0.4 tex, off-road
+    0.7 + 0.6 tex), rounded half to even; ``palette [4, 3]``: off-road, asphalt, curb, paint, 0-255 float32."""
+    ground0, ground1 = np.float32(0.7), np.float32(0.6)
+    road0, road1 = np.float32(0.8), np.float32(0.4)
+    low, high = np.float32(0.0), np.float32(255.0)
+    for r in range(tex.shape[0]):
+        for c in range(tex.shape[1]):
+            ground, road = ground0 + ground1 * tex[r, c], road0 + road1 * tex[r, c]
+            for i in range(3):
+                if dash[r, c]:
+                    value = palette[3, i]
+                elif curb[r, c]:
+                    value = palette[2, i]
+                elif drivable[r, c]:
+                    value = palette[1, i] * road
+                else:
+                    value = palette[0, i] * ground
+                rgb[r, c, i] = np.uint8(min(max(np.rint(value), low), high))
 
 
 class MipChain:
@@ -381,8 +417,22 @@ def value_noise(xs: np.ndarray, ys: np.ndarray, spacing: float, seed: int) -> np
     gx = np.arange(ix.min(), ix.max() + 2)
     gy = np.arange(iy.min(), iy.max() + 2)
     lattice = _hash_unit(gx[None, :], gy[:, None], seed)  # [Ly, Lx]
-    along_x = lattice[:, jx] * (1 - fx) + lattice[:, jx + 1] * fx  # [Ly, W]
-    return along_x[jy] * (1 - fy)[:, None] + along_x[jy + 1] * fy[:, None]
+    out = np.empty((len(ys), len(xs)), dtype=np.float32)
+    _value_noise_kernel(lattice, jx, fx, jy, fy, out)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _value_noise_kernel(lattice, jx, fx, jy, fy, out):
+    """``out[r, c]``: the lattice blended along x at rows ``jy[r]``, ``jy[r] + 1``, then along y (float32, in the
+    order ``a * (1 - f) + b * f`` of every blend)."""
+    one = np.float32(1.0)
+    for r in range(out.shape[0]):
+        a, wa, wb = jy[r], one - fy[r], fy[r]
+        for c in range(out.shape[1]):
+            x, f, g = jx[c], fx[c], one - fx[c]
+            out[r, c] = (lattice[a, x] * g + lattice[a, x + 1] * f) * wa + (
+                lattice[a + 1, x] * g + lattice[a + 1, x + 1] * f) * wb
 
 
 def dash_pieces(line: np.ndarray, dash: float = DASH_LENGTH, gap: float = DASH_GAP,
@@ -531,14 +581,9 @@ class SceneRenderer:
         seed = _scene_seed(scene.scene_id)
         tex = sum(w * value_noise(xs, ys, s, seed + k)
                   for k, (s, w) in enumerate(zip(NOISE_SPACING, NOISE_WEIGHTS, strict=True)))  # [Hr, Wr]
-        ground, road = np.float32(0.7) + np.float32(0.6) * tex, np.float32(0.8) + np.float32(0.4) * tex
         rgb = np.zeros((height, width, 4), dtype=np.uint8)  # RGB + a zero pad byte: one 32-bit word a texel
-        for i, colours in enumerate(zip(OFFROAD, ASPHALT, CURB, PAINT, strict=True)):  # R, G, B
-            offroad, asphalt, kerb, paint = (np.float32(255 * c) for c in colours)
-            value = np.where(drv, asphalt * road, offroad * ground)
-            value[curb] = kerb
-            value[dash] = paint
-            rgb[..., i] = np.clip(np.rint(value), 0, 255)
+        palette = np.array([[255 * c for c in colours] for colours in (OFFROAD, ASPHALT, CURB, PAINT)], np.float32)
+        _colour_raster(tex, drv, curb, dash, palette, rgb)
         semantic = np.stack([drv, curb, divider], -1).astype(np.uint8) * np.uint8(255)
         return torch.from_numpy(rgb), torch.from_numpy(semantic)
 
