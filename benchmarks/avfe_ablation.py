@@ -1,7 +1,7 @@
 """AVFE ablation in the shape of the paper's Table 1: plain RF fine-tuning (lambda_geo = 0) against
 RF + geometry-aware supervision (lambda_geo = 1e-3), same seed, data order and budget.
 
-    python benchmarks/avfe_ablation.py [--root data/synthetic] [--max-steps 1000] [--window-frames 73] [--val-every 250]
+    python benchmarks/avfe_ablation.py [--root data/synthetic] [--max-steps 1000] [--window-frames 73] [--val-every 400]
 
 Both runs use the model and data settings of ``configs/avfe.yaml`` (read from it), except the window and
 the horizons: 73 frames = 72 action tokens = 6 s, with the paper's L_geo horizons (0.5, 1, 2, 4, 6 s) and
@@ -111,7 +111,7 @@ def main() -> None:
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--num-workers", type=int, default=1)
     parser.add_argument("--limit-val-batches", type=float, default=1.0)
-    parser.add_argument("--val-every", type=int, default=250,
+    parser.add_argument("--val-every", type=int, default=400,
                         help="also validate every N optimizer steps and record the curve (0: only at the end)")
     parser.add_argument("--lambda-geo", type=float, default=1e-3, help="L_geo weight of the second run (paper 1e-3)")
     parser.add_argument("--seed", type=int, default=0)
