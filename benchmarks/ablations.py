@@ -385,7 +385,7 @@ def write_report(args: argparse.Namespace, pretrained: dict | None) -> None:
              "at-fault ones. Failures and the other columns give the mean over seeds and (min-max); a claim is "
              f"reproduced only when the exact sign test of every seed's paired flips has p < {ALPHA:g} in its "
              "direction, not reproduced when every seed's is significant against it, inconclusive otherwise.", ""]
-    present = {key for key, found in results.items() if found} | ({L_GEO} if l_geo else set())
+    present = {key for record in stored.values() for key in record["row_keys"]} | ({L_GEO} if l_geo else set())
     for key in (k for k in ROW_KEYS if k in present or k in args.only):
         if key == L_GEO:
             lines += l_geo_table(sorted(l_geo, key=lambda r: r["seed"]))

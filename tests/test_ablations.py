@@ -120,12 +120,13 @@ def test_report_finds_each_rows_runs_by_identity_not_by_variant_name(tmp_path):
                               planner_checkpoint="p.ckpt", avfe_checkpoint="a.ckpt", fit_overrides=[])
     args.results.mkdir()
     scenes_row = ablations.ROWS["group_size_scenes"]
-    for variant, failed in ((scenes_row.variants[0], "1100"), (scenes_row.variants[-1], "1000")):  # G = 2, G = 8
+    for variant, failed, rows in ((scenes_row.variants[0], "1100", ["group_size_scenes"]),  # G = 2
+                                  (scenes_row.variants[-1], "1000", ["group_size_scenes", "group_size_budget"])):
         config = ablations.run_config(base, variant, 0, 40, args.runs, "p.ckpt", "a.ckpt")
         rid = ablations.run_id(config, [])
         record = ablations.outcome_record(outcomes(failed)) | {
             "kind": "grpo", "id": rid, "seed": 0, "updates": 40, "episodes": 4, "variant_names": [variant.name],
-            "row_keys": ["group_size_scenes"], "wall_s": 60.0}
+            "row_keys": rows, "wall_s": 60.0}
         record["metrics"] = {f"closed_loop/{k}": float(failed.count("1")) for k, _, _ in ablations.COLUMNS}
         (args.results / f"{rid}.json").write_text(json.dumps(record))
     ablations.write_report(args, None)
