@@ -57,6 +57,7 @@ from roxdrive.scoring import ScorerConfig  # noqa: E402
 
 #: the significance level of a direction claim (every seed's paired test must be below it).
 ALPHA = 0.05
+MIN_SEEDS = 3  # a direction needs the paired test of every one of at least this many seeds (issue protocol)
 #: the table columns: (closed_loop metric, header, decimals).
 COLUMNS = (("failures", "failures", 1), ("at_fault_failures", "at-fault failures", 1), ("obj_collisions", "collisions", 1),
            ("lane_violations", "lane violations", 1), ("progress", "progress", 3), ("driving_score", "DS", 3))
@@ -213,12 +214,15 @@ def record_outcomes(record: dict) -> PlannerOutcomes:
 
 
 # -------------------------------------------------------------------------------------------- verdicts
-def claim_verdict(pairs: list[tuple[int, int]], alpha: float = ALPHA) -> str:
+def claim_verdict(pairs: list[tuple[int, int]], alpha: float = ALPHA, min_seeds: int = MIN_SEEDS) -> str:
     """The verdict on "better has fewer failures than worse" from per-seed flips ``(fewer, more)`` of ``better``
     paired with ``worse``: ``reproduced`` when every seed's exact sign test has p < alpha in the claimed direction,
-    ``not reproduced`` when every seed's is significant against it, otherwise ``inconclusive (p >= 0.05)``."""
+    ``not reproduced`` when every seed's is significant against it, otherwise ``inconclusive (p >= 0.05)``; with
+    fewer than ``min_seeds`` seeds no direction is claimed (``inconclusive (k of 3 seeds)``)."""
     if not pairs:
         return "not measured"
+    if len(pairs) < min_seeds:
+        return f"inconclusive ({len(pairs)} of {min_seeds} seeds)"
     significant = [sign_test_pvalue(fewer, more) < alpha for fewer, more in pairs]
     if all(significant) and all(fewer > more for fewer, more in pairs):
         return "reproduced"
@@ -383,8 +387,9 @@ def write_report(args: argparse.Namespace, pretrained: dict | None) -> None:
              f"evaluation: {args.n_episodes} held-out greedy episodes of `configs/eval.yaml` (generator seed 1) against "
              "the faithful embedded world model. Failures are all failures (collision or lane violation), not only "
              "at-fault ones. Failures and the other columns give the mean over seeds and (min-max); a claim is "
-             f"reproduced only when the exact sign test of every seed's paired flips has p < {ALPHA:g} in its "
-             "direction, not reproduced when every seed's is significant against it, inconclusive otherwise.", ""]
+             f"reproduced only when the exact sign test of every seed's paired flips, over at least {MIN_SEEDS} seeds, "
+             f"has p < {ALPHA:g} in its direction, not reproduced when every seed's is significant against it, "
+             "inconclusive otherwise.", ""]
     present = {key for record in stored.values() for key in record["row_keys"]} | ({L_GEO} if l_geo else set())
     for key in (k for k in ROW_KEYS if k in present or k in args.only):
         if key == L_GEO:

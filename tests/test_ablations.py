@@ -44,10 +44,12 @@ def test_paired_flips_count_only_episodes_both_drove():
 def test_claim_verdict_needs_every_seed_significant_in_one_direction():
     # 10 / 0: p = 2 / 2^10 = 0.00195; 6 / 1: p = 2 * 8 / 128 = 0.125
     assert math.isclose(2 / 2**10, ablations.sign_test_pvalue(10, 0))
-    assert ablations.claim_verdict([(10, 0), (12, 1)]) == "reproduced"
-    assert ablations.claim_verdict([(0, 10), (1, 12)]) == "not reproduced"
-    assert ablations.claim_verdict([(10, 0), (6, 1)]) == "inconclusive (p >= 0.05)"
-    assert ablations.claim_verdict([(10, 0), (0, 10)]) == "inconclusive (p >= 0.05)"
+    assert ablations.claim_verdict([(10, 0), (12, 1), (9, 0)]) == "reproduced"
+    assert ablations.claim_verdict([(0, 10), (1, 12), (0, 9)]) == "not reproduced"
+    assert ablations.claim_verdict([(10, 0), (6, 1), (9, 0)]) == "inconclusive (p >= 0.05)"
+    assert ablations.claim_verdict([(10, 0), (0, 10), (9, 0)]) == "inconclusive (p >= 0.05)"
+    assert ablations.claim_verdict([(10, 0), (12, 1)]) == "inconclusive (2 of 3 seeds)"  # too few seeds to claim
+    assert ablations.claim_verdict([(10, 0), (12, 1)], min_seeds=2) == "reproduced"
     assert ablations.claim_verdict([]) == "not measured"
 
 
@@ -197,8 +199,7 @@ def test_the_driver_writes_paired_tables_end_to_end(tmp_path):
         p = min(1.0, 2 * sum(math.comb(fewer + more, i) for i in range(min(fewer, more) + 1)) / 2 ** (fewer + more))
         line = next(ln for ln in doc.splitlines() if ln.startswith(f"| {name} |"))
         assert f"| {fewer} / {more}, {p:.2g} |" in line
-    assert doc.count("| **inconclusive (p >= 0.05)** |") + doc.count("| **reproduced** |") \
-        + doc.count("| **not reproduced** |") == 4  # three filter claims, one hard-scene claim
+    assert doc.count("| **inconclusive (1 of 3 seeds)** |") == 4  # three filter claims, one hard-scene claim
 
     again = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=300)
     assert again.returncode == 0 and "0 GRPO runs" in again.stdout  # finished runs are not trained again
