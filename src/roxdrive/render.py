@@ -47,10 +47,10 @@ see its edge pixels stretched outward (border padding).
 from __future__ import annotations
 
 import math
-import threading
 import zlib
 from collections import OrderedDict
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import astuple, dataclass
 
 import numba
@@ -1067,7 +1067,7 @@ def _box_hits_cpu(r: SceneRenderer, n: int, pair_frame: Tensor, box: Tensor, r0:
     room = np.zeros(len(order) + 1, dtype=np.int64)  # hits of pairs order[:j] fit in room[j] (their total area)
     np.cumsum(c((n_rows * n_cols)[order], np.int64), out=room[1:])
     pixel, t, key = (np.empty(int(room[-1]), dtype=dtype) for dtype in (np.int64, np.float32, np.int64))
-    args = (first, room, c(order, np.int64), c(pair_frame, np.int64), c(r0, np.int64), c(c0, np.int64),
+    args = (first, room, c(order, np.int64), c(r0, np.int64), c(c0, np.int64),
             c(n_rows, np.int64), c(n_cols, np.int64), c(box, np.float32), c(r._rays, np.float32),
             c(r._box_limit, np.float32), r.camera.width, pixel, t, key)
     parts: dict[int, slice] = {}
@@ -1082,8 +1082,8 @@ def _box_hits_cpu(r: SceneRenderer, n: int, pair_frame: Tensor, box: Tensor, r0:
 
 
 @numba.njit(cache=True, nogil=True)
-def _box_hits_kernel(start, stop, first, room, order, pair_frame, r0, c0, n_rows, n_cols, box, rays, limit, width,
-                     out_pixel, out_t, out_key):
+def _box_hits_kernel(start, stop, first, room, order, r0, c0, n_rows, n_cols, box, rays, limit, width, out_pixel,
+                     out_t, out_key):
     """Images ``start:stop``: for each of their pairs ``order[first[i]:first[i + 1]]`` (a box in image i) and each
     pixel of its rectangle, the slab test of ``_box_hits_tensor`` in float32, the same operations in the same
     order; each pixel keeps the smallest (range, key), key = pair * 8 + face. Writes the hits in flat (image,
@@ -1135,14 +1135,12 @@ def _box_hits_kernel(start, stop, first, room, order, pair_frame, r0, c0, n_rows
 
 def in_threads(n: int, work) -> None:
     """Run ``work(start, stop)`` over [0, n) split into contiguous parts, one per intra-op thread
-    (``torch.get_num_threads``), each part in its own short-lived thread (the compiled loops release the GIL)."""
+    (``torch.get_num_threads``), each part in a thread of its own (the compiled loops release the GIL); an error in
+    any part is raised here."""
     parts = max(1, min(torch.get_num_threads(), n))
     bounds = [n * i // parts for i in range(parts + 1)]
     if parts == 1:
         work(0, n)
         return
-    threads = [threading.Thread(target=work, args=(a, b)) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
-    for thread in threads:
-        thread.start()
-    for thread in threads:
-        thread.join()
+    with ThreadPoolExecutor(parts) as pool:
+        list(pool.map(work, bounds[:-1], bounds[1:]))
