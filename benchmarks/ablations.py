@@ -58,6 +58,8 @@ from roxdrive.scoring import ScorerConfig  # noqa: E402
 #: the significance level of a direction claim (every seed's paired test must be below it).
 ALPHA = 0.05
 MIN_SEEDS = 3  # a direction needs the paired test of every one of at least this many seeds (issue protocol)
+#: an L_geo budget has flattened when each method's mean 3 s ADE moves less than this over its last quarter.
+FLAT_CHANGE = 0.05
 #: the table columns: (closed_loop metric, header, decimals).
 COLUMNS = (("failures", "failures", 1), ("at_fault_failures", "at-fault failures", 1), ("obj_collisions", "collisions", 1),
            ("lane_violations", "lane violations", 1), ("progress", "progress", 3), ("driving_score", "DS", 3))
@@ -101,7 +103,7 @@ HARD_SCENE_QUEUE = {"class_path": "callbacks.HardSceneQueue",
                                   "gradient_clip": 30.0}}
 ALL_ROLLOUTS = Variant("all rollouts")
 AVFE_075 = Variant("AVFE, eta 0.75", {"callbacks": [avfe_filter(0.75)]})
-STORED = {"data.init_args.train_stream": False}
+STORED = {"data.init_args.train_stream": False, "data.init_args.stream_renderers": False}
 
 
 def group_size(G: int, scenes: int) -> Variant:
@@ -174,12 +176,20 @@ def run_config(base: dict, variant: Variant, seed: int, updates: int, run_dir: P
     return config
 
 
+#: loader knobs that change where the work runs, not one number of a run (the stream is the same for any worker
+#: count and the streamed renderers draw the frames the world model would draw: tests/test_datamodule.py).
+THROUGHPUT_ONLY = ("num_workers", "stream_renderers")
+
+
 def run_id(config: dict, fit_overrides: list[str]) -> str:
-    """A run's identity: the same ``train.py fit`` config (its run folder and logger left out) and overrides are the
-    same run, whichever row or variant name asks for it (G = 8 at 8 scenes is the base config's "all rollouts")."""
+    """A run's identity: the same ``train.py fit`` config (its run folder, logger and ``THROUGHPUT_ONLY`` loader
+    knobs left out) and overrides are the same run, whichever row or variant name asks for it (G = 8 at 8 scenes is
+    the base config's "all rollouts")."""
     config = copy.deepcopy(config)
     config["trainer"]["callbacks"][-1]["init_args"]["dirpath"] = None
     config["trainer"]["logger"] = None
+    for knob in THROUGHPUT_ONLY:
+        config["data"]["init_args"].pop(knob, None)
     key = json.dumps({"config": config, "overrides": fit_overrides}, sort_keys=True)
     return hashlib.sha1(key.encode()).hexdigest()[:12]
 
@@ -300,7 +310,8 @@ def grpo_table(row: Row, results: dict[tuple[str, int], dict], pretrained: Plann
 
 def knob(variant: Variant) -> str:
     """The variant's changes to the protocol's base config, in short."""
-    parts = [f"{path.split('.')[-1]} {value}" for path, value in variant.changes.items() if path != "callbacks"]
+    parts = [f"{path.split('.')[-1]} {value}" for path, value in variant.changes.items()
+             if path != "callbacks" and path.split(".")[-1] not in THROUGHPUT_ONLY]
     for callback in variant.changes.get("callbacks", []):
         eta = callback.get("init_args", {}).get("eta")
         parts.append(callback["class_path"].split(".")[-1] + (f" eta {eta}" if eta is not None else ""))
@@ -326,15 +337,60 @@ def validation_curve_table(results: list[dict], methods: list[str]) -> list[str]
     return lines
 
 
-def l_geo_table(results: list[dict]) -> list[str]:
-    """The AVFE ablation (Table 1) over seeds: ADE / FDE of RF only and RF + L_geo, per seed and the verdict."""
+def last_quarter_change(result: dict, method: str) -> float | None:
+    """Relative change of ``method``'s 3 s ADE over the last quarter of one run's validation curve (None without one)."""
+    curve = result["metrics"][method].get("val_curve", [])
+    if len(curve) < 2:
+        return None
+    last = curve[-1]
+    quarter = min(curve, key=lambda p: abs(p[0] - 0.75 * last[0]))
+    return last[1] / quarter[1] - 1 if quarter[0] < last[0] else None
+
+
+def l_geo_verdict(results: list[dict], rf: str, geo: str) -> tuple[int, str]:
+    """How many seeds L_geo's 3 s ADE is below RF only's, and the verdict (a direction needs every one of at
+    least ``MIN_SEEDS`` seeds)."""
+    lower = sum(r["metrics"][geo]["val/ade_3s"] < r["metrics"][rf]["val/ade_3s"] for r in results)
+    if len(results) < MIN_SEEDS:
+        return lower, f"inconclusive ({len(results)} of {MIN_SEEDS} seeds)"
+    return lower, ("reproduced" if lower == len(results) else "not reproduced" if lower == 0 else "inconclusive")
+
+
+def l_geo_budget_table(by_budget: dict[int, list[dict]]) -> list[str]:
+    """Every stored L_geo budget side by side: the final 3 s ADE per method, the verdict, and whether the mean
+    validation curve has flattened (every method's mean 3 s ADE moved less than ``FLAT_CHANGE`` over the last
+    quarter of the budget)."""
+    lines = ["Every budget run (mean over seeds; `flattened`: each method's mean 3 s ADE changed by less than "
+             f"{100 * FLAT_CHANGE:g} % over the last quarter of its budget):", "",
+             "| steps | seeds | 3 s ADE, RF only | 3 s ADE, RF + L_geo | L_geo lower | verdict | last-quarter change "
+             "(RF only / RF + L_geo) | flattened |", "|---|---|---|---|---|---|---|---|"]
+    for steps, results in sorted(by_budget.items()):
+        rf, geo = list(results[0]["metrics"])[:2]
+        lower, verdict = l_geo_verdict(results, rf, geo)
+        changes = {m: [c for r in results if (c := last_quarter_change(r, m)) is not None] for m in (rf, geo)}
+        mean_change = {m: sum(c) / len(c) for m, c in changes.items() if c}
+        shown = " / ".join(f"{100 * mean_change[m]:+.1f} %" if m in mean_change else "-" for m in (rf, geo))
+        flat = ("-" if len(mean_change) < 2 else
+                "yes" if all(abs(c) < FLAT_CHANGE for c in mean_change.values()) else "no")
+        lines.append(f"| {steps} | {', '.join(str(r['seed']) for r in results)} | "
+                     f"{spread([r['metrics'][rf]['val/ade_3s'] for r in results], 3)} | "
+                     f"{spread([r['metrics'][geo]['val/ade_3s'] for r in results], 3)} | {lower} of {len(results)} | "
+                     f"{verdict} | {shown} | {flat} |")
+    return lines + [""]
+
+
+def l_geo_table(results: list[dict], by_budget: dict[int, list[dict]] | None = None) -> list[str]:
+    """The AVFE ablation (Table 1) over seeds at one budget: ADE / FDE of RF only and RF + L_geo, the validation
+    curve, the verdict, and (``by_budget``) every stored budget side by side."""
     lines = ["## L_geo vs RF only (`--only l_geo`)", "",
              "Paper (Table 1): 3 s ADE -22.4 %, 6 s ADE -25.2 % with L_geo. Validation split of the embedded dataset, "
              "SE(3) composition, seeded sampler.", ""]
     if not results:
         return lines + ["Not run yet.", ""]
     keys = (("val/ade_3s", "3 s ADE"), ("val/ade_6s", "6 s ADE"), ("val/fde_6s", "6 s FDE"))
-    lines += ["| method | seeds | " + " | ".join(h for _, h in keys) + " | wall time per seed |", "|---|---|---|---|---|---|"]
+    lines += [f"At {results[0]['steps']} AVFE steps per run (`--l-geo-steps`: this row's own budget, chosen for the "
+              "validation curve to flatten, not matched to the GRPO rows' time):", "",
+              "| method | seeds | " + " | ".join(h for _, h in keys) + " | wall time per seed |", "|---|---|---|---|---|---|"]
     methods = list(results[0]["metrics"])
     for method in methods:
         cells = [spread([r["metrics"][method][k] for r in results], 3) for k, _ in keys]
@@ -342,13 +398,29 @@ def l_geo_table(results: list[dict]) -> list[str]:
         lines.append(f"| {method} | {', '.join(str(r['seed']) for r in results)} | " + " | ".join(cells) + f" | {wall} |")
     lines += ["", *validation_curve_table(results, methods)]
     rf, geo = methods[0], methods[1]
-    lower = [r["metrics"][geo]["val/ade_3s"] < r["metrics"][rf]["val/ade_3s"] for r in results]
-    verdict = ("reproduced" if all(lower) and len(results) >= 3 else
-               "not reproduced" if not any(lower) and len(results) >= 3 else "inconclusive")
-    lines += ["", f"Claim: L_geo lowers the 3 s ADE in every seed: {sum(lower)} of {len(results)} seeds -> "
-              f"**{verdict}** (a direction needs all of at least 3 seeds).", "",
-              "Commands: " + "; ".join(f"`{r['command']}`" for r in results), ""]
+    lower, verdict = l_geo_verdict(results, rf, geo)
+    lines += ["", f"Claim: L_geo lowers the 3 s ADE in every seed: {lower} of {len(results)} seeds -> **{verdict}** "
+              f"(a direction needs all of at least {MIN_SEEDS} seeds).", ""]
+    if by_budget and len(by_budget) > 1:
+        lines += l_geo_budget_table(by_budget)
+    lines += ["Commands: " + "; ".join(f"`{r['command']}`" for r in results), ""]
     return lines
+
+
+def compute_line(results: dict[str, dict[tuple[str, int], dict]], l_geo_by_budget: dict[int, list[dict]],
+                 jobs: int) -> list[str]:
+    """The run time of every run in the report, summed: what ``python benchmarks/ablations.py`` (all rows) costs."""
+    runs = {id(record): record for row in results.values() for record in row.values()}.values()
+    grpo_h = sum(record["wall_s"] for record in runs) / 3600
+    avfe = {steps: sum(m["fit_seconds"] for r in seeds for m in r["metrics"].values()) / 3600
+            for steps, seeds in sorted(l_geo_by_budget.items())}
+    if not runs and not avfe:
+        return []
+    parts = [f"{len(runs)} GRPO runs, {grpo_h:.1f} h (training and held-out evaluation)"]
+    parts += [f"L_geo at {steps} steps, {hours:.1f} h" for steps, hours in avfe.items()]
+    return [f"Run time of every run in this report, summed: {'; '.join(parts)}; about "
+            f"{(grpo_h + sum(avfe.values())) / max(1, jobs):.1f} h of wall time at `--jobs {jobs}` (each run's own time "
+            "is in its table; times on a shared machine)."]
 
 
 def write_report(args: argparse.Namespace, pretrained: dict | None) -> None:
@@ -357,13 +429,15 @@ def write_report(args: argparse.Namespace, pretrained: dict | None) -> None:
     Each (row, variant, seed) finds its run by the run's identity (``run_id`` of its ``run_config``), so two rows
     whose variants share a name (G = 2 at a fixed budget and at fixed scenes) never read each other's runs."""
     stored: dict[str, dict] = {}
-    l_geo = []
+    l_geo_by_budget: dict[int, list[dict]] = {}
     for path in sorted(args.results.glob("*.json")):
         record = json.loads(path.read_text())
         if record.get("kind") == "grpo" and record["updates"] == args.updates and record["episodes"] == args.n_episodes:
             stored[path.stem] = record
-        elif record.get("kind") == L_GEO and record["steps"] == args.l_geo_steps:
-            l_geo.append(record)
+        elif record.get("kind") == L_GEO:
+            l_geo_by_budget.setdefault(record["steps"], []).append(record)
+    l_geo_by_budget = {steps: sorted(runs, key=lambda r: r["seed"]) for steps, runs in l_geo_by_budget.items()}
+    l_geo = l_geo_by_budget.get(args.l_geo_steps, [])
     base = yaml.safe_load(args.base_config.read_text())
     seeds = sorted({record["seed"] for record in stored.values()})
 
@@ -389,11 +463,11 @@ def write_report(args: argparse.Namespace, pretrained: dict | None) -> None:
              "at-fault ones. Failures and the other columns give the mean over seeds and (min-max); a claim is "
              f"reproduced only when the exact sign test of every seed's paired flips, over at least {MIN_SEEDS} seeds, "
              f"has p < {ALPHA:g} in its direction, not reproduced when every seed's is significant against it, "
-             "inconclusive otherwise.", ""]
+             "inconclusive otherwise.", "", *compute_line(results, l_geo_by_budget, args.jobs), ""]
     present = {key for record in stored.values() for key in record["row_keys"]} | ({L_GEO} if l_geo else set())
     for key in (k for k in ROW_KEYS if k in present or k in args.only):
         if key == L_GEO:
-            lines += l_geo_table(sorted(l_geo, key=lambda r: r["seed"]))
+            lines += l_geo_table(l_geo, l_geo_by_budget)
         else:
             lines += grpo_table(ROWS[key], results[key], pre, seeds, args.updates)
     args.doc.parent.mkdir(parents=True, exist_ok=True)

@@ -52,11 +52,12 @@ data:
     root: data/synthetic
     task: closed_loop
     batch_size: 64             # candidate windows per update: up to 4 greedy failures and 4 others are rolled out
-    num_workers: 0
+    num_workers: 1             # one loader worker generates the stream's scenes and builds their renderers ...
     rollout_frames: 48
     scene_cache: 64
     train_stream: true
     stream_windows_per_scene: 2
+    stream_renderers: true     # ... on the second core, while the step runs on the first (the same frames)
 trainer:
   accelerator: cpu
   devices: 1

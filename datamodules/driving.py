@@ -267,16 +267,21 @@ class SceneStream(IterableDataset):
     DDP ranks: ``k * world_size + rank``) holds windows ``[k B, (k + 1) B)``; loader worker ``w`` of ``N`` yields
     batches ``first_batch + w, first_batch + w + N, ...``, which is the order a DataLoader reads them in, so the
     stream is the same for any worker count and a resumed run continues it (``first_batch`` = updates done).
+    With ``renderer_camera`` each scene's ``SceneRenderer`` for that camera is built with it, where the scene is
+    generated (in a loader worker, off the training process), and travels with its windows (``renderer``).
     """
 
     def __init__(self, seed: int, first_index: int, windows_per_scene: int, batch_size: int, spec: WindowSpec,
-                 duration_s: float, first_batch: int = 0, rank: int = 0, world_size: int = 1):
+                 duration_s: float, first_batch: int = 0, rank: int = 0, world_size: int = 1,
+                 renderer_camera: CameraConfig | None = None):
         super().__init__()
         self.seed, self.first_index, self.windows_per_scene = seed, first_index, windows_per_scene
         self.batch_size, self.spec, self.duration_s = batch_size, spec, duration_s
         self.first_batch, self.rank, self.world_size = first_batch, rank, world_size
+        self.renderer_camera = renderer_camera
         self._train_indices: list[int] = []
         self._scene: Scene | None = None
+        self._renderer: SceneRenderer | None = None
         self._scene_index = -1
 
     def scene_index(self, position: int) -> int:
@@ -297,9 +302,12 @@ class SceneStream(IterableDataset):
         index = self.scene_index(j // self.windows_per_scene)
         if self._scene is None or self._scene_index != index:
             self._scene, self._scene_index = generate_scene(self.seed, index, "train", self.duration_s), index
+            if self.renderer_camera is not None:
+                self._renderer = SceneRenderer(self._scene, self.renderer_camera)
         starts = window_starts(self._scene.num_frames, self.spec, one_per_scene=False)
         start = starts[int(np.random.default_rng([self.seed, j]).integers(len(starts)))]
-        return dict(scene=self._scene, start_frame=start, scene_id=self._scene.scene_id)
+        window = dict(scene=self._scene, start_frame=start, scene_id=self._scene.scene_id)
+        return window | (dict(renderer=self._renderer) if self.renderer_camera is not None else {})
 
     def __iter__(self):
         info = get_worker_info()
@@ -318,7 +326,8 @@ def collate(items: list[dict]):
     if "scene" in first:
         return ClosedLoopBatch(scenes=[it["scene"] for it in items],
                                start_frame=torch.tensor([it["start_frame"] for it in items]),
-                               scene_id=[it["scene_id"] for it in items])
+                               scene_id=[it["scene_id"] for it in items],
+                               renderers=[it["renderer"] for it in items] if "renderer" in first else None)
     if "tokens" in first:
         return InverseDynamicsBatch(frames=torch.stack([it["frames"] for it in items]),
                                     tokens=torch.stack([it["tokens"] for it in items]),
@@ -381,6 +390,10 @@ class DrivingDataModule(pl.LightningDataModule):
             generated as they are drawn, instead of the folder's training split; no training scene repeats, and
             validation and test scenes are never drawn (ours, not the paper's: docs/grpo.md).
         stream_windows_per_scene: rollout windows drawn from each streamed scene (>= 1).
+        stream_renderers: ``train_stream`` only: the stream also builds each new scene's ``SceneRenderer`` for the
+            data's camera, so that with a loader worker (``num_workers >= 1``) the build (about as long as
+            generating the scene) runs on another core; the batches carry them (``ClosedLoopBatch.renderers``) and
+            the embedded world model adopts them, drawing the same frames it would draw with its own.
     """
 
     def __init__(
@@ -411,6 +424,7 @@ class DrivingDataModule(pl.LightningDataModule):
         synthetic_split_fractions: tuple[float, float, float] = (0.8, 0.1, 0.1),
         train_stream: bool = False,
         stream_windows_per_scene: int = 2,
+        stream_renderers: bool = False,
     ):
         super().__init__()
         problems = []
@@ -429,10 +443,14 @@ class DrivingDataModule(pl.LightningDataModule):
         if train_stream and (source != "synthetic" or task != "closed_loop"):
             problems.append(f"train_stream=True needs source='synthetic' and task='closed_loop' (got {source!r}, "
                             f"{task!r}): only the embedded generator can draw new scenes")
+        if stream_renderers and not train_stream:
+            problems.append("stream_renderers=True builds the renderers of the training stream's scenes: it needs "
+                            "train_stream=True")
         if problems:
             raise ValueError("DrivingDataModule: " + "; ".join(problems))
         self.source, self.root, self.task = source, root, task
         self.train_stream, self.stream_windows_per_scene = train_stream, stream_windows_per_scene
+        self.stream_renderers = stream_renderers
         self.batch_size, self.num_workers = batch_size, num_workers
         self.cameras = list(cameras) if cameras else ["front"]
         self.image_height, self.image_width, self.hfov_deg = image_height, image_width, hfov_deg
@@ -497,7 +515,8 @@ class DrivingDataModule(pl.LightningDataModule):
                              self.window_spec(), self.synthetic_duration_s,
                              first_batch=trainer.global_step if trainer is not None else 0,
                              rank=trainer.global_rank if trainer is not None else 0,
-                             world_size=trainer.world_size if trainer is not None else 1)
+                             world_size=trainer.world_size if trainer is not None else 1,
+                             renderer_camera=self.camera_config() if self.stream_renderers else None)
         return DataLoader(stream, batch_size=self.batch_size, num_workers=self.num_workers, collate_fn=collate,
                           persistent_workers=self.num_workers > 0)
 

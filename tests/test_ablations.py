@@ -58,12 +58,13 @@ def test_spread_is_mean_and_range():
     assert ablations.spread([0.5], 3) == "0.500" and ablations.spread([], 1) == "-"
 
 
-def l_geo_record(seed: int, rf: list[float], geo: list[float]) -> dict:
-    """One seed of ``l_geo_run``: 3 s ADE at steps 100 .. 400 per method; the final metrics are the last point."""
+def l_geo_record(seed: int, rf: list[float], geo: list[float], every: int = 100) -> dict:
+    """One seed of ``l_geo_run``: 3 s ADE at steps ``every``, 2 ``every``, ... per method; the final metrics are the
+    last point."""
     def method(curve: list[float]) -> dict:
         return {"val/ade_3s": curve[-1], "val/ade_6s": 2 * curve[-1], "val/fde_6s": 4 * curve[-1], "fit_seconds": 60.0,
-                "val_curve": [[100 * (i + 1), ade, 2 * ade] for i, ade in enumerate(curve)]}
-    return {"kind": "l_geo", "seed": seed, "steps": 400, "command": f"c{seed}",
+                "val_curve": [[every * (i + 1), ade, 2 * ade] for i, ade in enumerate(curve)]}
+    return {"kind": "l_geo", "seed": seed, "steps": every * len(rf), "command": f"c{seed}",
             "metrics": {"RF only (lambda_geo=0)": method(rf), "RF + L_geo (0.001)": method(geo)}}
 
 
@@ -81,6 +82,19 @@ def test_l_geo_table_gives_the_curve_its_flattening_and_the_verdict():
     assert "2 of 3 seeds -> **inconclusive**" in "\n".join(ablations.l_geo_table(records))
     flipped = [l_geo_record(r["seed"], [1.0], [1.1]) for r in records]
     assert "0 of 3 seeds -> **not reproduced**" in "\n".join(ablations.l_geo_table(flipped))
+    assert "1 of 2 seeds -> **inconclusive (2 of 3 seeds)**" in "\n".join(ablations.l_geo_table(records[:2]))
+
+
+def test_l_geo_budgets_side_by_side_say_which_budget_has_flattened():
+    short = [l_geo_record(s, [3.0, 2.0, 1.6, 1.5], [3.0, 2.0, 1.5, 1.6]) for s in range(3)]  # 400 steps
+    # 800 steps: RF only 1.30 -> 1.27 (-2.3 %), L_geo 1.25 -> 1.20 (-4.0 %) over steps 600 -> 800: flat
+    long = [l_geo_record(s, [3.0, 2.0, 1.30, 1.27], [3.0, 2.0, 1.25, 1.20], every=200) for s in range(3)]
+    text = "\n".join(ablations.l_geo_table(long, {400: short, 800: long}))
+    assert "At 800 AVFE steps per run (`--l-geo-steps`" in text
+    # 400 steps: 1.5 / 1.6 - 1 = -6.2 % and 1.6 / 1.5 - 1 = +6.7 %: not flat; L_geo lower in no seed
+    assert "| 400 | 0, 1, 2 | 1.500 (1.500-1.500) | 1.600 (1.600-1.600) | 0 of 3 | not reproduced | -6.2 % / +6.7 % | no |" in text
+    assert "| 800 | 0, 1, 2 | 1.270 (1.270-1.270) | 1.200 (1.200-1.200) | 3 of 3 | reproduced | -2.3 % / -4.0 % | yes |" in text
+    assert "Every budget run" not in "\n".join(ablations.l_geo_table(long, {800: long}))  # one budget: no table
 
 
 def test_oracle_filter_keeps_exactly_the_world_models_faithful_sessions():
@@ -110,6 +124,12 @@ def test_run_config_applies_the_protocol_and_only_the_variants_knob(tmp_path):
     assert ablations.run_id(same[0], []) == ablations.run_id(same[1], [])
     assert ablations.run_id(same[0], []) != ablations.run_id(same[0], ["--model.init_args.lr", "1e-4"])
     assert ablations.run_id(same[0], []) != ablations.run_id(config, [])
+    # the loader's worker count and streamed renderers move work between cores, not numbers: the same run
+    loader = ablations.run_config(base, ablations.ALL_ROLLOUTS, 0, 40, tmp_path / "z", "p", "a")
+    loader["data"]["init_args"] |= {"num_workers": 0, "stream_renderers": False}
+    assert ablations.run_id(loader, []) == ablations.run_id(same[0], [])
+    loader["data"]["init_args"]["batch_size"] = 32
+    assert ablations.run_id(loader, []) != ablations.run_id(same[0], [])
 
 
 def test_report_finds_each_rows_runs_by_identity_not_by_variant_name(tmp_path):
@@ -119,7 +139,7 @@ def test_report_finds_each_rows_runs_by_identity_not_by_variant_name(tmp_path):
     base = yaml.safe_load(base_config.read_text())
     args = argparse.Namespace(results=tmp_path / "results", runs=tmp_path / "runs", doc=tmp_path / "results.md",
                               updates=40, n_episodes=4, l_geo_steps=2000, only=[], base_config=base_config,
-                              planner_checkpoint="p.ckpt", avfe_checkpoint="a.ckpt", fit_overrides=[])
+                              planner_checkpoint="p.ckpt", avfe_checkpoint="a.ckpt", fit_overrides=[], jobs=2)
     args.results.mkdir()
     scenes_row = ablations.ROWS["group_size_scenes"]
     for variant, failed, rows in ((scenes_row.variants[0], "1100", ["group_size_scenes"]),  # G = 2

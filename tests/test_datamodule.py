@@ -199,6 +199,33 @@ def test_scene_stream_draws_new_train_scenes_only_resumes_and_ignores_workers():
     assert _stream_ids(DataLoader(rank1, batch_size=3, collate_fn=driving.collate), 2) == [batches[1], batches[3]]
 
 
+def test_stream_renderers_are_built_in_the_loader_worker_and_draw_what_a_local_one_draws():
+    from roxdrive.world_model import EmbeddedWorldModel
+
+    kw = dict(task="closed_loop", batch_size=4, train_stream=True, stream_windows_per_scene=2, synthetic_scenes=64,
+              synthetic_duration_s=20.0, image_height=32, image_width=64)
+    dm = DrivingDataModule(num_workers=1, stream_renderers=True, **kw)
+    batch = next(iter(dm.train_dataloader()))  # built and pickled in a worker process
+    plain = next(iter(DrivingDataModule(num_workers=0, **kw).train_dataloader()))
+    assert plain.renderers is None and batch.scene_id == plain.scene_id
+    assert torch.equal(batch.start_frame, plain.start_frame)  # the same stream with or without the renderers
+    assert batch.renderers[0] is batch.renderers[1] and batch.renderers[2] is batch.renderers[3]  # one per scene
+    assert all(r.scene is s and r.camera == dm.camera_config() for r, s in zip(batch.renderers, batch.scenes, strict=True))
+    frames = torch.tensor([8, 60, 150, 239])
+    for scene, shipped in zip(batch.scenes[::2], batch.renderers[::2], strict=True):
+        xyyaw = torch.as_tensor(scene.ego_xyyaw()[frames.numpy()])
+        assert torch.equal(shipped.front(xyyaw, frames), SceneRenderer(scene, dm.camera_config()).front(xyyaw, frames))
+    world = EmbeddedWorldModel(camera=dm.camera_config(), renderer_cache=4)
+    world.adopt_renderers(batch.scenes, batch.renderers)
+    assert world.renderer(batch.scenes[2]) is batch.renderers[2]  # the world model draws with the adopted one
+    with pytest.raises(ValueError, match="draws scene"):
+        world.adopt_renderers(batch.scenes[:1], batch.renderers[2:3])
+    with pytest.raises(ValueError, match="give the data the world model's camera"):
+        EmbeddedWorldModel().adopt_renderers(batch.scenes, batch.renderers)  # 64 x 128, the data's 32 x 64
+    with pytest.raises(ValueError, match="needs train_stream=True"):
+        DrivingDataModule(task="closed_loop", stream_renderers=True)
+
+
 def test_scene_stream_needs_the_synthetic_closed_loop_source():
     with pytest.raises(ValueError, match="train_stream=True needs source='synthetic' and task='closed_loop'"):
         DrivingDataModule(task="imitation", train_stream=True)

@@ -344,6 +344,17 @@ def test_fit_in_first_decision_mode_reads_only_the_first_step(world, tmp_path):
     assert all(stats["train/logprob_gap_max"] < 1e-5 for stats in recorder.updates)
 
 
+def test_stream_renderers_need_a_world_model_that_adopts_them(world, tmp_path):
+    class OwnFrames(EmbeddedWorldModel):  # stands for a world model that draws without SceneRenderers
+        adopt_renderers = None
+
+    module = grpo_module(world, world_model=OwnFrames(TINY_CAMERA, chunk_frames=CHUNK))
+    dm = datamodule(world)
+    dm.stream_renderers = True  # as DrivingDataModule(train_stream=True, stream_renderers=True) sets it
+    with pytest.raises(ValueError, match="OwnFrames draws its frames without them: set it false"):
+        trainer(tmp_path, 1).fit(module, dm)
+
+
 def test_hard_scene_queue_with_the_training_stream_is_a_clear_error(world, tmp_path):
     module = grpo_module(world)
     dm = datamodule(world)

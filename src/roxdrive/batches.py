@@ -10,11 +10,14 @@ from __future__ import annotations
 
 import importlib
 from dataclasses import dataclass, fields
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 
 from roxdrive.scenes import Scene
+
+if TYPE_CHECKING:  # batches sit below rendering in the import order: the type only
+    from roxdrive.render import SceneRenderer
 
 #: the DataModule the command-line tools build (``python -m roxdrive.evaluation``, ``python -m roxdrive.vocabulary``),
 #: named by class path as in the stage configs: ``datamodules`` imports ``roxdrive``, never the reverse.
@@ -107,8 +110,11 @@ class ClosedLoopBatch(_Movable):
     scenes      list[Scene] (B): the full logged scene (agents, map, expert future) for the rollout
     start_frame [B] long: the rollout's initial frame (history frames before it are observed)
     scene_id    list[str] (B)
+    renderers   list[SceneRenderer] (B) or None: each scene's renderer, when the loader built them
+                (``DrivingDataModule(stream_renderers=True)``; the embedded world model adopts them)
     """
 
     scenes: list[Scene]
     start_frame: torch.Tensor
     scene_id: list[str]
+    renderers: list[SceneRenderer] | None = None

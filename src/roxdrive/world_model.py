@@ -599,6 +599,27 @@ class EmbeddedWorldModel(SessionWorldModel):
             self._renderers.popitem(last=False)
         return renderer
 
+    def adopt_renderers(self, scenes: list[Scene], renderers: list[SceneRenderer]) -> None:
+        """Cache ``renderers [B]`` of ``scenes [B]`` built elsewhere (the training stream's loader worker,
+        ``DrivingDataModule(stream_renderers=True)``), so that no scene's first sight builds one here; each must be
+        the renderer of its scene for this model's camera, the one ``renderer`` would build."""
+        if len(scenes) != len(renderers):
+            raise ValueError(f"{len(renderers)} renderers for {len(scenes)} scenes")
+        for scene, renderer in zip(scenes, renderers, strict=True):
+            if renderer.scene is not scene:
+                raise ValueError(f"the renderer given for scene {scene.scene_id} draws scene {renderer.scene.scene_id}")
+            if renderer.camera != self.camera:
+                raise ValueError(f"the renderer of scene {scene.scene_id} draws camera {renderer.camera}, this world "
+                                 f"model {self.camera}: give the data the world model's camera")
+            self._renderers.pop(id(scene), None)
+            self._renderers[id(scene)] = renderer.to(self.device)
+        if len({id(scene) for scene in scenes}) > self.renderer_cache:
+            log.warning("%d scenes' renderers adopted, but renderer_cache keeps %d: the first ones are dropped and "
+                           "built again; raise the world model's renderer_cache", len({id(s) for s in scenes}),
+                           self.renderer_cache)
+        while len(self._renderers) > self.renderer_cache:
+            self._renderers.popitem(last=False)
+
     def observe(self, scene: Scene, frames: Tensor) -> Tensor:
         xyyaw = torch.as_tensor(scene.ego_xyyaw()[frames.numpy()])
         return self.renderer(scene).front(xyyaw.to(self.device), frames.to(self.device))[:, None]  # (T, 1, 3, H, W)

@@ -286,6 +286,9 @@ class GRPOModule(pl.LightningModule):
             problems.append("the HardSceneQueue revises logged states of the training split's scenes, but with "
                             "data.init_args.train_stream the training scenes are generated and not stored; drop the "
                             "queue callback or the stream")
+        if getattr(dm, "stream_renderers", False) and not callable(getattr(self.world_model, "adopt_renderers", None)):
+            problems.append(f"data.init_args.stream_renderers builds SceneRenderers for the embedded world model, but "
+                            f"{type(self.world_model).__name__} draws its frames without them: set it false")
         if hp.group_mode in ("tree", "first") and self.policy.num_anchors < hp.group_size:
             problems.append(f"{hp.group_mode} mode enumerates group_size={hp.group_size} distinct candidates of K="
                             f"{self.policy.num_anchors}")
@@ -300,6 +303,11 @@ class GRPOModule(pl.LightningModule):
         self.reference_table: dict[str, Tensor] | None = None  # pi_ref's validation table, measured once
 
     # -------------------------------------------------------------------------------------- training
+    def on_train_batch_start(self, batch: ClosedLoopBatch, batch_idx: int) -> None:
+        """The renderers the loader built for the batch's scenes (``stream_renderers``) go to the world model."""
+        if batch.renderers is not None:
+            self.world_model.adopt_renderers(batch.scenes, batch.renderers)
+
     def training_step(self, batch: ClosedLoopBatch, batch_idx: int) -> None:
         """One RL update (Algorithm 1 lines 5-20)."""
         hp = self.hparams
