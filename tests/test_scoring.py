@@ -478,3 +478,25 @@ def test_contacted_agents_on_the_parked_car_scene():
     # 1 m further back the boxes are 0.5 m apart; beside the car with 2.5 m lateral offset: 0.6 m apart
     assert contacted_agents(scene, np.array([14.5, 0.0, 0.0]), 10, 4.5, 1.9).tolist() == []
     assert contacted_agents(scene, np.array([20.0, 2.5, 0.0]), 10, 4.5, 1.9).tolist() == []
+
+
+def test_scene_scorers_share_one_scorer_per_scene_and_it_keeps_no_state_between_windows():
+    from dataclasses import fields
+
+    from closed_loop_scenes import straight_scene
+
+    from roxdrive.rollout import scene_scorers
+
+    free, car = straight_scene("free"), straight_scene("car", car_x=30.0)
+    scorers = scene_scorers([free, car, free, car], ScorerConfig())
+    assert scorers[0] is scorers[2] and scorers[1] is scorers[3] and scorers[0] is not scorers[1]
+    xyyaw = car.ego_xyyaw()
+
+    def window(start: int) -> tuple:  # the logged path from ``start``: 24 points, drives into the parked car
+        return xyyaw[None, start + 1 : start + 25], np.array([start]), xyyaw[None, start], np.array([5.0])
+
+    scorers[1].score(*window(2))  # a first window through the shared scorer ...
+    shared, fresh = scorers[3].score(*window(40)), SceneScorer(car, ScorerConfig()).score(*window(40))
+    for f in fields(shared):  # ... leaves the second one as a scorer of its own scores it
+        np.testing.assert_array_equal(getattr(shared, f.name), getattr(fresh, f.name))
+    assert bool(shared.is_collision[0])  # the window reaches the car: a real contact compared, not two zeros

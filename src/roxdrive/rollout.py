@@ -218,9 +218,14 @@ def _check_horizon(scenes: list[Scene], start_frames: Tensor, steps: int, chunk:
 # ------------------------------------------------------------------------------------------- engine
 def scene_scorers(scenes: list[Scene], scorer_config: ScorerConfig, timer: Timer | None = None) -> list[SceneScorer]:
     """The ``SceneScorer`` of each scene (its agent boxes and grids; timed as ``scoring``), built once per rollout
-    and shared by every ``drive`` call of it."""
+    and per distinct scene (windows of one scene share it: scoring reads only the scene) and shared by every
+    ``drive`` call of it."""
     with section(timer, "scoring"):
-        return [SceneScorer(scene, scorer_config) for scene in scenes]
+        built: dict[int, SceneScorer] = {}
+        for scene in scenes:
+            if id(scene) not in built:
+                built[id(scene)] = SceneScorer(scene, scorer_config)
+        return [built[id(scene)] for scene in scenes]
 
 
 def drive(planner: nn.Module, world_model: WorldModel, scenes: list[Scene], sessions: Sessions, steps: int,
