@@ -337,14 +337,20 @@ def validation_curve_table(results: list[dict], methods: list[str]) -> list[str]
     return lines
 
 
-def last_quarter_change(result: dict, method: str) -> float | None:
-    """Relative change of ``method``'s 3 s ADE over the last quarter of one run's validation curve (None without one)."""
-    curve = result["metrics"][method].get("val_curve", [])
-    if len(curve) < 2:
+def last_quarter_change(results: list[dict], method: str) -> float | None:
+    """Relative change of ``method``'s mean (over seeds) 3 s ADE over the last quarter of the validation curve:
+    from the validated step nearest 3/4 of the last one to the last one (None without two such steps)."""
+    points = [p for r in results for p in r["metrics"][method].get("val_curve", [])]
+    if not points:
         return None
-    last = curve[-1]
-    quarter = min(curve, key=lambda p: abs(p[0] - 0.75 * last[0]))
-    return last[1] / quarter[1] - 1 if quarter[0] < last[0] else None
+    last = max(p[0] for p in points)
+    quarter = min({p[0] for p in points}, key=lambda step: abs(step - 0.75 * last))
+
+    def mean_at(step: int) -> float:
+        values = [p[1] for p in points if p[0] == step]
+        return sum(values) / len(values)
+
+    return mean_at(last) / mean_at(quarter) - 1 if quarter < last else None
 
 
 def l_geo_verdict(results: list[dict], rf: str, geo: str) -> tuple[int, str]:
@@ -367,8 +373,7 @@ def l_geo_budget_table(by_budget: dict[int, list[dict]]) -> list[str]:
     for steps, results in sorted(by_budget.items()):
         rf, geo = list(results[0]["metrics"])[:2]
         lower, verdict = l_geo_verdict(results, rf, geo)
-        changes = {m: [c for r in results if (c := last_quarter_change(r, m)) is not None] for m in (rf, geo)}
-        mean_change = {m: sum(c) / len(c) for m, c in changes.items() if c}
+        mean_change = {m: c for m in (rf, geo) if (c := last_quarter_change(results, m)) is not None}
         shown = " / ".join(f"{100 * mean_change[m]:+.1f} %" if m in mean_change else "-" for m in (rf, geo))
         flat = ("-" if len(mean_change) < 2 else
                 "yes" if all(abs(c) < FLAT_CHANGE for c in mean_change.values()) else "no")
@@ -386,7 +391,7 @@ def l_geo_table(results: list[dict], by_budget: dict[int, list[dict]] | None = N
              "Paper (Table 1): 3 s ADE -22.4 %, 6 s ADE -25.2 % with L_geo. Validation split of the embedded dataset, "
              "SE(3) composition, seeded sampler.", ""]
     if not results:
-        return lines + ["Not run yet.", ""]
+        return lines + ["Not run yet at `--l-geo-steps`.", "", *(l_geo_budget_table(by_budget) if by_budget else [])]
     keys = (("val/ade_3s", "3 s ADE"), ("val/ade_6s", "6 s ADE"), ("val/fde_6s", "6 s FDE"))
     lines += [f"At {results[0]['steps']} AVFE steps per run (`--l-geo-steps`: this row's own budget, chosen for the "
               "validation curve to flatten, not matched to the GRPO rows' time):", "",
@@ -553,7 +558,8 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=None, help="first N held-out episodes (default: all)")
     parser.add_argument("--planner-checkpoint", default="runs/pretrain/checkpoints/last.ckpt")
     parser.add_argument("--avfe-checkpoint", default="runs/avfe/checkpoints/last.ckpt")
-    parser.add_argument("--l-geo-steps", type=int, default=2000, help="AVFE optimizer steps of each L_geo run")
+    parser.add_argument("--l-geo-steps", type=int, default=6000,
+                        help="AVFE optimizer steps of each L_geo run (docs/results.md sets every budget run side by side)")
     parser.add_argument("--l-geo-args", nargs="*", default=[], help="extra arguments of benchmarks/avfe_ablation.py")
     parser.add_argument("--results", type=Path, default=REPO / "benchmarks/results/ablations")
     parser.add_argument("--runs", type=Path, default=REPO / "runs/ablations")

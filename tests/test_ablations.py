@@ -86,15 +86,17 @@ def test_l_geo_table_gives_the_curve_its_flattening_and_the_verdict():
 
 
 def test_l_geo_budgets_side_by_side_say_which_budget_has_flattened():
-    short = [l_geo_record(s, [3.0, 2.0, 1.6, 1.5], [3.0, 2.0, 1.5, 1.6]) for s in range(3)]  # 400 steps
+    short = [l_geo_record(s, [3.0, 2.0, 1.6, 1.48], [3.0, 2.0, 1.5, 1.6]) for s in range(3)]  # 400 steps
     # 800 steps: RF only 1.30 -> 1.27 (-2.3 %), L_geo 1.25 -> 1.20 (-4.0 %) over steps 600 -> 800: flat
     long = [l_geo_record(s, [3.0, 2.0, 1.30, 1.27], [3.0, 2.0, 1.25, 1.20], every=200) for s in range(3)]
     text = "\n".join(ablations.l_geo_table(long, {400: short, 800: long}))
     assert "At 800 AVFE steps per run (`--l-geo-steps`" in text
-    # 400 steps: 1.5 / 1.6 - 1 = -6.2 % and 1.6 / 1.5 - 1 = +6.7 %: not flat; L_geo lower in no seed
-    assert "| 400 | 0, 1, 2 | 1.500 (1.500-1.500) | 1.600 (1.600-1.600) | 0 of 3 | not reproduced | -6.2 % / +6.7 % | no |" in text
+    # 400 steps: 1.48 / 1.6 - 1 = -7.5 % and 1.6 / 1.5 - 1 = +6.7 %: not flat; L_geo lower in no seed
+    assert "| 400 | 0, 1, 2 | 1.480 (1.480-1.480) | 1.600 (1.600-1.600) | 0 of 3 | not reproduced | -7.5 % / +6.7 % | no |" in text
     assert "| 800 | 0, 1, 2 | 1.270 (1.270-1.270) | 1.200 (1.200-1.200) | 3 of 3 | reproduced | -2.3 % / -4.0 % | yes |" in text
     assert "Every budget run" not in "\n".join(ablations.l_geo_table(long, {800: long}))  # one budget: no table
+    pending = "\n".join(ablations.l_geo_table([], {400: short}))  # --l-geo-steps not run yet: the others still show
+    assert "Not run yet at `--l-geo-steps`" in pending and "| 400 | 0, 1, 2 |" in pending
 
 
 def test_oracle_filter_keeps_exactly_the_world_models_faithful_sessions():
