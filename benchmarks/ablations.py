@@ -328,18 +328,18 @@ def validation_curve_table(results: list[dict], methods: list[str]) -> list[str]
     lines = ["Validation curve, 3 s ADE (m), mean over seeds:", "",
              "| step | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
     lines += [f"| {step} | " + " | ".join(spread(at[m][step], 3) for m in methods) + " |" for step in steps]
-    last, quarter = steps[-1], min(steps, key=lambda s: abs(s - 0.75 * steps[-1]))
-    if quarter < last:
-        change = {m: sum(at[m][last]) / len(at[m][last]) / (sum(at[m][quarter]) / len(at[m][quarter])) - 1
-                  for m in methods if at[m][last] and at[m][quarter]}
+    change = {m: found for m in methods if (found := last_quarter_change(results, m)) is not None}
+    if change:
+        quarter, last, _ = next(iter(change.values()))
         lines += ["", f"Change of the mean 3 s ADE from step {quarter} to step {last}: "
-                  + ", ".join(f"{m} {100 * c:+.1f} %" for m, c in change.items()) + "."]
+                  + ", ".join(f"{m} {100 * c:+.1f} %" for m, (_, _, c) in change.items()) + "."]
     return lines
 
 
-def last_quarter_change(results: list[dict], method: str) -> float | None:
-    """Relative change of ``method``'s mean (over seeds) 3 s ADE over the last quarter of the validation curve:
-    from the validated step nearest 3/4 of the last one to the last one (None without two such steps)."""
+def last_quarter_change(results: list[dict], method: str) -> tuple[int, int, float] | None:
+    """``(quarter step, last step, relative change)`` of ``method``'s mean (over seeds) 3 s ADE over the last
+    quarter of the validation curve: from the validated step nearest 3/4 of the last one to the last one (None
+    without two such steps)."""
     points = [p for r in results for p in r["metrics"][method].get("val_curve", [])]
     if not points:
         return None
@@ -350,7 +350,7 @@ def last_quarter_change(results: list[dict], method: str) -> float | None:
         values = [p[1] for p in points if p[0] == step]
         return sum(values) / len(values)
 
-    return mean_at(last) / mean_at(quarter) - 1 if quarter < last else None
+    return (quarter, last, mean_at(last) / mean_at(quarter) - 1) if quarter < last else None
 
 
 def l_geo_verdict(results: list[dict], rf: str, geo: str) -> tuple[int, str]:
@@ -373,7 +373,7 @@ def l_geo_budget_table(by_budget: dict[int, list[dict]]) -> list[str]:
     for steps, results in sorted(by_budget.items()):
         rf, geo = list(results[0]["metrics"])[:2]
         lower, verdict = l_geo_verdict(results, rf, geo)
-        mean_change = {m: c for m in (rf, geo) if (c := last_quarter_change(results, m)) is not None}
+        mean_change = {m: found[2] for m in (rf, geo) if (found := last_quarter_change(results, m)) is not None}
         shown = " / ".join(f"{100 * mean_change[m]:+.1f} %" if m in mean_change else "-" for m in (rf, geo))
         flat = ("-" if len(mean_change) < 2 else
                 "yes" if all(abs(c) < FLAT_CHANGE for c in mean_change.values()) else "no")

@@ -595,9 +595,13 @@ class EmbeddedWorldModel(SessionWorldModel):
         if renderer is None or renderer.scene is not scene:
             renderer = SceneRenderer(scene, self.camera).to(self.device)
         self._renderers[key] = renderer
+        self._evict()
+        return renderer
+
+    def _evict(self) -> None:
+        """Drop the least recently used renderers beyond ``renderer_cache``."""
         while len(self._renderers) > self.renderer_cache:
             self._renderers.popitem(last=False)
-        return renderer
 
     def adopt_renderers(self, scenes: list[Scene], renderers: list[SceneRenderer]) -> None:
         """Cache ``renderers [B]`` of ``scenes [B]`` built elsewhere (the training stream's loader worker,
@@ -613,12 +617,11 @@ class EmbeddedWorldModel(SessionWorldModel):
                                  f"model {self.camera}: give the data the world model's camera")
             self._renderers.pop(id(scene), None)
             self._renderers[id(scene)] = renderer.to(self.device)
-        if len({id(scene) for scene in scenes}) > self.renderer_cache:
+        distinct = len({id(scene) for scene in scenes})
+        if distinct > self.renderer_cache:
             log.warning("%d scenes' renderers adopted, but renderer_cache keeps %d: the first ones are dropped and "
-                           "built again; raise the world model's renderer_cache", len({id(s) for s in scenes}),
-                           self.renderer_cache)
-        while len(self._renderers) > self.renderer_cache:
-            self._renderers.popitem(last=False)
+                        "built again; raise the world model's renderer_cache", distinct, self.renderer_cache)
+        self._evict()
 
     def observe(self, scene: Scene, frames: Tensor) -> Tensor:
         xyyaw = torch.as_tensor(scene.ego_xyyaw()[frames.numpy()])
