@@ -166,6 +166,7 @@ def run_config(base: dict, variant: Variant, seed: int, updates: int, run_dir: P
     for callback in callbacks:
         if callback["class_path"] == "callbacks.AVFEFilter":
             callback["init_args"]["checkpoint"] = avfe
+            model["world_model"]["init_args"]["observed_history"] = None  # the filter reads every frame
     config["trainer"]["callbacks"] = callbacks + [
         {"class_path": "lightning.pytorch.callbacks.ModelCheckpoint",
          "init_args": {"dirpath": str(run_dir / "checkpoints"), "save_last": True, "enable_version_counter": False,
@@ -179,17 +180,21 @@ def run_config(base: dict, variant: Variant, seed: int, updates: int, run_dir: P
 #: loader knobs that change where the work runs, not one number of a run (the stream is the same for any worker
 #: count and the streamed renderers draw the frames the world model would draw: tests/test_datamodule.py).
 THROUGHPUT_ONLY = ("num_workers", "stream_renderers")
+#: world-model knobs that change which frames are drawn, not the frames the planner sees (tests/test_world_model.py).
+THROUGHPUT_ONLY_WORLD_MODEL = ("observed_history",)
 
 
 def run_id(config: dict, fit_overrides: list[str]) -> str:
     """A run's identity: the same ``train.py fit`` config (its run folder, logger and ``THROUGHPUT_ONLY`` loader
-    knobs left out) and overrides are the same run, whichever row or variant name asks for it (G = 8 at 8 scenes is
+    and ``THROUGHPUT_ONLY_WORLD_MODEL`` knobs left out) and overrides are the same run, whichever row or variant name asks for it (G = 8 at 8 scenes is
     the base config's "all rollouts")."""
     config = copy.deepcopy(config)
     config["trainer"]["callbacks"][-1]["init_args"]["dirpath"] = None
     config["trainer"]["logger"] = None
     for knob in THROUGHPUT_ONLY:
         config["data"]["init_args"].pop(knob, None)
+    for knob in THROUGHPUT_ONLY_WORLD_MODEL:
+        config["model"]["init_args"]["world_model"].get("init_args", {}).pop(knob, None)
     key = json.dumps({"config": config, "overrides": fit_overrides}, sort_keys=True)
     return hashlib.sha1(key.encode()).hexdigest()[:12]
 

@@ -76,6 +76,11 @@ class AVFEFilter(pl.Callback):
         if not hasattr(pl_module, "avfe_filter"):
             raise ValueError(f"AVFEFilter is a callback of the GRPO stage; {type(pl_module).__name__} has no "
                              "avfe_filter to attach to")
+        observed = getattr(getattr(pl_module, "world_model", None), "observed_history", None)
+        if observed is not None:
+            raise ValueError(f"AVFEFilter reads the rollouts' front video, but the GRPO world model is built with "
+                             f"observed_history={observed}, which draws only the planner's frames and keeps no "
+                             "video: remove observed_history from the world model's init_args")
         self.generator = torch.Generator().manual_seed(self.seed + trainer.global_rank)
         if self.estimator is None:
             self.avfe = AVFE.from_checkpoint(self.checkpoint)
@@ -99,6 +104,10 @@ class AVFEFilter(pl.Callback):
         A rollout is judged on its frames up to its first terminal point (``judged_frames``): the rest of a
         terminal chunk shows the ego driving through what it hit, which no world model renders faithfully.
         """
+        if record.video.shape[2] != record.video_valid.shape[2]:
+            raise ValueError(f"the rollout's front video has {record.video.shape[2]} frames, its rollout "
+                             f"{record.video_valid.shape[2]}: the world model kept no front video (observed_history), "
+                             "and the AVFE filter reads it")
         frames = judged_frames(record.video_valid.sum(-1) - 1, record.is_terminal & record.is_valid,
                                record.terminal_index, record.chunk_frames)
         return self.faithful_mask(record.video, record.commanded_from_start(), frames, record.consumed_generated,

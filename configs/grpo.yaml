@@ -28,7 +28,8 @@ model:
     planner_checkpoint: runs/pretrain/checkpoints/last.ckpt
     world_model:
       class_path: roxdrive.world_model.EmbeddedWorldModel
-      init_args: {chunk_frames: 12, unfaithful_prob: 0.0}
+      init_args: {chunk_frames: 12, unfaithful_prob: 0.0,
+                  observed_history: [3, 4]}  # draws only the planner's frames (3 of 12): no AVFE filter reads the rest
     group_mode: first
     group_size: 8
     temperature: 0.5

@@ -113,7 +113,9 @@ def test_run_config_applies_the_protocol_and_only_the_variants_knob(tmp_path):
     row = ablations.ROWS["filter"]
     config = ablations.run_config(base, row.variants[1], 2, 40, tmp_path / "run", "p.ckpt", "a.ckpt")
     model = config["model"]["init_args"]
-    assert model["world_model"]["init_args"] == {"chunk_frames": 12, "unfaithful_prob": 0.3, "seed": 2}
+    # the AVFE filter reads every frame: its runs draw them all (observed_history None)
+    assert model["world_model"]["init_args"] == {"chunk_frames": 12, "unfaithful_prob": 0.3, "seed": 2,
+                                                 "observed_history": None}
     assert model["planner_checkpoint"] == "p.ckpt" and model["seed"] == 2 and config["seed_everything"] == 2
     assert config["trainer"]["max_steps"] == 40 and config["trainer"]["limit_val_batches"] == 0
     first, last = config["trainer"]["callbacks"]
@@ -129,6 +131,10 @@ def test_run_config_applies_the_protocol_and_only_the_variants_knob(tmp_path):
     # the loader's worker count and streamed renderers move work between cores, not numbers: the same run
     loader = ablations.run_config(base, ablations.ALL_ROLLOUTS, 0, 40, tmp_path / "z", "p", "a")
     loader["data"]["init_args"] |= {"num_workers": 0, "stream_renderers": False}
+    assert ablations.run_id(loader, []) == ablations.run_id(same[0], [])
+    # so do the world model's drawn frames: the planner sees the same ones
+    assert same[0]["model"]["init_args"]["world_model"]["init_args"]["observed_history"] == [3, 4]
+    loader["model"]["init_args"]["world_model"]["init_args"]["observed_history"] = None
     assert ablations.run_id(loader, []) == ablations.run_id(same[0], [])
     loader["data"]["init_args"]["batch_size"] = 32
     assert ablations.run_id(loader, []) != ablations.run_id(same[0], [])

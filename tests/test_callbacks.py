@@ -12,6 +12,7 @@ from roxdrive.avfe import AVFE, InverseDynamicsVelocityField
 from roxdrive.faithfulness import avfe_eligible, faithfulness_score, judged_frames
 from roxdrive.grpo import is_hard_scene, rank_entries, rollout_progress
 from roxdrive.scenes import write_index, write_scene
+from roxdrive.world_model import EmbeddedWorldModel
 
 IDENTITY_TOKEN = [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0]
 
@@ -241,3 +242,6 @@ def test_callbacks_attach_to_the_grpo_module_and_refuse_other_modules():
         avfe_filter.setup(trainer, pl.LightningModule(), "fit")
     with pytest.raises(ValueError, match="callback of the GRPO stage"):
         queue.setup(trainer, pl.LightningModule(), "fit")
+    host.world_model = EmbeddedWorldModel(observed_history=(3, 4))  # draws the planner's frames only, no video
+    with pytest.raises(ValueError, match="observed_history"):
+        avfe_filter.setup(trainer, host, "fit")

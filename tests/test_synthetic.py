@@ -199,3 +199,52 @@ def test_bad_input_is_named():
     with pytest.raises(ValueError, match="scene_id"):
         syn.is_hard("scene-0001")
     assert syn.is_hard("synth-s0-00012-narrow-hard") and not syn.is_hard("synth-s0-00012-narrow-easy")
+
+
+def python_idm(path, s_init, v_init, v_des, length, p, obstacles, dt):
+    """The IDM time loop in plain Python floats (the implementation ``syn._idm_kernel`` replaced)."""
+    half = length / 2
+    ahead = [(o.rear.tolist(), o.speed.tolist(), o.active.tolist()) for o in obstacles if o.rear[0] > s_init + half]
+    env, step, last = path.v_env.tolist(), path.step, len(path.v_env) - 1
+    s, v, s_out, v_out = s_init, v_init, [s_init], [v_init]
+    root = 2 * math.sqrt(p.a * p.b)
+    for t in range(len(v_des) - 1):
+        front = s + half
+        gap, v_lead = math.inf, 0.0
+        for rear, speed, active in ahead:
+            if active[t] and rear[t] > front - 3.0 and rear[t] - front < gap:
+                gap, v_lead = rear[t] - front, speed[t]
+        v_free = max(min(v_des[t], env[min(max(int(s / step), 0), last)]), 0.01)
+        acc = p.a * (1.0 - (v / v_free) ** 4)
+        if gap < math.inf:
+            acc -= p.a * ((p.s0 + max(0.0, v * p.th + v * (v - v_lead) / root)) / max(gap, 0.05)) ** 2
+        v_new = max(v + min(max(acc, -p.b_max), p.a) * dt, 0.0)
+        s += 0.5 * (v + v_new) * dt
+        v = v_new
+        s_out.append(s)
+        v_out.append(v)
+    return np.array(s_out), np.array(v_out)
+
+
+def test_compiled_idm_equals_the_python_loop_bit_for_bit():
+    """Random drivers behind random leaders (stopping, appearing, crossing), on a curved path with a speed
+    envelope: the compiled ``_idm_drive`` gives the plain Python loop's arc lengths and speeds exactly."""
+    rng = np.random.default_rng(3)
+    xs = np.linspace(0.0, 300.0, 61)
+    path = syn._Path(np.stack([xs, 8.0 * np.sin(xs / 40.0)], axis=1))
+    T, dt = 240, 1 / RATE
+    braked = 0
+    for _ in range(40):
+        p = syn._IDM(a=rng.uniform(1, 2.5), b=rng.uniform(1.5, 3), th=rng.uniform(0.8, 2), s0=rng.uniform(1, 3),
+                     b_max=rng.uniform(4, 8))
+        obstacles = []
+        for _ in range(rng.integers(0, 4)):
+            rear = rng.uniform(10, 120) + np.cumsum(np.maximum(rng.normal(4, 6, T), 0.0)) * dt
+            obstacles.append(syn._Obstacle(rear=rear, speed=np.gradient(rear) / dt, active=rng.random(T) < 0.9))
+        v_des = np.clip(rng.uniform(5, 14) + np.cumsum(rng.normal(0, 0.3, T)), 0.0, 20.0)
+        args = (path, float(rng.uniform(0, 20)), float(rng.uniform(0, 12)), v_des, 4.5, p, obstacles, dt)
+        s, v = syn._idm_drive(*args)
+        s_ref, v_ref = python_idm(*args)
+        assert s.tobytes() == s_ref.tobytes() and v.tobytes() == v_ref.tobytes()
+        braked += bool((np.diff(v) < -2.0 * dt).any())
+    assert braked >= 10  # leaders made many drivers brake: the gap term was exercised

@@ -14,12 +14,15 @@ from roxdrive.render import SceneRenderer
 from roxdrive.world_model import (
     ERROR_KINDS,
     FAITHFUL,
+    HISTORY_DRAWN,
     EmbeddedWorldModel,
     WorldModel,
     compose_se2_steps,
     distort_trajectory,
     log_speed_accel,
     observation,
+    observed_chunk_frames,
+    observed_context_frames,
     observes_generated,
     resample_poses,
 )
@@ -335,3 +338,51 @@ def test_front_video_appends_in_place_and_never_changes_earlier_sessions(scene):
     assert torch.equal(c.front_video[:, : a.front_video.shape[1]], a.front_video)
     assert not torch.equal(c.front_video, a2.front_video) and not torch.equal(b2.front_video[:, -CHUNK:], a2.front_video[:, -CHUNK:])
     assert b2.front_video.shape[1] == 1 + 2 * CHUNK and torch.equal(b2.front_video[:, :1], root.front_video)
+
+
+@pytest.mark.parametrize("chunk, history, stride", [(12, 3, 4), (6, 3, 4), (4, 3, 4), (3, 3, 4), (12, 1, 1), (5, 2, 3)])
+def test_observed_frames_are_the_frames_later_observations_read(chunk, history, stride):
+    """Brute force on a timeline: decisions at the start t = 0 and every chunk end t = k * chunk read frames
+    t - j * stride; a chunk position is observed iff some decision reads it (in every chunk after the first few),
+    a logged context position (t = q - (T_ctx - 1) <= 0) iff some decision reads it."""
+    read = {k * chunk - j * stride for k in range(0, 40) for j in range(history)}
+    for k in range(5, 10):  # chunk k holds frames k * chunk + 1 ... (k + 1) * chunk
+        expect = [k * chunk + 1 + p in read for p in range(chunk)]
+        assert observed_chunk_frames(chunk, history, stride).tolist() == expect
+    context = (history - 1) * stride + 1 + 2
+    expect = [q - (context - 1) in read for q in range(context)]
+    assert observed_context_frames(context, chunk, history, stride).tolist() == expect
+
+
+def test_observed_history_draws_only_the_observed_frames_and_the_same_ones(scene):
+    """``observed_history``: the frames an observation reads equal those of the model that draws every frame
+    (unfaithful sessions of every kind included), the history marks which frames were drawn, no video is kept."""
+    other = straight_scene("other", car_x=12.0)
+    full, lean = (model(unfaithful_prob=0.7, seed=11, observed_history=o) for o in (None, (2, 3)))
+    a = full.reset([scene, other], torch.tensor([10, 14]), group_size=6)
+    b = lean.reset([scene, other], torch.tensor([10, 14]), group_size=6)
+    assert torch.equal(a.state["error_kind"], b.state["error_kind"]) and b.front_video.shape[1] == 0
+    context = observed_context_frames(9, CHUNK, 2, 3)
+    assert context.nonzero().flatten().tolist() == [5, 8]  # now and 3 back; later decisions read generated frames
+    assert torch.equal(b.state[HISTORY_DRAWN], context.expand(12, -1))
+    assert torch.equal(b.history[:, context], a.history[:, context])
+    drawn = observed_chunk_frames(CHUNK, 2, 3)
+    assert drawn.tolist() == [False, False, True, False, False, True]
+    actions = torch.cat([curve_action(6), straight_action(6)])
+    for _ in range(3):
+        ra, rb = full.step(a, actions), lean.step(b, actions)
+        assert torch.equal(rb.frames[:, drawn], ra.frames[:, drawn])
+        a, b = ra.sessions, rb.sessions
+        assert torch.equal(observation(b, 2, 3).frames, observation(a, 2, 3).frames)
+        assert torch.equal(b.state[HISTORY_DRAWN][:, -CHUNK:], drawn.expand(12, -1))
+        assert torch.equal(b.executed, a.executed) and b.front_video.shape[1] == 0
+    with pytest.raises(ValueError, match="did not draw"):
+        observation(b, 3, 2)
+    assert a.front_video.shape[1] == 1 + 3 * CHUNK
+
+
+def test_observed_history_bad_values_are_clear_errors():
+    with pytest.raises(ValueError, match="observed_history"):
+        model(observed_history=(4, 4))  # needs 13 context frames, the default keeps 9
+    with pytest.raises(ValueError, match="observed_history"):
+        model(observed_history=(0, 4))

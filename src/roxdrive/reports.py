@@ -219,6 +219,9 @@ def world_model_video(world_model: WorldModel, scenes: list[Scene], start_frames
         sessions = result.sessions
     if sessions.is_session_failed.any():
         raise RuntimeError(f"world-model sessions failed: {[r for r in sessions.failure_reason if r]}")
+    if sessions.front_video.shape[1] != 1 + frames:
+        raise ValueError(f"the world model kept {sessions.front_video.shape[1]} front-video frames of {1 + frames}: "
+                         "build it without observed_history (the action-following tables read every frame)")
     commanded = global_to_ego_xyyaw(sessions.executed, sessions.start_xyyaw)
     faithful = sessions.state.get("is_faithful", torch.ones(len(sessions), dtype=torch.bool))
     return sessions.front_video, commanded, faithful
@@ -328,10 +331,11 @@ def config_episodes(path: str | Path) -> tuple[object, list[Scene], Tensor, int,
 
 
 def embedded_world_model(dm, chunk: int, unfaithful_prob: float = 0.0, seed: int = 0) -> EmbeddedWorldModel:
-    """The embedded world model of a closed-loop evaluation on ``dm``'s camera, rate and history window."""
+    """The embedded world model of a closed-loop evaluation on ``dm``'s camera, rate and history window, drawing only
+    the frames the planner observes (``observed_history``: closed-loop metrics read no video)."""
     return EmbeddedWorldModel(dm.camera_config(), chunk_frames=chunk, unfaithful_prob=unfaithful_prob,
                               frame_rate=dm.frame_rate, context_frames=(dm.history_frames - 1) * dm.history_stride + 1,
-                              seed=seed)
+                              seed=seed, observed_history=(dm.history_frames, dm.history_stride))
 
 
 def _headroom_main(args: argparse.Namespace) -> None:

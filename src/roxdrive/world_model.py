@@ -137,7 +137,8 @@ class Sessions:
 class StepResult:
     """What one ``WorldModel.step`` returns.
 
-    frames    [S, chunk, C, 3, H, W] float32 of the next chunk (zeros where ``is_valid`` is False)
+    frames    [S, chunk, C, 3, H, W] float32 of the next chunk (zeros where ``is_valid`` is False; with
+              ``observed_history`` the frames outside the model's ``draw_mask`` are not drawn and unspecified)
     executed  [S, chunk, 3] float64 global ego poses executed in this chunk (NaN where ``is_valid`` is False)
     is_valid  [S] bool, the session was live and its chunk was generated
     sessions  the updated sessions (ego pose, speed, frame, history, front video, failures)
@@ -186,6 +187,11 @@ def observation(sessions: Sessions, history_frames: int = 3, history_stride: int
     acceleration [S], command [S] (the log's command at the current frame), scene_id (S).
     """
     idx = history_indices(sessions.history.shape[1], history_frames, history_stride)
+    drawn = sessions.state.get(HISTORY_DRAWN)
+    if drawn is not None and not bool(drawn[:, idx].all()):
+        raise ValueError(f"an observation of history_frames={history_frames}, history_stride={history_stride} reads "
+                         "history frames the world model did not draw: build it with observed_history="
+                         f"({history_frames}, {history_stride}) (the planner's), or None to draw every frame")
     return Observation(frames=sessions.history[:, idx], speed=sessions.speed.clone(),
                        acceleration=sessions.acceleration.clone(), command=sessions.command(),
                        scene_id=sessions.scene_id)
@@ -291,6 +297,36 @@ VIDEO_ROOM_STEPS = 4
 #: only at its end; a second step from the same sessions (or from older ones) copies into a new buffer instead,
 #: so no existing ``Sessions`` ever sees its video change.
 VIDEO_CLAIMED = "front_video_claimed"
+#: ``Sessions.state`` entry ``[S, T_ctx]`` bool of a world model built with ``observed_history``: which history
+#: frames were drawn (``observation`` refuses to read the others, which are zeros).
+HISTORY_DRAWN = "history_drawn"
+
+
+def _read_later(back_of: Tensor, chunk_frames: int, history_frames: int, history_stride: int) -> Tensor:
+    """``[n]`` bool: a frame ``back_of [n]`` frames before a decision step is read by an observation of
+    ``history_frames`` frames every ``history_stride`` at that step or at one a whole number of chunks later."""
+    if chunk_frames < 1 or history_frames < 1 or history_stride < 1:
+        raise ValueError(f"chunk_frames, history_frames and history_stride must be >= 1, got {chunk_frames}, "
+                         f"{history_frames}, {history_stride}")
+    back = torch.arange(history_frames) * history_stride  # (h,) frames before a decision step it reads
+    return ((back[None] >= back_of[:, None]) & ((back[None] - back_of[:, None]) % chunk_frames == 0)).any(dim=1)
+
+
+def observed_chunk_frames(chunk_frames: int, history_frames: int, history_stride: int) -> Tensor:
+    """``[chunk_frames]`` bool: the frames of a chunk that an observation of ``history_frames`` frames every
+    ``history_stride`` (``observation``) reads at a later decision step (the decision steps fall on chunk ends):
+    frame p is read iff ``chunk_frames - 1 - p + m * chunk_frames = j * history_stride`` for some m >= 0 and
+    0 <= j < history_frames."""
+    return _read_later(chunk_frames - 1 - torch.arange(chunk_frames), chunk_frames, history_frames, history_stride)
+
+
+def observed_context_frames(context_frames: int, chunk_frames: int, history_frames: int, history_stride: int
+                            ) -> Tensor:
+    """``[context_frames]`` bool: the logged history frames at ``reset`` (last = the start) that such observations
+    read, at the start or after whole chunks: position q is read iff ``context_frames - 1 - q + m * chunk_frames =
+    j * history_stride`` for some m >= 0 and 0 <= j < history_frames."""
+    return _read_later(context_frames - 1 - torch.arange(context_frames), chunk_frames, history_frames,
+                       history_stride)
 
 
 def _video_buffer(video: Tensor, capacity: int) -> Tensor:
@@ -342,10 +378,17 @@ class SessionWorldModel:
         cameras: camera names of the frames.
         context_frames: history frames kept per session (at least what the planner's history window needs:
             (history_frames - 1) * history_stride + 1).
+        observed_history: None (default) draws every frame and keeps the front video (the AVFE reads it). A
+            planner's ``(history_frames, history_stride)`` draws only the frames its observations read
+            (``observed_chunk_frames``: 3 of 12 for 12-frame chunks and (3, 4); ``observed_context_frames`` of
+            the logged history at reset), for rollouts whose frames nobody else reads (no AVFE filter):
+            ``generate`` is told which (``draw_mask``), the other frames are not drawn (unspecified in
+            ``StepResult.frames``), ``observation`` refuses to read them (``Sessions.state[HISTORY_DRAWN]``) and
+            ``front_video`` stays empty ``[S, 0, 3, H, W]``.
     """
 
     def __init__(self, frame_rate: float = 12.0, chunk_frames: int = 12, cameras: Sequence[str] = ("front",),
-                 context_frames: int = 9):
+                 context_frames: int = 9, observed_history: tuple[int, int] | None = None):
         problems = []
         if not frame_rate > 0:
             problems.append(f"frame_rate={frame_rate}: must be > 0")
@@ -355,8 +398,21 @@ class SessionWorldModel:
             problems.append("cameras: name at least one camera")
         if context_frames < 1:
             problems.append(f"context_frames={context_frames}: must be >= 1")
+        if observed_history is not None:
+            h, stride = observed_history
+            if h < 1 or stride < 1 or (h - 1) * stride + 1 > context_frames:
+                problems.append(f"observed_history={tuple(observed_history)}: need history_frames, history_stride "
+                                f">= 1 and (history_frames - 1) * history_stride + 1 <= context_frames={context_frames}")
         if problems:
             raise ValueError(f"{type(self).__name__}: " + "; ".join(problems))
+        self.observed_history = None if observed_history is None else (int(observed_history[0]),
+                                                                       int(observed_history[1]))
+        #: ``[chunk_frames]`` bool, the frames of a chunk ``generate`` must draw, and ``[context_frames]`` bool,
+        #: the logged frames ``reset`` observes (all of them without ``observed_history``).
+        self.draw_mask = (torch.ones(chunk_frames, dtype=torch.bool) if observed_history is None
+                          else observed_chunk_frames(chunk_frames, *self.observed_history))
+        self.context_mask = (torch.ones(context_frames, dtype=torch.bool) if observed_history is None
+                             else observed_context_frames(context_frames, chunk_frames, *self.observed_history))
         self.frame_rate = float(frame_rate)
         self.chunk_frames = int(chunk_frames)
         self.cameras = list(cameras)
@@ -376,7 +432,8 @@ class SessionWorldModel:
         """Frames ``[len(index), chunk, C, 3, H, W]`` of the next chunk for sessions ``index`` (of any scenes).
 
         ``commanded [len(index), chunk, 3]`` global ego poses to execute; ``frames [len(index), chunk]`` long,
-        their scene frames (clamped to the scene's last frame).
+        their scene frames (clamped to the scene's last frame). Only the chunk frames in ``self.draw_mask`` are
+        read (all without ``observed_history``): a model may leave the others unset (``torch.empty``).
         """
         raise NotImplementedError
 
@@ -399,8 +456,13 @@ class SessionWorldModel:
         history, recent, speed, accel = [], [], [], []
         for scene, t in zip(scenes, start_frames.tolist(), strict=True):
             xyyaw = scene.ego_xyyaw()
-            ctx = np.clip(np.arange(t - self.context_frames + 1, t + 1), 0, None)
-            history.append(self.observe(scene, torch.as_tensor(ctx)))
+            ctx = torch.as_tensor(np.clip(np.arange(t - self.context_frames + 1, t + 1), 0, None))
+            if self.observed_history is None:
+                history.append(self.observe(scene, ctx))
+            else:  # only the frames observations read; the others stay zero (HISTORY_DRAWN)
+                seen = self.observe(scene, ctx[self.context_mask])
+                history.append(seen.new_zeros(self.context_frames, *seen.shape[1:]))
+                history[-1][self.context_mask.to(seen.device)] = seen
             recent.append(torch.as_tensor(xyyaw[np.clip([t - 2, t - 1, t], 0, None)]))
             v, a = ego_speed_accel(xyyaw, t, scene.frame_rate)
             speed.append(v)
@@ -416,21 +478,26 @@ class SessionWorldModel:
             recent_xyyaw=recent, speed=rep(torch.tensor(speed, dtype=torch.float32)),
             acceleration=rep(torch.tensor(accel, dtype=torch.float32)), history=history,
             history_is_generated=torch.zeros(S, self.context_frames, dtype=torch.bool, device=device),
-            front_video=_video_buffer(history[:, -1:, self.front_camera], 1 + VIDEO_ROOM_STEPS * self.chunk_frames),
+            front_video=(_video_buffer(history[:, -1:, self.front_camera], 1 + VIDEO_ROOM_STEPS * self.chunk_frames)
+                         if self.observed_history is None else history[:, :0, self.front_camera]),
             executed=torch.zeros(S, 0, 3, dtype=torch.float64, device=device),
             steps_taken=torch.zeros(S, dtype=torch.long, device=device),
             is_active=torch.ones(S, dtype=torch.bool, device=device),
             is_session_failed=torch.zeros(S, dtype=torch.bool, device=device), failure_reason=[None] * S,
             consumed_generated=torch.zeros(S, dtype=torch.bool, device=device))
         sessions.state = {name: value.to(device) for name, value in self.init_state(sessions).items()}
-        sessions.state[VIDEO_CLAIMED] = _claim(sessions.front_video)
+        if self.observed_history is None:
+            sessions.state[VIDEO_CLAIMED] = _claim(sessions.front_video)
+        else:
+            sessions.state[HISTORY_DRAWN] = self.context_mask.to(device).expand(S, -1).clone()
         return sessions
 
     def _check_frames(self, out: Tensor, n: int, like: Tensor) -> str | None:
         want = (n, self.chunk_frames, len(self.cameras), *like.shape[-3:])
         if not isinstance(out, Tensor) or tuple(out.shape) != want:
             return f"generated frames have shape {tuple(getattr(out, 'shape', ()))}, expected {want}"
-        if not torch.isfinite(out.sum()) and not torch.isfinite(out).all():  # one reduction when all is well
+        drawn = out if self.observed_history is None else out[:, self.draw_mask.to(out.device)]
+        if not torch.isfinite(drawn.sum()) and not torch.isfinite(drawn).all():  # one reduction when all is well
             return "generated frames contain NaN or inf"
         return None
 
@@ -517,13 +584,20 @@ class SessionWorldModel:
             history = torch.where(mask, history, sessions.history)
         is_generated = torch.cat([sessions.history_is_generated, torch.ones_like(out[:, :, 0, 0, 0, 0], dtype=torch.bool)],
                                  dim=1)[:, -self.context_frames:]
+        state = sessions.state
+        if self.observed_history is None:
+            video = _append_video(sessions.front_video, state, out[:, :, self.front_camera])
+        else:  # no video; the history's drawn frames move on with it (a new dict: older sessions keep theirs)
+            video, drawn = sessions.front_video, state[HISTORY_DRAWN]
+            grown = torch.cat([drawn, self.draw_mask.to(drawn.device).expand(len(drawn), -1)], dim=1)
+            state = {**state, HISTORY_DRAWN: torch.where(ok[:, None], grown[:, -self.context_frames:], drawn)}
         return replace(
             sessions, frame=sessions.frame + self.chunk_frames * ok, ego_xyyaw=recent[:, 2].clone(),
             recent_xyyaw=recent, speed=speed, acceleration=accel, history=history,
             history_is_generated=torch.where(ok[:, None], is_generated, sessions.history_is_generated),
-            front_video=_append_video(sessions.front_video, sessions.state, out[:, :, self.front_camera]),
+            front_video=video,
             executed=torch.cat([sessions.executed, torch.where(keep, commanded, torch.nan)], dim=1),
-            steps_taken=sessions.steps_taken + ok, is_session_failed=failed, failure_reason=reasons)
+            steps_taken=sessions.steps_taken + ok, is_session_failed=failed, failure_reason=reasons, state=state)
 
 
 # ---------------------------------------------------------------------------------- embedded model
@@ -553,6 +627,9 @@ class EmbeddedWorldModel(SessionWorldModel):
         lag_frames: (low, high) frames the pictures lag behind the commanded motion (inclusive).
         freeze_after_frames: (low, high) frame after the start at which the pictures freeze (inclusive).
         frame_rate: Hz (the data rate); context_frames: history frames kept (see ``SessionWorldModel``).
+        observed_history: None draws every frame; the planner's ``(history_frames, history_stride)`` draws only
+            the frames its observations read and keeps no front video (see ``SessionWorldModel``; the observed
+            frames are the same either way).
         seed: seed of the error draws.
         renderer_cache: scenes whose renderers are kept.
         device: where the renderers, the sessions and every tensor of ``reset`` / ``step`` live (default "cpu";
@@ -564,8 +641,9 @@ class EmbeddedWorldModel(SessionWorldModel):
                  speed_scale_range: tuple[float, float] = (0.4, 0.7),
                  lateral_drift_m_per_s: tuple[float, float] = (0.6, 1.2), lag_frames: tuple[int, int] = (6, 12),
                  freeze_after_frames: tuple[int, int] = (0, 6), frame_rate: float = 12.0, context_frames: int = 9,
-                 seed: int = 0, renderer_cache: int = 32, device: str | torch.device = "cpu"):
-        super().__init__(frame_rate, chunk_frames, ("front",), context_frames)
+                 seed: int = 0, renderer_cache: int = 32, device: str | torch.device = "cpu",
+                 observed_history: tuple[int, int] | None = None):
+        super().__init__(frame_rate, chunk_frames, ("front",), context_frames, observed_history)
         problems = []
         if not 0.0 <= unfaithful_prob <= 1.0:
             problems.append(f"unfaithful_prob={unfaithful_prob}: must lie in [0, 1]")
@@ -674,5 +752,11 @@ class EmbeddedWorldModel(SessionWorldModel):
         shown = self.shown_poses_of(sessions, index, commanded)  # (n, chunk, 3)
         renderers = [self.renderer(scene) for scene in sessions.scenes]
         scene_index = sessions.scene_index[index, None].expand(frames.shape)  # (n, chunk)
-        images = front_views(renderers, scene_index.reshape(-1), shown.reshape(-1, 3), frames.reshape(-1))
-        return images.reshape(len(index), self.chunk_frames, 1, *images.shape[1:])  # (n, chunk, 1, 3, H, W)
+        draw = self.draw_mask.to(frames.device)
+        images = front_views(renderers, scene_index[:, draw].reshape(-1), shown[:, draw].reshape(-1, 3),
+                             frames[:, draw].reshape(-1))  # (n * drawn, 3, H, W)
+        if bool(draw.all()):
+            return images.reshape(len(index), self.chunk_frames, 1, *images.shape[1:])  # (n, chunk, 1, 3, H, W)
+        out = images.new_empty(len(index), self.chunk_frames, 1, *images.shape[1:])  # undrawn frames: never read
+        out[:, draw, 0] = images.reshape(len(index), int(draw.sum()), *images.shape[1:])
+        return out

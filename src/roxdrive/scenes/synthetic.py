@@ -33,6 +33,8 @@ Conventions (all stored in the canonical ``Scene`` format, global frame, metres,
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import math
 import re
 from collections import Counter
@@ -40,6 +42,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numba
 import numpy as np
 import shapely
 from shapely.ops import substring
@@ -371,32 +374,57 @@ def _idm_drive(path: _Path, s_init: float, v_init: float, v_des: np.ndarray, len
     """Simulate one IDM driver along ``path`` (Treiber et al. 2000): acceleration
     ``a [1 - (v / v_free)^4 - (s* / gap)^2]`` with ``s* = s0 + v th + v dv / (2 sqrt(a b))``, clipped to
     ``[-b_max, a]``; ``v_free = min(v_des[t], path.v_env(s))``. Obstacles not ahead of the front at t = 0 are
-    ignored. Returns the centre arc length ``s [T]`` (m) and speed ``v [T]`` (m/s)."""
-    T = len(v_des)
-    half = length / 2
-    ahead = [(o.rear.tolist(), o.speed.tolist(), o.active.tolist()) for o in obstacles if o.rear[0] > s_init + half]
-    env, step, last = path.v_env.tolist(), path.step, len(path.v_env) - 1
-    s_out, v_out = [s_init], [v_init]
-    s, v = s_init, v_init
-    root = 2 * math.sqrt(p.a * p.b)
+    ignored. Returns the centre arc length ``s [T]`` (m) and speed ``v [T]`` (m/s), from ``_idm_kernel``."""
+    T, half = len(v_des), length / 2
+    ahead = [o for o in obstacles if o.rear[0] > s_init + half]
+    rear, speed, active = (np.array([getattr(o, name)[:T] for o in ahead], dtype=dtype).reshape(len(ahead), T)
+                           for name, dtype in (("rear", np.float64), ("speed", np.float64), ("active", np.bool_)))
+    return _idm_kernel(_LIBM_POW, float(s_init), float(v_init), np.asarray(v_des, dtype=np.float64), float(half), p.a, p.b_max,
+                       p.th, p.s0, 2 * math.sqrt(p.a * p.b), rear, speed, active,
+                       np.asarray(path.v_env, dtype=np.float64), float(path.step), float(dt))
+
+
+#: The C ``pow`` that Python's ``float ** float`` calls, handed to ``_idm_kernel`` as an argument (an opaque pointer
+#: the compiler cannot rewrite into multiplications, and which keeps the kernel cacheable): bit-equal powers.
+_LIBM_POW = ctypes.CFUNCTYPE(ctypes.c_double, ctypes.c_double, ctypes.c_double)(
+    ("pow", ctypes.CDLL(ctypes.util.find_library("m"))))
+
+
+@numba.njit(cache=True)
+def _idm_kernel(pow_, s: float, v: float, v_des: np.ndarray, half: float, a: float, b_max: float, th: float, s0: float,
+                root: float, rear: np.ndarray, speed: np.ndarray, active: np.ndarray, env: np.ndarray, step: float,
+                dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """``_idm_drive``'s time loop, compiled: obstacles ``rear / speed / active [O, T]``, the path's speed envelope
+    ``env [N]`` every ``step`` m, ``root = 2 sqrt(a b)``, ``pow_`` the C ``pow`` (``_LIBM_POW``); the operations and
+    their order are those of the Python loop it replaced (``min`` / ``max`` keep Python's choice among equals), so
+    the scenes are bit-identical."""
+    T, last = len(v_des), len(env) - 1
+    s_out, v_out = np.empty(T), np.empty(T)
+    s_out[0], v_out[0] = s, v
     for t in range(T - 1):
         front = s + half
         gap, v_lead = math.inf, 0.0
-        for rear, speed, active in ahead:
-            if active[t] and rear[t] > front - 3.0 and rear[t] - front < gap:
-                gap, v_lead = rear[t] - front, speed[t]
-        v_free = max(min(v_des[t], env[min(max(int(s / step), 0), last)]), 0.01)
-        acc = p.a * (1.0 - (v / v_free) ** 4)
+        for o in range(rear.shape[0]):
+            if active[o, t] and rear[o, t] > front - 3.0 and rear[o, t] - front < gap:
+                gap, v_lead = rear[o, t] - front, speed[o, t]
+        cell = int(s / step)
+        cell = 0 if 0 > cell else cell
+        cell = last if last < cell else cell
+        v_free = env[cell] if env[cell] < v_des[t] else v_des[t]
+        v_free = 0.01 if 0.01 > v_free else v_free
+        acc = a * (1.0 - pow_(v / v_free, 4.0))
         if gap < math.inf:
-            s_star = p.s0 + max(0.0, v * p.th + v * (v - v_lead) / root)
-            acc -= p.a * (s_star / max(gap, 0.05)) ** 2
-        acc = min(max(acc, -p.b_max), p.a)
-        v_new = max(v + acc * dt, 0.0)
+            term = v * th + v * (v - v_lead) / root
+            s_star = s0 + (term if term > 0.0 else 0.0)
+            acc -= a * pow_(s_star / (0.05 if 0.05 > gap else gap), 2.0)
+        acc = -b_max if -b_max > acc else acc
+        acc = a if a < acc else acc
+        v_new = v + acc * dt
+        v_new = 0.0 if 0.0 > v_new else v_new
         s += 0.5 * (v + v_new) * dt
         v = v_new
-        s_out.append(s)
-        v_out.append(v)
-    return np.array(s_out), np.array(v_out)
+        s_out[t + 1], v_out[t + 1] = s, v
+    return s_out, v_out
 
 
 def _drive(path: _Path, s_init: float, v_init: float, v_des: np.ndarray, length: float, p: _IDM,

@@ -38,7 +38,8 @@ class ClosedLoopEvalModule(pl.LightningModule):
         scorer_overrides: ``ScorerConfig`` field overrides, e.g. ``{use_collision: false}`` for the appendix's
             reward-component ablation or another ``delta_plus`` (every field and its default: ``ScorerConfig``).
         world_model: any ``SessionWorldModel`` (subclass mode); None builds the ``EmbeddedWorldModel`` with the
-            DataModule's camera and history window, ``chunk_frames`` and ``unfaithful_prob``.
+            DataModule's camera and history window, ``chunk_frames`` and ``unfaithful_prob``, drawing only the
+            frames the planner observes (``observed_history``; the metrics are the same as with every frame).
         unfaithful_prob: action-following error probability of the default embedded world model.
         group_size: sessions per scene (1: each scene is one episode).
         select: ``argmax`` (greedy, the paper's evaluation) or ``sample``; temperature: of ``sample``.
@@ -109,7 +110,8 @@ class ClosedLoopEvalModule(pl.LightningModule):
         if self.world_model is None:
             self.world_model = EmbeddedWorldModel(
                 dm.camera_config(), chunk_frames=self.chunk_frames, unfaithful_prob=self.unfaithful_prob,
-                frame_rate=dm.frame_rate, context_frames=(history_frames - 1) * history_stride + 1, seed=self.seed)
+                frame_rate=dm.frame_rate, context_frames=(history_frames - 1) * history_stride + 1, seed=self.seed,
+                observed_history=(history_frames, history_stride))  # the planner's frames only: no AVFE reads them
         self.evaluator = ClosedLoopEvaluator(self.world_model, self.steps, self.scorer_config, self.group_size,
                                              self.select, self.temperature, history_frames, history_stride,
                                              self.seed)

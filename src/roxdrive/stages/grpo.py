@@ -251,7 +251,8 @@ class GRPOModule(pl.LightningModule):
         chunk = self.world_model.chunk_frames
         if self.val_world_model is None:
             self.val_world_model = EmbeddedWorldModel(camera=dm.camera_config(), chunk_frames=chunk,
-                                                      frame_rate=dm.frame_rate, context_frames=context, seed=hp.seed)
+                                                      frame_rate=dm.frame_rate, context_frames=context, seed=hp.seed,
+                                                      observed_history=(dm.history_frames, dm.history_stride))
         for model in (self.world_model, self.val_world_model):
             if isinstance(model, nn.Module):  # frozen: no gradients, no optimizer group, no DDP reduction
                 model.eval().requires_grad_(False)
@@ -279,6 +280,11 @@ class GRPOModule(pl.LightningModule):
                 problems.append(f"the {name}'s camera {camera} differs from the data's {dm.camera_config()}")
             if abs(model.frame_rate - dm.frame_rate) > 1e-6:
                 problems.append(f"{name} at {model.frame_rate} Hz, data at {dm.frame_rate} Hz")
+            observed = getattr(model, "observed_history", None)
+            if observed is not None and tuple(observed) != (dm.history_frames, dm.history_stride):
+                problems.append(f"the {name} draws the frames of observed_history={tuple(observed)}, but the planner "
+                                f"observes (history_frames, history_stride) = ({dm.history_frames}, "
+                                f"{dm.history_stride}): set them equal")
         vocab_rate = self.planner_meta["vocabulary"]["frame_rate"]
         if abs(vocab_rate - dm.frame_rate) > 1e-6:
             problems.append(f"the planner's vocabulary is at {vocab_rate} Hz but the data runs at {dm.frame_rate} Hz")
