@@ -471,9 +471,8 @@ def fill_polygons(polygons: list[list[np.ndarray]], height: int, width: int) -> 
                 starts.append(ring)
                 ends.append(np.roll(ring, -1, axis=0))
                 owner.append(np.full(len(ring), k))
-    mask = np.zeros((height, width + 1), dtype=np.int16 if len(polygons) < 2**15 else np.int32)  # overlap counts
     if not starts:
-        return mask[:, :width].astype(bool)
+        return np.zeros((height, width), dtype=bool)
     (x0, y0), (x1, y1) = np.concatenate(starts).T, np.concatenate(ends).T
     poly = np.concatenate(owner)
     first = np.clip(np.ceil(np.minimum(y0, y1) - 0.5), 0, height).astype(np.int64)  # rows r: y_lo <= r + 0.5
@@ -487,9 +486,26 @@ def fill_polygons(polygons: list[list[np.ndarray]], height: int, width: int) -> 
     group_start = np.r_[True, (row[1:] != row[:-1]) | (poly[1:] != poly[:-1])]
     rank = np.arange(len(x)) - np.maximum.accumulate(np.where(group_start, np.arange(len(x)), 0))
     a, b = np.nonzero(rank % 2 == 0)[0], np.nonzero(rank % 2 == 1)[0]  # each group has an even count
-    np.add.at(mask, (row[a], np.clip(np.ceil(x[a] - 0.5), 0, width).astype(np.int64)), 1)
-    np.add.at(mask, (row[b], np.clip(np.ceil(x[b] - 0.5), 0, width).astype(np.int64)), -1)
-    return np.cumsum(mask[:, :width], axis=1, dtype=mask.dtype) > 0
+    return _span_mask(row[a], np.clip(np.ceil(x[a] - 0.5), 0, width).astype(np.int64), row[b],
+                      np.clip(np.ceil(x[b] - 0.5), 0, width).astype(np.int64), height, width)
+
+
+@numba.njit(cache=True, nogil=True)
+def _span_mask(row_a, col_a, row_b, col_b, height, width):
+    """``[height, width]`` bool: the pixels of the spans ``[col_a, col_b)`` on rows ``row_a`` / ``row_b`` (the
+    overlap count of each pixel, from a difference array's running sum along each row, is positive)."""
+    diff = np.zeros((height, width + 1), dtype=np.int64)
+    for i in range(len(row_a)):
+        diff[row_a[i], col_a[i]] += 1
+    for i in range(len(row_b)):
+        diff[row_b[i], col_b[i]] -= 1
+    out = np.empty((height, width), dtype=np.bool_)
+    for r in range(height):
+        count = 0
+        for c in range(width):
+            count += diff[r, c]
+            out[r, c] = count > 0
+    return out
 
 
 def line_polygons(lines: list[np.ndarray], width: float) -> list[list[np.ndarray]]:
