@@ -298,7 +298,7 @@ VIDEO_ROOM_STEPS = 4
 #: so no existing ``Sessions`` ever sees its video change.
 VIDEO_CLAIMED = "front_video_claimed"
 #: ``Sessions.state`` entry ``[S, T_ctx]`` bool of a world model built with ``observed_history``: which history
-#: frames were drawn (``observation`` refuses to read the others, which are zeros).
+#: frames were drawn (``observation`` refuses to read the others, which hold no drawn picture).
 HISTORY_DRAWN = "history_drawn"
 
 
