@@ -186,8 +186,8 @@ THROUGHPUT_ONLY_WORLD_MODEL = ("observed_history",)
 
 def run_id(config: dict, fit_overrides: list[str]) -> str:
     """A run's identity: the same ``train.py fit`` config (its run folder, logger and ``THROUGHPUT_ONLY`` loader
-    and ``THROUGHPUT_ONLY_WORLD_MODEL`` knobs left out) and overrides are the same run, whichever row or variant name asks for it (G = 8 at 8 scenes is
-    the base config's "all rollouts")."""
+    and ``THROUGHPUT_ONLY_WORLD_MODEL`` knobs left out) and overrides are the same run, whichever row or variant
+    name asks for it (G = 8 at 8 scenes is the base config's "all rollouts")."""
     config = copy.deepcopy(config)
     config["trainer"]["callbacks"][-1]["init_args"]["dirpath"] = None
     config["trainer"]["logger"] = None

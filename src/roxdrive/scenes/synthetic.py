@@ -379,8 +379,8 @@ def _idm_drive(path: _Path, s_init: float, v_init: float, v_des: np.ndarray, len
     ahead = [o for o in obstacles if o.rear[0] > s_init + half]
     rear, speed, active = (np.array([getattr(o, name)[:T] for o in ahead], dtype=dtype).reshape(len(ahead), T)
                            for name, dtype in (("rear", np.float64), ("speed", np.float64), ("active", np.bool_)))
-    return _idm_kernel(_LIBM_POW, float(s_init), float(v_init), np.asarray(v_des, dtype=np.float64), float(half), p.a, p.b_max,
-                       p.th, p.s0, 2 * math.sqrt(p.a * p.b), rear, speed, active,
+    return _idm_kernel(_LIBM_POW, float(s_init), float(v_init), np.asarray(v_des, dtype=np.float64), float(half),
+                       p.a, p.b_max, p.th, p.s0, 2 * math.sqrt(p.a * p.b), rear, speed, active,
                        np.asarray(path.v_env, dtype=np.float64), float(path.step), float(dt))
 
 
