@@ -355,6 +355,13 @@ def test_stream_renderers_need_a_world_model_that_adopts_them(world, tmp_path):
         trainer(tmp_path, 1).fit(module, dm)
 
 
+def test_observed_history_must_be_the_planners_window(world, tmp_path):
+    """A world model that draws only another window's frames is refused before any rollout."""
+    wrong = EmbeddedWorldModel(TINY_CAMERA, chunk_frames=CHUNK, observed_history=(2, 4))  # the data reads (3, 4)
+    with pytest.raises(ValueError, match=r"observed_history=\(2, 4\), but the planner observes"):
+        trainer(tmp_path, 1).fit(grpo_module(world, world_model=wrong), datamodule(world))
+
+
 def test_hard_scene_queue_with_the_training_stream_is_a_clear_error(world, tmp_path):
     module = grpo_module(world)
     dm = datamodule(world)
