@@ -358,9 +358,10 @@ def test_observed_history_draws_only_the_observed_frames_and_the_same_ones(scene
     """``observed_history``: the frames an observation reads equal those of the model that draws every frame
     (unfaithful sessions of every kind included), the history marks which frames were drawn, no video is kept."""
     other = straight_scene("other", car_x=12.0)
-    full, lean = (model(unfaithful_prob=0.7, seed=11, observed_history=o) for o in (None, (2, 3)))
+    full, lean = (model(unfaithful_prob=0.7, seed=0, observed_history=o) for o in (None, (2, 3)))
     a = full.reset([scene, other], torch.tensor([10, 14]), group_size=6)
     b = lean.reset([scene, other], torch.tensor([10, 14]), group_size=6)
+    assert set(a.state["error_kind"].tolist()) == {FAITHFUL, *range(len(ERROR_KINDS))}  # lag and freeze included
     assert torch.equal(a.state["error_kind"], b.state["error_kind"]) and b.front_video.shape[1] == 0
     context = observed_context_frames(9, CHUNK, 2, 3)
     assert context.nonzero().flatten().tolist() == [5, 8]  # now and 3 back; later decisions read generated frames
