@@ -413,6 +413,7 @@ class SessionWorldModel:
                           else observed_chunk_frames(chunk_frames, *self.observed_history))
         self.context_mask = (torch.ones(context_frames, dtype=torch.bool) if observed_history is None
                              else observed_context_frames(context_frames, chunk_frames, *self.observed_history))
+        self._drawn_frames = self.draw_mask.nonzero().flatten().tolist()
         self.frame_rate = float(frame_rate)
         self.chunk_frames = int(chunk_frames)
         self.cameras = list(cameras)
@@ -496,8 +497,9 @@ class SessionWorldModel:
         want = (n, self.chunk_frames, len(self.cameras), *like.shape[-3:])
         if not isinstance(out, Tensor) or tuple(out.shape) != want:
             return f"generated frames have shape {tuple(getattr(out, 'shape', ()))}, expected {want}"
-        drawn = out if self.observed_history is None else out[:, self.draw_mask.to(out.device)]
-        if not torch.isfinite(drawn.sum()) and not torch.isfinite(drawn).all():  # one reduction when all is well
+        drawn = [out] if self.observed_history is None else [out[:, p] for p in self._drawn_frames]  # views
+        if (not all(torch.isfinite(x.sum()) for x in drawn)  # one reduction per view when all is well
+                and not all(torch.isfinite(x).all() for x in drawn)):
             return "generated frames contain NaN or inf"
         return None
 

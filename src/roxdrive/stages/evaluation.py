@@ -18,9 +18,9 @@ from lightning.pytorch.utilities import rank_zero_only
 
 from roxdrive.batches import ClosedLoopBatch
 from roxdrive.evaluation import PRESETS, ClosedLoopEvaluator, episode_starts, load_eval_planner
-from roxdrive.reports import format_table, rollout_pictures, write_table
+from roxdrive.reports import embedded_world_model, format_table, rollout_pictures, write_table
 from roxdrive.scoring import ScorerConfig
-from roxdrive.world_model import EmbeddedWorldModel, SessionWorldModel
+from roxdrive.world_model import SessionWorldModel
 
 
 class ClosedLoopEvalModule(pl.LightningModule):
@@ -108,10 +108,7 @@ class ClosedLoopEvalModule(pl.LightningModule):
             raise ValueError("ClosedLoopEvalModule:\n  " + "\n  ".join(problems))
         history_frames, history_stride = dm.history_frames, dm.history_stride
         if self.world_model is None:
-            self.world_model = EmbeddedWorldModel(
-                dm.camera_config(), chunk_frames=self.chunk_frames, unfaithful_prob=self.unfaithful_prob,
-                frame_rate=dm.frame_rate, context_frames=(history_frames - 1) * history_stride + 1, seed=self.seed,
-                observed_history=(history_frames, history_stride))  # the planner's frames only: no AVFE reads them
+            self.world_model = embedded_world_model(dm, self.chunk_frames, self.unfaithful_prob, self.seed)
         self.evaluator = ClosedLoopEvaluator(self.world_model, self.steps, self.scorer_config, self.group_size,
                                              self.select, self.temperature, history_frames, history_stride,
                                              self.seed)

@@ -43,7 +43,7 @@ from roxdrive.evaluation import ClosedLoopEvaluator, ClosedLoopMetrics, episode_
 from roxdrive.faithfulness import FilterResult, RolloutFilter
 from roxdrive.losses import imitation_loss
 from roxdrive.planner import Planner, parameter_groups
-from roxdrive.reports import rollout_pictures
+from roxdrive.reports import embedded_world_model, rollout_pictures
 from roxdrive.rollout import RolloutRecord, group_rollout, observation_rows, rollout
 from roxdrive.scoring import ScorerConfig
 from roxdrive.timing import Timer
@@ -250,9 +250,7 @@ class GRPOModule(pl.LightningModule):
                                                   frame_rate=dm.frame_rate, context_frames=context, seed=hp.seed)
         chunk = self.world_model.chunk_frames
         if self.val_world_model is None:
-            self.val_world_model = EmbeddedWorldModel(camera=dm.camera_config(), chunk_frames=chunk,
-                                                      frame_rate=dm.frame_rate, context_frames=context, seed=hp.seed,
-                                                      observed_history=(dm.history_frames, dm.history_stride))
+            self.val_world_model = embedded_world_model(dm, chunk, seed=hp.seed)
         for model in (self.world_model, self.val_world_model):
             if isinstance(model, nn.Module):  # frozen: no gradients, no optimizer group, no DDP reduction
                 model.eval().requires_grad_(False)
