@@ -43,15 +43,23 @@ def stage_settings(config: Path) -> tuple[dict, dict]:
 
 
 class ValidationCurve(plc.Callback):
-    """Records ``(step, 3 s ADE, 6 s ADE)`` after every validation during ``fit``."""
+    """Records ``(step, 3 s ADE, 6 s ADE)`` after every validation during ``fit`` and prints it with the time
+    since the fit started (a long run's log shows how far it is)."""
 
     def __init__(self) -> None:
         self.points: list[list[float]] = []
+        self.start = time.perf_counter()
+
+    def on_fit_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        self.start = time.perf_counter()
 
     def on_validation_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
         if not trainer.sanity_checking:
             metrics = trainer.callback_metrics
             self.points.append([trainer.global_step, float(metrics["val/ade_3s"]), float(metrics["val/ade_6s"])])
+            print(f"lambda_geo {pl_module.hparams.lambda_geo:g} step {trainer.global_step}: 3 s ADE "
+                  f"{self.points[-1][1]:.3f} m, 6 s ADE {self.points[-1][2]:.3f} m, "
+                  f"{time.perf_counter() - self.start:.0f} s", flush=True)
 
 
 def run(lambda_geo: float, args: argparse.Namespace) -> dict:

@@ -234,3 +234,19 @@ def test_the_driver_writes_paired_tables_end_to_end(tmp_path):
     report = subprocess.run([*command[:-1], str(out / "again.md"), "--report"], cwd=REPO, capture_output=True,
                             text=True, timeout=120)
     assert report.returncode == 0 and (out / "again.md").read_text() == doc  # the report alone, from the files
+
+
+def test_avfe_ablation_validation_curve_records_and_prints_every_validation(capsys):
+    from types import SimpleNamespace
+
+    spec = importlib.util.spec_from_file_location("avfe_ablation", REPO / "benchmarks/avfe_ablation.py")
+    avfe_ablation = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(avfe_ablation)
+    curve = avfe_ablation.ValidationCurve()
+    module = SimpleNamespace(hparams=SimpleNamespace(lambda_geo=1e-3))
+    metrics = {"val/ade_3s": torch.tensor(1.25), "val/ade_6s": torch.tensor(2.5)}
+    curve.on_validation_end(SimpleNamespace(sanity_checking=True, global_step=0, callback_metrics=metrics), module)
+    assert curve.points == [] and capsys.readouterr().out == ""  # the sanity check is not a point of the curve
+    curve.on_validation_end(SimpleNamespace(sanity_checking=False, global_step=400, callback_metrics=metrics), module)
+    assert curve.points == [[400, 1.25, 2.5]]
+    assert capsys.readouterr().out.startswith("lambda_geo 0.001 step 400: 3 s ADE 1.250 m, 6 s ADE 2.500 m, ")
