@@ -337,7 +337,7 @@ def validation_curve_table(results: list[dict], methods: list[str]) -> list[str]
     if change:
         quarter, last, _ = next(iter(change.values()))
         lines += ["", f"Change of the mean 3 s ADE from step {quarter} to step {last}: "
-                  + ", ".join(f"{m} {100 * c:+.1f} %" for m, (_, _, c) in change.items()) + "."]
+                  + ", ".join(f"{m} {100 * c:+.2f} %" for m, (_, _, c) in change.items()) + "."]
     return lines
 
 
@@ -379,7 +379,7 @@ def l_geo_budget_table(by_budget: dict[int, list[dict]]) -> list[str]:
         rf, geo = list(results[0]["metrics"])[:2]
         lower, verdict = l_geo_verdict(results, rf, geo)
         mean_change = {m: found[2] for m in (rf, geo) if (found := last_quarter_change(results, m)) is not None}
-        shown = " / ".join(f"{100 * mean_change[m]:+.1f} %" if m in mean_change else "-" for m in (rf, geo))
+        shown = " / ".join(f"{100 * mean_change[m]:+.2f} %" if m in mean_change else "-" for m in (rf, geo))
         flat = ("-" if len(mean_change) < 2 else
                 "yes" if all(abs(c) < FLAT_CHANGE for c in mean_change.values()) else "no")
         lines.append(f"| {steps} | {', '.join(str(r['seed']) for r in results)} | "
@@ -563,7 +563,7 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=None, help="first N held-out episodes (default: all)")
     parser.add_argument("--planner-checkpoint", default="runs/pretrain/checkpoints/last.ckpt")
     parser.add_argument("--avfe-checkpoint", default="runs/avfe/checkpoints/last.ckpt")
-    parser.add_argument("--l-geo-steps", type=int, default=6000,
+    parser.add_argument("--l-geo-steps", type=int, default=8000,
                         help="AVFE optimizer steps of each L_geo run (docs/results.md sets every budget run side by side)")
     parser.add_argument("--l-geo-args", nargs="*", default=[], help="extra arguments of benchmarks/avfe_ablation.py")
     parser.add_argument("--results", type=Path, default=REPO / "benchmarks/results/ablations")

@@ -76,7 +76,7 @@ def test_l_geo_table_gives_the_curve_its_flattening_and_the_verdict():
     assert "| 300 | 1.600 (1.400-1.800) | 1.500 (1.300-1.700) |" in text
     assert "| 400 | 1.520 (1.340-1.720) | 1.400 (1.200-1.600) |" in text
     # the last quarter of a 400-step budget starts at step 300: 1.52 / 1.6 - 1 = -5.0 %, 1.4 / 1.5 - 1 = -6.67 %
-    assert "from step 300 to step 400: RF only (lambda_geo=0) -5.0 %, RF + L_geo (0.001) -6.7 %" in text
+    assert "from step 300 to step 400: RF only (lambda_geo=0) -5.00 %, RF + L_geo (0.001) -6.67 %" in text
     assert "3 of 3 seeds -> **reproduced**" in text
     records[1] = l_geo_record(1, [3.0, 2.0, 1.8, 1.6], [3.0, 2.0, 1.7, 1.7])  # L_geo higher in seed 1
     assert "2 of 3 seeds -> **inconclusive**" in "\n".join(ablations.l_geo_table(records))
@@ -92,8 +92,8 @@ def test_l_geo_budgets_side_by_side_say_which_budget_has_flattened():
     text = "\n".join(ablations.l_geo_table(long, {400: short, 800: long}))
     assert "At 800 AVFE steps per run (`--l-geo-steps`" in text
     # 400 steps: 1.48 / 1.6 - 1 = -7.5 % and 1.6 / 1.5 - 1 = +6.7 %: not flat; L_geo lower in no seed
-    assert "| 400 | 0, 1, 2 | 1.480 (1.480-1.480) | 1.600 (1.600-1.600) | 0 of 3 | not reproduced | -7.5 % / +6.7 % | no |" in text
-    assert "| 800 | 0, 1, 2 | 1.270 (1.270-1.270) | 1.200 (1.200-1.200) | 3 of 3 | reproduced | -2.3 % / -4.0 % | yes |" in text
+    assert "| 400 | 0, 1, 2 | 1.480 (1.480-1.480) | 1.600 (1.600-1.600) | 0 of 3 | not reproduced | -7.50 % / +6.67 % | no |" in text
+    assert "| 800 | 0, 1, 2 | 1.270 (1.270-1.270) | 1.200 (1.200-1.200) | 3 of 3 | reproduced | -2.31 % / -4.00 % | yes |" in text
     assert "Every budget run" not in "\n".join(ablations.l_geo_table(long, {800: long}))  # one budget: no table
     pending = "\n".join(ablations.l_geo_table([], {400: short}))  # --l-geo-steps not run yet: the others still show
     assert "Not run yet at `--l-geo-steps`" in pending and "| 400 | 0, 1, 2 |" in pending
