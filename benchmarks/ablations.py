@@ -107,7 +107,7 @@ STORED = {"data.init_args.train_stream": False, "data.init_args.stream_renderers
 
 
 def group_size(G: int, scenes: int) -> Variant:
-    return Variant(f"G = {G}", {"model.init_args.group_size": G, "model.init_args.scenes_per_update": scenes})
+    return Variant(f"G = {G}", {"model.init_args.group.size": G, "model.init_args.selection.scenes_per_update": scenes})
 
 
 ROWS = {row.key: row for row in (
@@ -143,11 +143,12 @@ ROW_KEYS = (*ROWS, L_GEO)
 
 # ------------------------------------------------------------------------------------------- configs
 def set_path(config: dict, path: str, value: Any) -> None:
-    """``config[a][b][c] = value`` for ``path = "a.b.c"`` (the nested dicts must exist)."""
+    """``config[a][b][c] = value`` for ``path = "a.b.c"``; a missing dict on the way is created (a grouped knob such
+    as ``model.init_args.selection.scenes_per_update`` in a config that leaves the group at its defaults)."""
     *parents, leaf = path.split(".")
     node = config
     for key in parents:
-        node = node[key]
+        node = node.setdefault(key, {})
     node[leaf] = value
 
 
@@ -315,7 +316,7 @@ def grpo_table(row: Row, results: dict[tuple[str, int], dict], pretrained: Plann
 
 def knob(variant: Variant) -> str:
     """The variant's changes to the protocol's base config, in short."""
-    parts = [f"{path.split('.')[-1]} {value}" for path, value in variant.changes.items()
+    parts = [f"{path.split('init_args.')[-1]} {value}" for path, value in variant.changes.items()
              if path != "callbacks" and path.split(".")[-1] not in THROUGHPUT_ONLY]
     for callback in variant.changes.get("callbacks", []):
         eta = callback.get("init_args", {}).get("eta")

@@ -30,21 +30,27 @@ model:
       class_path: roxdrive.world_model.EmbeddedWorldModel
       init_args: {chunk_frames: 12, unfaithful_prob: 0.0,
                   observed_history: [3, 4]}  # draws only the planner's frames (3 of 12): no AVFE filter reads the rest
-    group_mode: first
-    group_size: 8
-    temperature: 0.5
-    steps: 4
-    advantage_scale: batch
-    scene_selection: greedy_failures
-    scenes_per_update: 8
-    mined_share: 0.5
-    beta: 0.05
-    lr: 3.0e-4
-    backbone_lr_scale: 1.0
-    lr_milestones: []
-    lr_values: []
-    val_episodes_per_scene: 16
-    val_episode_stride: 12
+    group:
+      mode: first
+      size: 8
+      temperature: 0.5
+      steps: 4
+    advantage:
+      scale: batch
+    selection:
+      scenes: greedy_failures
+      scenes_per_update: 8
+      mined_share: 0.5
+    regularisation:
+      beta: 0.05
+    optimisation:
+      lr: 3.0e-4
+      backbone_lr_scale: 1.0
+      lr_milestones: []
+      lr_values: []
+    validation:
+      episodes_per_scene: 16
+      episode_stride: 12
     picture_every_n_updates: 0
 data:
   class_path: datamodules.DrivingDataModule

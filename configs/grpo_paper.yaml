@@ -16,14 +16,17 @@ model:
       init_args:
         chunk_frames: 12        # 4 decision steps x 12 frames = 4 s (the embedded preset of configs/eval.yaml)
         unfaithful_prob: 0.3    # camera: the default 64 x 128 (= the data's; setup checks they agree)
-    group_mode: sample
-    group_size: 4              # G sessions per scene (the in-house setting)
-    steps: 4
-    lr: 1.0e-4                 # the paper's base lr; its decay points (50, 100) are moved to the end of this
-    lr_milestones: [150, 180]  # 200-update run (a larger lr made the policy worse on held-out scenes: docs/grpo.md)
-    lr_values: [3.0e-5, 1.0e-5]
-    val_episodes_per_scene: 16 # 16 x 6 validation scenes = 96 greedy closed-loop episodes per validation
-    val_episode_stride: 12
+    group:
+      mode: sample
+      size: 4              # G sessions per scene (the in-house setting)
+      steps: 4
+    optimisation:
+      lr: 1.0e-4                 # the paper's base lr; its decay points (50, 100) are moved to the end of this
+      lr_milestones: [150, 180]  # 200-update run (a larger lr made the policy worse on held-out scenes: docs/grpo.md)
+      lr_values: [3.0e-5, 1.0e-5]
+    validation:
+      episodes_per_scene: 16 # 16 x 6 validation scenes = 96 greedy closed-loop episodes per validation
+      episode_stride: 12
     picture_every_n_updates: 25
 data:
   class_path: datamodules.DrivingDataModule

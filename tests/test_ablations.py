@@ -163,9 +163,9 @@ def test_report_finds_each_rows_runs_by_identity_not_by_variant_name(tmp_path):
     doc = args.doc.read_text()
     budget = doc[doc.index("(`--only group_size_budget`)"):doc.index("(`--only group_size_scenes`)")]
     scenes = doc[doc.index("(`--only group_size_scenes`)"):]
-    assert "| G = 2 | group_size 2, scenes_per_update 32 | not run |" in budget
-    assert "| G = 8 | group_size 8, scenes_per_update 8 | 0 | 1.0 |" in budget
-    assert "| G = 2 | group_size 2, scenes_per_update 8 | 0 | 2.0 |" in scenes
+    assert "| G = 2 | group.size 2, selection.scenes_per_update 32 | not run |" in budget
+    assert "| G = 8 | group.size 8, selection.scenes_per_update 8 | 0 | 1.0 |" in budget
+    assert "| G = 2 | group.size 2, selection.scenes_per_update 8 | 0 | 2.0 |" in scenes
     assert "| G = 6 < G = 2 | paper: failures fall with G | - | **not measured** |" in budget
 
 
@@ -182,7 +182,7 @@ def tiny_configs(root: Path, world: dict) -> tuple[Path, Path]:
                       "init_args": {"planner_checkpoint": "set by the driver",
                                     "world_model": {"class_path": "roxdrive.world_model.EmbeddedWorldModel",
                                                     "init_args": {"camera": camera, "chunk_frames": CHUNK}},
-                                    "group_size": 2, "steps": STEPS, "val_episodes_per_scene": 1,
+                                    "group": {"size": 2, "steps": STEPS}, "validation": {"episodes_per_scene": 1},
                                     "picture_every_n_updates": 0}},
             "data": data, "trainer": {"accelerator": "cpu", "devices": 1, "num_sanity_val_steps": 0,
                                       "enable_progress_bar": False, "log_every_n_steps": 1}}

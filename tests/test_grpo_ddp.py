@@ -48,8 +48,7 @@ model:
   class_path: roxdrive.stages.grpo.GRPOModule
   init_args:
     planner_checkpoint: {world["planner"]}
-    group_size: 2
-    steps: {STEPS}
+    group: {{size: 2, steps: {STEPS}}}
     picture_every_n_updates: 0
     world_model:
       class_path: roxdrive.world_model.EmbeddedWorldModel

@@ -11,6 +11,7 @@ from grpo_world import CHUNK, STEPS, datamodule, make_world
 from lightning.pytorch.callbacks import Callback
 
 from callbacks import AVFEFilter, HardSceneQueue
+from roxdrive.grpo_update import GroupConfig
 from roxdrive.stages.grpo import GRPOModule
 from roxdrive.world_model import EmbeddedWorldModel
 
@@ -61,12 +62,12 @@ def run(tmp_path, mode: str) -> tuple[list[list[float]], tuple[float, float]]:
     wm = EmbeddedWorldModel(TINY_CAMERA, chunk_frames=CHUNK, unfaithful_prob=0.5, seed=0)
     recorder = LossRecorder()
     if mode == "sample":
-        module = GRPOModule(planner_checkpoint=world["planner"], world_model=wm, group_size=3, steps=STEPS,
-                            picture_every_n_updates=0)
+        module = GRPOModule(planner_checkpoint=world["planner"], world_model=wm,
+                            group=GroupConfig(size=3, steps=STEPS), picture_every_n_updates=0)
         callbacks = [AVFEFilter(checkpoint=world["avfe"]), HardSceneQueue(every_n_updates=2, max_steps_per_scene=2)]
     else:
-        module = GRPOModule(planner_checkpoint=world["planner"], world_model=wm, group_mode="tree", group_size=2,
-                            steps=STEPS, picture_every_n_updates=0)
+        module = GRPOModule(planner_checkpoint=world["planner"], world_model=wm,
+                            group=GroupConfig(mode="tree", size=2, steps=STEPS), picture_every_n_updates=0)
         callbacks = []
     fit = pl.Trainer(accelerator="cpu", devices=1, max_steps=5, logger=False, enable_progress_bar=False,
                      enable_model_summary=False, num_sanity_val_steps=0, limit_val_batches=0,

@@ -13,9 +13,17 @@ from lightning.pytorch.callbacks import Callback, ModelCheckpoint
 from callbacks import AVFEFilter, HardScene, HardSceneQueue
 from roxdrive.checkpoints import CheckpointError, load_checkpoint_file, load_planner
 from roxdrive.evaluation import ClosedLoopEvaluator
+from roxdrive.grpo_update import (
+    AdvantageConfig,
+    GroupConfig,
+    OptimisationConfig,
+    SelectionConfig,
+    ValidationConfig,
+)
 from roxdrive.planner import CameraPlanner
 from roxdrive.rollout import tree_rollout
 from roxdrive.scoring import ScorerConfig
+from roxdrive.selection import AllScenes, DynamicSampling, GreedyFailureMining
 from roxdrive.stages.checkpoint_io import SafeCheckpointIO
 from roxdrive.stages.grpo import GRPOModule
 from roxdrive.timing import Timer
@@ -30,7 +38,7 @@ def world(tmp_path_factory):
 
 def grpo_module(world, **kwargs) -> GRPOModule:
     wm = EmbeddedWorldModel(TINY_CAMERA, chunk_frames=CHUNK, unfaithful_prob=0.5, seed=0)
-    defaults = dict(planner_checkpoint=world["planner"], world_model=wm, group_size=3, steps=STEPS,
+    defaults = dict(planner_checkpoint=world["planner"], world_model=wm, group=GroupConfig(size=3, steps=STEPS),
                     picture_every_n_updates=0)
     return GRPOModule(**{**defaults, **kwargs})
 
@@ -88,7 +96,7 @@ UPDATE_KEYS = ("train/return_mean", "train/advantage_mean", "train/advantage_std
 
 
 def test_fit_trains_only_the_policy_revises_validates_and_checkpoints(world, tmp_path):
-    module = grpo_module(world, val_episodes_per_scene=3, val_episode_stride=30)
+    module = grpo_module(world, validation=ValidationConfig(episodes_per_scene=3, episode_stride=30))
     reference_before, policy_before = policy_vector(module, "reference"), policy_vector(module)
     queue = HardSceneQueue(every_n_updates=2, max_steps_per_scene=2)
     queue.admit(["t_car"], torch.tensor([8]), torch.tensor([True]))  # a hard scene waiting for update 2
@@ -136,8 +144,7 @@ def test_learning_rate_schedule_by_update():
     """Paper: 1e-4, then 3e-5 after 50 updates and 1e-5 after 100; the backbone stays at 0.1x throughout."""
     module = GRPOModule.__new__(GRPOModule)  # only the schedule's knobs are needed
     pl.LightningModule.__init__(module)
-    module.save_hyperparameters({"lr": 1e-4, "backbone_lr_scale": 0.1, "weight_decay": 0.01})
-    module.lr_milestones, module.lr_values = [50, 100], [3e-5, 1e-5]
+    module.optimisation = OptimisationConfig()
     module.policy = CameraPlanner(num_anchors=2, horizon=N, channels=(4,), hidden_dim=8)
     config = module.configure_optimizers()
     optimizer, schedule = config["optimizer"], config["lr_scheduler"]["scheduler"]
@@ -178,7 +185,7 @@ def test_tree_rollout_enumerates_distinct_branches_and_masks_ended_ones(world):
 
 def test_fit_in_tree_mode(world, tmp_path):
     recorder = Recorder()
-    module = grpo_module(world, group_mode="tree", group_size=2)
+    module = grpo_module(world, group=GroupConfig(mode="tree", size=2, steps=STEPS))
     trainer(tmp_path, 1, [recorder]).fit(module, datamodule(world, batch_size=1))
     (metrics,) = recorder.updates
     assert 1.0 <= metrics["train/group_members"] <= 4.0 and np.isfinite(metrics["loss/total"])
@@ -240,26 +247,33 @@ def test_greedy_failure_mining_keeps_the_windows_the_policy_fails(world):
     # at 22 m (rear at 19.75 m) within the 2 x 6 frames (1 s: 24.5 m); from frame 8 (front at 6.54 m) it does not
     from roxdrive.batches import ClosedLoopBatch
 
-    module = grpo_module(world, scene_selection="greedy_failures", scenes_per_update=1)
+    policy = load_planner(world["planner"])
     with torch.no_grad():
-        module.policy.classification_head.bias.copy_(torch.tensor([-100.0, -100.0, -100.0, 100.0]))
-    module.world_model = EmbeddedWorldModel(TINY_CAMERA, chunk_frames=CHUNK)
-    module.history = dict(history_frames=3, history_stride=4)
+        policy.classification_head.bias.copy_(torch.tensor([-100.0, -100.0, -100.0, 100.0]))
+    wm = EmbeddedWorldModel(TINY_CAMERA, chunk_frames=CHUNK)
+    scorer = ScorerConfig.nuscenes()
+
+    def mine(rule, batch):
+        return rule.windows(batch, policy, wm, STEPS, scorer, history_frames=3, history_stride=4)
+
     car, free = straight_scene("t_car", car_x=22.0, split="train"), straight_scene("t_free", split="train")
     batch = ClosedLoopBatch(scenes=[free, car, car, car], start_frame=torch.tensor([8, 26, 8, 26]),
                             scene_id=["t_free", "t_car", "t_car", "t_car"])
-    mined, is_greedy_failure = module.mine_failures(batch)
+    mined, is_greedy_failure = mine(GreedyFailureMining(scenes_per_update=1), batch)
     assert is_greedy_failure.tolist() == [False, True, False, True]
     assert mined.scene_id == ["t_car"] and mined.start_frame.tolist() == [26]  # the first failure, capped at 1
     safe = ClosedLoopBatch(scenes=[free, car], start_frame=torch.tensor([8, 8]), scene_id=["t_free", "t_car"])
-    fallback, none_failed = module.mine_failures(safe)
+    fallback, none_failed = mine(GreedyFailureMining(scenes_per_update=1), safe)
     assert none_failed.tolist() == [False, False] and fallback.scene_id == ["t_free"]  # the first window
-    unmined, flags = grpo_module(world).mine_failures(batch)
+    every, _ = mine(GreedyFailureMining(), safe)  # no cap and no failure: every window, so the update still runs
+    assert every.scene_id == ["t_free", "t_car"]
+    unmined, flags = mine(AllScenes(), batch)
     assert unmined is batch and flags is None
-    half = grpo_module(world, scene_selection="greedy_failures", scenes_per_update=3, mined_share=0.34)
-    half.policy, half.world_model, half.history = module.policy, module.world_model, module.history
-    mixed, _ = half.mine_failures(batch)  # round(0.34 * 3) = 1 failure, then the first two other windows
+    mixed, _ = mine(GreedyFailureMining(scenes_per_update=3, mined_share=0.34), batch)
+    # round(0.34 * 3) = 1 failure, then the first two other windows
     assert mixed.scene_id == ["t_free", "t_car", "t_car"] and mixed.start_frame.tolist() == [8, 26, 8]
+    assert isinstance(SelectionConfig("greedy_failures", 2, 0.5).rule(), GreedyFailureMining)
+    assert isinstance(SelectionConfig("mixed").rule(), DynamicSampling)
 
 
 def test_mixed_selection_keeps_the_first_mixed_groups():
@@ -269,16 +283,13 @@ def test_mixed_selection_keeps_the_first_mixed_groups():
     assert first_selected(torch.tensor([False, True]), None).tolist() == [False, True]
     outcomes = GroupOutcomes(torch.tensor([True, False, True, True]), torch.tensor([False, True, False, False]),
                              torch.zeros(4, dtype=torch.bool))
-    module = GRPOModule.__new__(GRPOModule)  # informative() reads only the hyperparameters
-    pl.LightningModule.__init__(module)
-    module.save_hyperparameters({"scene_selection": "mixed", "scenes_per_update": 2})
-    assert module.informative(outcomes).tolist() == [True, False, True, False]
-    module.save_hyperparameters({"scene_selection": "all", "scenes_per_update": 2})
-    assert module.informative(outcomes).tolist() == [True, True, True, True]
+    assert DynamicSampling(scenes_per_update=2).groups(outcomes).tolist() == [True, False, True, False]
+    assert AllScenes(scenes_per_update=2).groups(outcomes).tolist() == [True, True, True, True]
 
 
 def test_fit_with_scene_selection_and_batch_scale_logs_the_group_statistics(world, tmp_path):
-    module = grpo_module(world, scene_selection="greedy_failures", scenes_per_update=1, advantage_scale="batch")
+    module = grpo_module(world, selection=SelectionConfig("greedy_failures", scenes_per_update=1),
+                         advantage=AdvantageConfig(scale="batch"))
     recorder = Recorder()
     trainer(tmp_path, 2, [recorder]).fit(module, datamodule(world, batch_size=2))
     for stats in recorder.updates:
@@ -291,9 +302,10 @@ def test_fit_with_scene_selection_and_batch_scale_logs_the_group_statistics(worl
 
 
 def test_bad_selection_knobs_are_clear_errors(world):
-    with pytest.raises(ValueError, match="advantage_scale='rank'.*scene_selection='best'.*mined_share=1.5.*"
+    with pytest.raises(ValueError, match="advantage.scale='rank'.*selection.scenes='best'.*mined_share=1.5.*"
                                          "scenes_per_update=0"):
-        grpo_module(world, advantage_scale="rank", scene_selection="best", scenes_per_update=0, mined_share=1.5)
+        grpo_module(world, advantage=AdvantageConfig(scale="rank"),
+                    selection=SelectionConfig("best", scenes_per_update=0, mined_share=1.5))
 
 
 def test_first_decision_rollout_enumerates_the_first_step_then_drives_greedily(world):
@@ -321,27 +333,33 @@ def test_first_decision_rollout_enumerates_the_first_step_then_drives_greedily(w
 
 
 def test_fit_in_first_decision_mode_reads_only_the_first_step(world, tmp_path):
-    module = grpo_module(world, group_mode="first", group_size=4)
+    module = grpo_module(world, group=GroupConfig(mode="first", size=4, steps=STEPS))
     policy_before = policy_vector(module)
     read, valid = [], []
-    policy_logits, rl_losses = module.policy_logits, module.rl_losses
 
-    def spy_logits(record, state_of, rows):  # the flat B * G * L rows whose log-probs, KL and entropy are computed
-        read.append(rows.clone())
-        return policy_logits(record, state_of, rows)
+    class Spy(Callback):  # wraps the update rule's methods once setup has built it
+        def on_train_start(self, trainer, pl_module):
+            rule = pl_module.rule
+            policy_logits, losses = rule.policy_logits, rule.losses
 
-    def spy_losses(record, state_of, advantage, keep):
-        valid.append(record.is_valid.clone())
-        return rl_losses(record, state_of, advantage, keep)
+            def spy_logits(record, state_of, rows):  # the flat B * G * L rows whose log-probs, KL, entropy are read
+                read.append(rows.clone())
+                return policy_logits(record, state_of, rows)
 
-    module.policy_logits, module.rl_losses = spy_logits, spy_losses
+            def spy_losses(group, advantage, keep):
+                valid.append(group.record.is_valid.clone())
+                return losses(group, advantage, keep)
+
+            rule.policy_logits, rule.losses = spy_logits, spy_losses
+
     recorder = Recorder()
-    trainer(tmp_path, 2, [recorder]).fit(module, datamodule(world))
+    trainer(tmp_path, 2, [Spy(), recorder]).fit(module, datamodule(world))
     assert module.updates == 2 and not torch.equal(policy_vector(module), policy_before)
     assert torch.equal(policy_vector(module, "reference"), policy_vector(grpo_module(world), "reference"))
+    assert len(valid) == len(read) == 2  # one read per update: the checks below are not over empty lists
     assert all(v[..., 1:].any() for v in valid)  # the greedy later steps were driven ...
     assert all(len(rows) and (rows % STEPS == 0).all() for rows in read)  # ... but only first decisions are read
-    assert all(stats["train/logprob_gap_max"] < 1e-5 for stats in recorder.updates)
+    assert len(recorder.updates) == 2 and all(stats["train/logprob_gap_max"] < 1e-5 for stats in recorder.updates)
 
 
 def test_stream_renderers_need_a_world_model_that_adopts_them(world, tmp_path):

@@ -23,6 +23,7 @@ from roxdrive import grpo  # noqa: E402
 from roxdrive.batches import Observation  # noqa: E402
 from roxdrive.checkpoints import load_planner  # noqa: E402
 from roxdrive.evaluation import ClosedLoopEvaluator  # noqa: E402
+from roxdrive.grpo_update import GroupConfig, OptimisationConfig, RegularisationConfig  # noqa: E402
 from roxdrive.planner import parameter_groups  # noqa: E402
 from roxdrive.scenes import write_index, write_scene  # noqa: E402
 from roxdrive.scoring import ScorerConfig  # noqa: E402
@@ -172,9 +173,10 @@ def pretrained(models, tmp_path_factory) -> dict:
 
 def grpo_module(pretrained, **kwargs) -> GRPOModule:
     wm = EmbeddedWorldModel(TINY_CAMERA, chunk_frames=CHUNK, seed=0)
-    return GRPOModule(**{**dict(planner_checkpoint=pretrained["planner"], world_model=wm, group_size=3, steps=STEPS,
-                                picture_every_n_updates=0, scorer_preset="inhouse", beta=0.01,
-                                gradient_clip=1.0), **kwargs})
+    return GRPOModule(**{**dict(planner_checkpoint=pretrained["planner"], world_model=wm,
+                                group=GroupConfig(size=3, steps=STEPS), picture_every_n_updates=0,
+                                scorer_preset="inhouse", regularisation=RegularisationConfig(beta=0.01),
+                                optimisation=OptimisationConfig(gradient_clip=1.0)), **kwargs})
 
 
 def fit(module: GRPOModule, pretrained: dict, updates: int, callbacks=(), batch_size: int = 2) -> pl.Trainer:
@@ -204,8 +206,7 @@ def test_grpo_sample_then_tree_trains_the_policy_only_and_reloads_into_eval(pret
     assert module.updates == 2 and trainer.global_step == 2
     assert torch.equal(vector(module.reference), reference) and not torch.equal(vector(module.policy), policy)
 
-    tree = grpo_module(pretrained, planner_checkpoint=str(tmp_path / "ckpt" / "last.ckpt"), group_mode="tree",
-                       group_size=2)
+    tree = grpo_module(pretrained, planner_checkpoint=str(tmp_path / "ckpt" / "last.ckpt"), group=GroupConfig(mode="tree", size=2, steps=STEPS))
     tree_reference, tree_policy = vector(tree.reference), vector(tree.policy)
     fit(tree, pretrained, 1, [ModelCheckpoint(dirpath=tmp_path / "tree", save_last=True)], batch_size=1)
     assert torch.equal(vector(tree.reference), tree_reference) and not torch.equal(vector(tree.policy), tree_policy)

@@ -18,22 +18,27 @@ model:
         camera: {height: 256, width: 512}
         chunk_frames: 8
         unfaithful_prob: 0.0
-    group_mode: sample
-    group_size: 4
-    steps: 10                  # 10 x 8 frames = 80 future frames
-    temperature: 1.0
+    group:
+      mode: sample
+      size: 4
+      steps: 10                  # 10 x 8 frames = 80 future frames
+      temperature: 1.0
     scorer_preset: inhouse
-    gamma: 0.99
-    a_max: 3.0
-    beta: 0.01
-    lam: 1.0e-3
-    lr: 1.0e-4
-    backbone_lr_scale: 0.1
-    weight_decay: 0.01
-    lr_milestones: []
-    lr_values: []
-    gradient_clip: 1.0
-    val_episode_stride: 80
+    advantage:
+      gamma: 0.99
+      a_max: 3.0
+    regularisation:
+      beta: 0.01
+      lam: 1.0e-3
+    optimisation:
+      lr: 1.0e-4
+      backbone_lr_scale: 0.1
+      weight_decay: 0.01
+      lr_milestones: []
+      lr_values: []
+      gradient_clip: 1.0
+    validation:
+      episode_stride: 80
     picture_every_n_updates: 100
 data:
   class_path: datamodules.DrivingDataModule

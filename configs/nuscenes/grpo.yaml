@@ -21,21 +21,25 @@ model:
         camera: {height: 256, width: 512}
         chunk_frames: 24
         unfaithful_prob: 0.0
-    group_mode: tree
-    group_size: 6              # b: 6 candidates per stage, 6 x 6 = 36 per scene
-    steps: 2                   # 2 x 24 frames = 48 frames (4 s)
-    temperature: 1.0
+    group:
+      mode: tree
+      size: 6              # b: 6 candidates per stage, 6 x 6 = 36 per scene
+      steps: 2                   # 2 x 24 frames = 48 frames (4 s)
+      temperature: 1.0
     scorer_preset: nuscenes
-    gamma: 0.99
-    a_max: 3.0
-    beta: 0.4
-    lam: 1.0e-3
-    lr: 1.0e-4
-    backbone_lr_scale: 0.1
-    weight_decay: 0.01
-    lr_milestones: [50, 100]
-    lr_values: [3.0e-5, 1.0e-5]
-    gradient_clip: 10.0
+    advantage:
+      gamma: 0.99
+      a_max: 3.0
+    regularisation:
+      beta: 0.4
+      lam: 1.0e-3
+    optimisation:
+      lr: 1.0e-4
+      backbone_lr_scale: 0.1
+      weight_decay: 0.01
+      lr_milestones: [50, 100]
+      lr_values: [3.0e-5, 1.0e-5]
+      gradient_clip: 10.0
     picture_every_n_updates: 25
 data:
   class_path: datamodules.DrivingDataModule

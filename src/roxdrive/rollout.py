@@ -1,4 +1,4 @@
-"""The rollout engine: a planner driven against a world model, for both group modes of the GRPO stage and for
+"""The rollout engine: a planner driven against a world model, for the group modes of the GRPO stage and for
 the closed-loop evaluator (paper Algorithm 1, lines 5-12; Sec. 4.3).
 
 * ``rollout``: G sessions per scene, each step's candidate chosen by ``select_candidates`` (``argmax`` for
@@ -8,8 +8,10 @@ the closed-loop evaluator (paper Algorithm 1, lines 5-12; Sec. 4.3).
   softmax(z / temperature)) and each non-terminal branch is expanded again, giving ``branches ** steps``
   leaves (6 x 6 = 36). Branching forks world-model sessions (``fork_sessions``), so the world model's session
   state must live in ``Sessions`` (true of every ``SessionWorldModel``).
-* ``group_rollout`` picks one of the two and returns what the GRPO update needs: the ``RolloutRecord``, the
-  duplicate leaves ``is_absent`` and the id of the state each step was decided in.
+* ``first_decision_rollout``: G distinct first decisions (tree mode's first stage), then the greedy policy (ours).
+* The group modes (``GroupMode``: ``SampledGroups``, ``TreeGroups``, ``FirstDecisionGroups``, by name in
+  ``GROUP_MODES``) wrap them for the GRPO update: each returns a ``Group``, the ``RolloutRecord``, the duplicate
+  leaves ``is_absent``, the id of the state each step was decided in and the steps the losses train.
 
 Each step: observation of every live session -> planner -> choose k -> the world model executes the first
 ``chunk_frames`` points -> the executed chunk is scored against the logged scene (``SceneScorer``, Eq. 8)
@@ -108,6 +110,11 @@ class RolloutRecord:
     @property
     def steps(self) -> int:
         return self.index.shape[2]
+
+    @property
+    def is_failed(self) -> Tensor:
+        """``[B, G]`` bool, the session ended in a terminal event (collision or lane violation) on a driven step."""
+        return (self.is_terminal & self.is_valid).any(-1)
 
     def observations(self) -> Observation:
         """All stored observations flattened to B * G * L rows (scene-major, then session, then step), for
@@ -409,27 +416,97 @@ def first_decision_rollout(planner: nn.Module, world_model: WorldModel, scenes: 
     return record, torch.zeros(B, G, dtype=torch.bool), state_of
 
 
-def group_rollout(mode: Literal["sample", "tree", "first"], planner: nn.Module, world_model: WorldModel,
-                  scenes: list[Scene], start_frames: Tensor, group_size: int, steps: int,
-                  scorer_config: ScorerConfig, temperature: float, generator: torch.Generator,
-                  history_frames: int, history_stride: int,
-                  timer: Timer | None = None) -> tuple[RolloutRecord, Tensor, Tensor]:
-    """The GRPO group of every scene (Sec. 4.3): ``sample`` (G independent sampled sessions, in-house),
-    ``tree`` (``tree_rollout`` with ``group_size`` branches, nuScenes) or ``first`` (``first_decision_rollout``:
-    ``group_size`` distinct first decisions, then greedy; ours).
+@dataclass
+class Group:
+    """What a group mode hands the GRPO update (shapes: B scenes, G group members, L decision steps)."""
 
-    Returns ``(record, is_absent [B, G], state_of [B, G, L])``; in sample mode no member is absent and every
-    step has its own state.
-    """
-    if mode == "tree":
-        return tree_rollout(planner, world_model, scenes, start_frames, group_size, steps, scorer_config,
-                            temperature, generator, history_frames, history_stride, timer)
-    if mode == "first":
-        return first_decision_rollout(planner, world_model, scenes, start_frames, group_size, steps, scorer_config,
-                                      temperature, generator, history_frames, history_stride, timer)
-    if mode != "sample":
-        raise ValueError(f"mode={mode!r}: choose sample, tree or first")
-    record = rollout(planner, world_model, scenes, start_frames, group_size, steps, scorer_config, "sample",
-                     temperature, generator, history_frames, history_stride, timer)
-    B, G, Lh = record.index.shape
-    return record, torch.zeros(B, G, dtype=torch.bool), torch.arange(B * G * Lh).view(B, G, Lh)
+    record: RolloutRecord  #: the group's rollouts
+    is_absent: Tensor  #: [B, G] bool, a duplicate leaf of a tree branch that ended early (not a group member)
+    state_of: Tensor  #: [B, G, L] long, the id of the state each step was decided in (siblings share it)
+    is_step_trained: Tensor  #: [B, G, L] bool, the steps whose decisions the losses train (drawn from pi_theta)
+
+
+class GroupMode:
+    """How the G members of a scene's group are rolled out (Sec. 4.3; Algorithm 1 lines 5-13). A mode is built
+    from its ``size`` (what that number means is the mode's own; see each subclass) and rolls out with
+    ``__call__``; ``problems`` names what it cannot do with a planner of ``num_anchors`` candidates."""
+
+    name: str = ""
+
+    def __init__(self, size: int):
+        self.size = int(size)
+
+    def problems(self, num_anchors: int) -> list[str]:
+        return []
+
+    def __call__(self, planner: nn.Module, world_model: WorldModel, scenes: list[Scene], start_frames: Tensor,
+                 steps: int, scorer_config: ScorerConfig, temperature: float, generator: torch.Generator,
+                 history_frames: int, history_stride: int, timer: Timer | None = None) -> Group:
+        raise NotImplementedError
+
+
+class SampledGroups(GroupMode):
+    """``sample`` (in-house): ``size`` = G independent sessions per scene, each step sampled from
+    softmax(z / temperature) (``rollout``); no member is absent, every step has its own state and is trained."""
+
+    name = "sample"
+
+    def __call__(self, planner, world_model, scenes, start_frames, steps, scorer_config, temperature, generator,
+                 history_frames, history_stride, timer=None) -> Group:
+        record = rollout(planner, world_model, scenes, start_frames, self.size, steps, scorer_config, "sample",
+                         temperature, generator, history_frames, history_stride, timer)
+        B, G, Lh = record.index.shape
+        return Group(record, torch.zeros(B, G, dtype=torch.bool), torch.arange(B * G * Lh).view(B, G, Lh),
+                     record.is_valid)
+
+
+class _Enumerating(GroupMode):
+    """A mode that enumerates ``size`` distinct candidates of one state (needs K >= size)."""
+
+    def problems(self, num_anchors: int) -> list[str]:
+        if num_anchors < self.size:
+            return [f"{self.name} mode enumerates group_size={self.size} distinct candidates of K={num_anchors}"]
+        return []
+
+
+class TreeGroups(_Enumerating):
+    """``tree`` (nuScenes): ``size`` = the branching factor b; every decision step expands each live session into
+    b distinct candidates, a logical group of b^L leaves (``tree_rollout``; 6 x 6 = 36). The leaves of a branch
+    that ended early are absent except the first; every valid step is trained."""
+
+    name = "tree"
+
+    def __call__(self, planner, world_model, scenes, start_frames, steps, scorer_config, temperature, generator,
+                 history_frames, history_stride, timer=None) -> Group:
+        record, is_absent, state_of = tree_rollout(planner, world_model, scenes, start_frames, self.size, steps,
+                                                   scorer_config, temperature, generator, history_frames,
+                                                   history_stride, timer)
+        return Group(record, is_absent, state_of, record.is_valid)
+
+
+class FirstDecisionGroups(_Enumerating):
+    """``first`` (ours; docs/grpo.md): ``size`` = G distinct first decisions per scene, then the greedy policy
+    (``first_decision_rollout``). Only the first decision is trained: the later ones are greedy, not drawn from
+    pi_theta, and the group's returns compare the first decision alone."""
+
+    name = "first"
+
+    def __call__(self, planner, world_model, scenes, start_frames, steps, scorer_config, temperature, generator,
+                 history_frames, history_stride, timer=None) -> Group:
+        record, is_absent, state_of = first_decision_rollout(planner, world_model, scenes, start_frames, self.size,
+                                                             steps, scorer_config, temperature, generator,
+                                                             history_frames, history_stride, timer)
+        return Group(record, is_absent, state_of, record.is_valid & (torch.arange(record.steps) == 0))
+
+
+#: the group modes by name (``GRPOModule``'s ``group.mode``)
+GROUP_MODES: dict[str, type[GroupMode]] = {mode.name: mode for mode in (SampledGroups, TreeGroups,
+                                                                          FirstDecisionGroups)}
+GroupModeName = Literal["sample", "tree", "first"]
+
+
+def group_mode(name: str, size: int) -> GroupMode:
+    """The group mode called ``name`` with its ``size`` (``GROUP_MODES``)."""
+    if name not in GROUP_MODES:
+        raise ValueError(f"group mode {name!r}: choose one of {', '.join(GROUP_MODES)}")
+    return GROUP_MODES[name](size)
