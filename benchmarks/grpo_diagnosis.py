@@ -69,7 +69,7 @@ def main() -> None:
                              "sample", 1.0, generator, dm.history_frames, dm.history_stride)
         verdict = avfe.filter(record)
         parts["returns"].append(grpo.discounted_returns(record.reward, record.is_valid))
-        parts["failed"].append((record.is_terminal & record.is_valid).any(-1))
+        parts["failed"].append(record.is_failed)
         parts["ran"].append(~record.is_session_failed)
         parts["faithful"].append(verdict.is_faithful)
         parts["eligible"].append(verdict.is_eligible)

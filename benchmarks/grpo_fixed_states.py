@@ -35,7 +35,7 @@ STEPS, CHUNK = 4, 12  # the embedded preset: 4 decision steps x 12 frames
 def outcome(record: RolloutRecord) -> tuple[float, float]:
     """Mean discounted return and failure rate (a terminal event) of a record's rollouts."""
     returns = grpo.discounted_returns(record.reward, record.is_valid)
-    failed = (record.is_terminal & record.is_valid).any(-1)
+    failed = record.is_failed
     return returns.mean().item(), failed.float().mean().item()
 
 

@@ -140,7 +140,7 @@ def draw_groups(args, policy, wm, windows, scorer, generator) -> tuple[list, int
                     greedy = rollout(policy, wm, [c[0] for c in candidates], torch.tensor([c[1] for c in candidates]),
                                      1, STEPS, scorer, "argmax")
                 policy.train()
-                failed = (greedy.is_terminal & greedy.is_valid).any(-1)[:, 0]
+                failed = greedy.is_failed[:, 0]
                 chunk += [c for c, f in zip(candidates, failed.tolist(), strict=True) if f]
             mined = args.B if args.mine_groups is None else args.mine_groups
             chunk = chunk[:mined] + [next(windows) for _ in range(args.B - min(mined, len(chunk)))]
@@ -152,7 +152,7 @@ def draw_groups(args, policy, wm, windows, scorer, generator) -> tuple[list, int
         with torch.no_grad():
             rec = rollout(actor, wm, [c[0] for c in chunk], torch.tensor([c[1] for c in chunk]), args.G, STEPS,
                           scorer, args.cont if args.first_branch else "sample", args.temp, generator)
-        failed = (rec.is_terminal & rec.is_valid).any(-1)  # (B, G)
+        failed = rec.is_failed  # (B, G)
         returns = grpo.discounted_returns(rec.reward, rec.is_valid, args.gamma)
         for b in range(len(chunk)):
             if not args.mixed or bool(failed[b].any() and (~failed[b]).any()):

@@ -190,3 +190,26 @@ def test_group_outcomes_and_advantage_share_hand_numbers():
     assert grpo.advantage_share(advantage, out.is_all_safe_group).item() == pytest.approx(0.2)
     assert grpo.advantage_share(advantage, out.is_mixed_group).item() == pytest.approx(0.4)
     assert grpo.advantage_share(torch.zeros(2, 2), torch.tensor([True, False])).item() == 0.0
+
+
+@pytest.mark.parametrize("scale", grpo.ADVANTAGE_SCALES)
+def test_dropped_slots_may_hold_nan_and_a_kept_nan_is_an_error(scale):
+    """Dropped rollouts' returns are never read (NaN and inf there change nothing); a non-finite kept return is a
+    clear error, never NaN advantages."""
+    keep = torch.tensor([[True, True, True, False], [True, False, True, False]])
+    finite = torch.tensor([[1.0, 2.0, 4.0, 100.0], [0.5, 100.0, -1.0, 100.0]], dtype=torch.float64)
+    poisoned = finite.clone()
+    poisoned[0, 3], poisoned[1, 1], poisoned[1, 3] = float("nan"), float("inf"), float("nan")
+    reference = grpo.group_advantages(finite, keep, scale=scale)
+    result = grpo.group_advantages(poisoned, keep, scale=scale)
+    assert torch.isfinite(result.advantage).all()
+    torch.testing.assert_close(result.advantage, reference.advantage, rtol=0, atol=0)
+    # by hand (group scale): scene 0 is (1, 2, 4) - 7/3 over the population std of (1, 2, 4)
+    if scale == "group":
+        centred = torch.tensor([1.0, 2.0, 4.0], dtype=torch.float64) - 7.0 / 3.0
+        torch.testing.assert_close(result.advantage[0, :3], centred / centred.pow(2).mean().sqrt())
+    for bad in (float("nan"), float("inf")):
+        kept_bad = finite.clone()
+        kept_bad[1, 2] = bad
+        with pytest.raises(ValueError, match=r"kept rollouts must be finite.*\[\[1, 2\]\]"):
+            grpo.group_advantages(kept_bad, keep, scale=scale)

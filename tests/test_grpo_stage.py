@@ -2,6 +2,8 @@
 with filtering / revision / validation / checkpointing, and kill-and-resume (the 2-process DDP run is in
 test_grpo_ddp.py)."""
 
+import copy
+
 import lightning.pytorch as pl
 import numpy as np
 import pytest
@@ -11,17 +13,20 @@ from grpo_world import CHUNK, STEPS, N, anchors, datamodule, make_world
 from lightning.pytorch.callbacks import Callback, ModelCheckpoint
 
 from callbacks import AVFEFilter, HardScene, HardSceneQueue
+from roxdrive.batches import ClosedLoopBatch
 from roxdrive.checkpoints import CheckpointError, load_checkpoint_file, load_planner
 from roxdrive.evaluation import ClosedLoopEvaluator
 from roxdrive.grpo_update import (
     AdvantageConfig,
     GroupConfig,
+    GRPOUpdate,
     OptimisationConfig,
+    RegularisationConfig,
     SelectionConfig,
     ValidationConfig,
 )
 from roxdrive.planner import CameraPlanner
-from roxdrive.rollout import tree_rollout
+from roxdrive.rollout import observation_rows, tree_rollout
 from roxdrive.scoring import ScorerConfig
 from roxdrive.selection import AllScenes, DynamicSampling, GreedyFailureMining
 from roxdrive.stages.checkpoint_io import SafeCheckpointIO
@@ -245,8 +250,6 @@ def test_kill_and_resume_restores_queue_counter_optimizer_and_rng(world, tmp_pat
 def test_greedy_failure_mining_keeps_the_windows_the_policy_fails(world):
     # a policy that always takes the 9 m/s anchor: from frame 26 (ego front at 13 + 2.54 m) it reaches the car parked
     # at 22 m (rear at 19.75 m) within the 2 x 6 frames (1 s: 24.5 m); from frame 8 (front at 6.54 m) it does not
-    from roxdrive.batches import ClosedLoopBatch
-
     policy = load_planner(world["planner"])
     with torch.no_grad():
         policy.classification_head.bias.copy_(torch.tensor([-100.0, -100.0, -100.0, 100.0]))
@@ -386,3 +389,56 @@ def test_hard_scene_queue_with_the_training_stream_is_a_clear_error(world, tmp_p
     dm.train_stream = True  # as DrivingDataModule(train_stream=True) sets it (synthetic source only)
     with pytest.raises(ValueError, match="drop the queue callback or the stream"):
         trainer(tmp_path, 1, [HardSceneQueue()]).fit(module, dm)
+
+
+# -------------------------------------------------------------------------- training direction and NaN guard
+def two_anchor_rule(tmp_path, speeds=(3.0, 9.0)):
+    """A GRPOUpdate over a fresh 2-anchor planner (3 m/s: safe; 9 m/s: hits the car parked 12 m ahead from frame 8,
+    test_tree_rollout's hand computation), first-decision groups of both anchors."""
+    torch.manual_seed(0)
+    planner = CameraPlanner(num_anchors=len(speeds), horizon=N, history_frames=3, channels=(4,), hidden_dim=8)
+    planner.set_vocabulary(anchors(speeds))
+    reference = copy.deepcopy(planner).eval().requires_grad_(False)
+    wm = EmbeddedWorldModel(TINY_CAMERA, chunk_frames=CHUNK, seed=0)
+    rule = GRPOUpdate(planner, reference, wm, ScorerConfig.nuscenes(), GroupConfig("first", 2, STEPS),
+                      AdvantageConfig(), SelectionConfig(), RegularisationConfig(), torch.Generator().manual_seed(0),
+                      history_frames=3, history_stride=4)
+    batch = ClosedLoopBatch(scenes=[straight_scene("near_car", car_x=12.0)], start_frame=torch.tensor([8]),
+                            scene_id=["near_car"])
+    return planner, rule, batch
+
+
+def test_seeded_updates_lower_the_crashing_anchor_and_raise_the_safe_one(tmp_path):
+    """Reward -> returns -> advantages -> loss -> AdamW: a sign flip anywhere lowers the safe anchor instead."""
+    planner, rule, batch = two_anchor_rule(tmp_path)
+    optimizer = torch.optim.AdamW(planner.parameters(), lr=1e-2)
+
+    def probabilities(result):  # pi_theta(. | s_0) at the start state of the scene
+        obs = observation_rows(result.record.observations(), torch.tensor([0]))
+        with torch.no_grad():
+            return torch.softmax(planner(obs).logits, -1)[0]
+
+    first = rule(batch)
+    failed = first.record.is_failed[0]  # (2,) the member that took 9 m/s crashed, the 3 m/s one did not
+    crash = int(first.record.index[0, failed.nonzero().flatten(), 0])
+    assert failed.tolist().count(True) == 1 and planner.vocabulary[crash, -1, 0] > planner.vocabulary[1 - crash, -1, 0]
+    assert (first.advantages.advantage[0, failed] < 0).all() and (first.advantages.advantage[0, ~failed] > 0).all()
+    before = probabilities(first)
+    result = first
+    for _ in range(4):
+        optimizer.zero_grad()
+        result.terms["loss/total"].backward()
+        optimizer.step()
+        result = rule(batch)
+    after = probabilities(result)
+    assert after[crash] < 0.8 * before[crash] and after[1 - crash] > before[1 - crash]  # measured: 0.057 -> 0.030
+
+
+def test_a_non_finite_logit_of_a_kept_rollout_is_an_error_before_any_step(tmp_path):
+    planner, rule, batch = two_anchor_rule(tmp_path)
+    group = rule.rollout(batch)
+    with torch.no_grad():
+        planner.classification_head.bias.fill_(float("nan"))  # pi_theta's logits turn NaN after the rollout
+    advantage = torch.tensor([[1.0, -1.0]], dtype=torch.float64)
+    with pytest.raises(FloatingPointError, match="RL loss is not finite"):
+        rule.losses(group, advantage, torch.ones(1, 2, dtype=torch.bool))

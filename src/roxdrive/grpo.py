@@ -1,4 +1,4 @@
-"""Scene-level closed-loop GRPO math (paper Sec. 4.3, Eqs. 9-11, 13, 4; Eq. 22 note on |G| <= 1).
+"""Scene-level closed-loop GRPO math (paper Sec. 4.3, Eqs. 9-11, 13, 4; groups with |G*| <= 1 skipped).
 
 Shapes follow the project legend: B scenes, G sessions (rollouts) per scene, L decision steps, K candidates.
 Masks: ``valid [B, G, L]`` marks the decision steps T_g a rollout took before its terminal event or the
@@ -48,7 +48,7 @@ class GroupAdvantages(NamedTuple):
 
     advantage: Tensor  #: [B, G] A_g; 0 for dropped rollouts and for zero-std or skipped groups
     is_zero_std_group: Tensor  #: [B] bool, >= 2 kept rollouts whose returns are all equal (no signal)
-    is_skipped_group: Tensor  #: [B] bool, at most one kept rollout (the scene is skipped, Eq. 22 note)
+    is_skipped_group: Tensor  #: [B] bool, at most one kept rollout (the scene is skipped)
 
 
 def group_advantages(
@@ -67,7 +67,8 @@ def group_advantages(
 
     Two edge cases get zero advantages in every mode: a group whose kept returns are all equal
     (``sigma_R <= zero_std_tol``, so float round-off divided by eps cannot turn into +-A_max noise), and a group
-    with ``|G*| <= 1`` (skipped, Eq. 22 note). Rollouts outside G* get 0.
+    with ``|G*| <= 1`` (skipped: Sec. 4.3, a group of one has no baseline). Rollouts outside G* get 0 and may hold
+    NaN; a non-finite return inside G* is a ``ValueError``.
 
     Args:
         returns: ``[B, G]`` discounted returns R_g.
@@ -87,6 +88,10 @@ def group_advantages(
         raise ValueError(f"eps and zero_std_tol must be >= 0, got {eps}, {zero_std_tol}")
     if scale not in ADVANTAGE_SCALES:
         raise ValueError(f"scale={scale!r}: choose one of {', '.join(ADVANTAGE_SCALES)}")
+    bad = keep & ~torch.isfinite(returns)  # (B, G) a kept return that is NaN or infinite
+    if bad.any():
+        raise ValueError(f"returns of kept rollouts must be finite; (scene, member) {torch.nonzero(bad).tolist()} are "
+                         "not (a non-finite reward of a driven step): drop them from keep or fix the reward")
     count = keep.sum(-1)  # (B,)
     weight = keep.to(returns.dtype)  # (B, G)
     kept = torch.where(keep, returns, torch.zeros_like(returns))  # (B, G) dropped returns may be NaN

@@ -366,8 +366,8 @@ class GRPOUpdate:
         l_ae = grpo.regularization(entropy.view(shape), is_step_used, keep)
         total = grpo.total_loss(l_grpo, l_kl, l_ae, r.beta, r.lam)
         if not torch.isfinite(total):
-            raise FloatingPointError(f"GRPO update: the RL loss is not finite (L_cl-grpo {float(l_grpo)}, L_kl "
-                                     f"{float(l_kl)}, L_ae {float(l_ae)}): a kept rollout's logits are not finite; "
+            raise FloatingPointError(f"GRPO update: the RL loss is not finite (L_cl-grpo {l_grpo.item()}, L_kl "
+                                     f"{l_kl.item()}, L_ae {l_ae.item()}): a kept rollout's logits are not finite; "
                                      "no optimiser step is taken")
         # + an exact zero through every parameter: DDP (find_unused_parameters=False) needs a gradient for all
         none = torch.tensor(float("nan"))

@@ -74,7 +74,7 @@ class Headroom:
 
 
 def _safe(record: RolloutRecord) -> Tensor:
-    return ~(record.is_terminal & record.is_valid).any(-1) & ~record.is_session_failed  # (B, G)
+    return ~record.is_failed & ~record.is_session_failed  # (B, G)
 
 
 def headroom(planner: Planner, make_world_model, scenes: list[Scene], start_frames: Tensor, steps: int,
