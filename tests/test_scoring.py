@@ -12,6 +12,7 @@ from shapely.geometry import LineString, Point, box
 
 from roxdrive.scenes import Polylines, Scene, SceneError
 from roxdrive.scoring import (
+    REWARD_TERMS,
     RewardTerms,
     SceneScorer,
     ScorerConfig,
@@ -481,7 +482,6 @@ def test_contacted_agents_on_the_parked_car_scene():
 
 
 def test_scene_scorers_share_one_scorer_per_scene_and_it_keeps_no_state_between_windows():
-    from dataclasses import fields
 
     from closed_loop_scenes import straight_scene
 
@@ -497,6 +497,8 @@ def test_scene_scorers_share_one_scorer_per_scene_and_it_keeps_no_state_between_
 
     scorers[1].score(*window(2))  # a first window through the shared scorer ...
     shared, fresh = scorers[3].score(*window(40)), SceneScorer(car, ScorerConfig()).score(*window(40))
-    for f in fields(shared):  # ... leaves the second one as a scorer of its own scores it
-        np.testing.assert_array_equal(getattr(shared, f.name), getattr(fresh, f.name))
+    assert shared.values.keys() == fresh.values.keys() == REWARD_TERMS.keys()
+    for name in REWARD_TERMS:  # ... leaves the second one as a scorer of its own scores it
+        np.testing.assert_array_equal(getattr(shared, name), getattr(fresh, name))
+    np.testing.assert_array_equal(shared.terminal_index, fresh.terminal_index)
     assert bool(shared.is_collision[0])  # the window reaches the car: a real contact compared, not two zeros

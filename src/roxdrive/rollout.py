@@ -34,12 +34,10 @@ from torch import Tensor, nn
 from roxdrive.batches import Observation
 from roxdrive.geometry import global_to_ego_xyyaw
 from roxdrive.scenes import Scene
-from roxdrive.scoring import SceneScorer, ScorerConfig
+from roxdrive.scoring import REWARD_TERMS, SceneScorer, ScorerConfig
 from roxdrive.timing import Timer, section
 from roxdrive.world_model import Sessions, WorldModel, observation, observes_generated
 
-TERM_FIELDS = ("reward", "q_obj", "q_lane", "q_prog", "q_comf", "q_ctr", "d_obj", "d_lane")
-FLAG_FIELDS = ("is_collision", "is_lane_violation", "is_terminal")
 #: choose(logits [S, K]) -> (index [S], log-probability [S]) of the candidate each session executes
 Chooser = Callable[[Tensor], tuple[Tensor, Tensor]]
 
@@ -58,8 +56,8 @@ class RolloutRecord:
     executed           [B, G, L, chunk, 3] float64 global executed poses (the commanded ones)
     executed_ego       [B, G, L, chunk, 3] float64 the same in the ego frame of the step's start pose
     start_xyyaw        [B, G, L, 3] float64 global ego pose at the step start; start_frame [B, G, L] long
-    reward, q_obj, q_lane, q_prog, q_comf, q_ctr, d_obj, d_lane   [B, G, L] float64 (``RewardTerms``)
-    is_collision, is_lane_violation, is_terminal                  [B, G, L] bool
+    terms              {name: [B, G, L]} one per ``scoring.REWARD_TERMS`` entry (float64, bool for the flags),
+                       read as attributes: ``record.reward``, ``record.q_prog``, ``record.is_terminal`` ...
     terminal_index     [B, G, L] long, first terminal point of the chunk (-1 for none)
     is_valid           [B, G, L] bool, the step was driven and scored
     obs_frames         [B, G, L, T_h, C, 3, H, W] float32 the planner's observation at each step, with
@@ -83,17 +81,7 @@ class RolloutRecord:
     executed_ego: Tensor
     start_xyyaw: Tensor
     start_frame: Tensor
-    reward: Tensor
-    q_obj: Tensor
-    q_lane: Tensor
-    q_prog: Tensor
-    q_comf: Tensor
-    q_ctr: Tensor
-    d_obj: Tensor
-    d_lane: Tensor
-    is_collision: Tensor
-    is_lane_violation: Tensor
-    is_terminal: Tensor
+    terms: dict[str, Tensor]
     terminal_index: Tensor
     is_valid: Tensor
     obs_frames: Tensor
@@ -107,9 +95,23 @@ class RolloutRecord:
     consumed_generated: Tensor
     is_faithful: Tensor
 
+    def __getattr__(self, name: str) -> Tensor:
+        terms = self.__dict__.get("terms")
+        if terms is not None and name in terms:
+            return terms[name]
+        raise AttributeError(f"RolloutRecord has no field or reward term {name!r}")
+
     @property
     def steps(self) -> int:
         return self.index.shape[2]
+
+    def step_tensors(self) -> dict[str, Tensor]:
+        """Every per-step tensor ``[B, G, L, ...]`` by name, the reward terms included (what a record of more
+        steps or leaves is assembled from)."""
+        shape = self.index.shape
+        steps = {f.name: getattr(self, f.name) for f in fields(self) if isinstance(getattr(self, f.name), Tensor)
+                 and getattr(self, f.name).dim() >= 3 and getattr(self, f.name).shape[:3] == shape}
+        return steps | self.terms
 
     @property
     def is_failed(self) -> Tensor:
@@ -129,6 +131,12 @@ class RolloutRecord:
         frame of ``AVFE.estimate_trajectory(video)``); NaN after a session stopped."""
         path = self.executed.flatten(2, 3)  # (B, G, L chunk, 3)
         return global_to_ego_xyyaw(path, self.start_xyyaw[:, :, 0])
+
+
+def step_fields(steps: dict[str, Tensor]) -> dict[str, Any]:
+    """``RolloutRecord`` keyword arguments from a flat dict of step tensors: the reward terms go to ``terms``."""
+    return {k: v for k, v in steps.items() if k not in REWARD_TERMS} | {
+        "terms": {name: steps[name] for name in REWARD_TERMS}}
 
 
 def device_of(module: nn.Module) -> torch.device:
@@ -246,7 +254,7 @@ def drive(planner: nn.Module, world_model: WorldModel, scenes: list[Scene], sess
     rec: dict[str, list[Tensor]] = {name: [] for name in ("index", "log_prob", "logits", "executed", "executed_ego",
                                                          "start_xyyaw", "start_frame", "is_valid", "obs_frames",
                                                          "obs_speed", "obs_acceleration", "obs_command",
-                                                         "terminal_index", *TERM_FIELDS, *FLAG_FIELDS)}
+                                                         "terminal_index", *REWARD_TERMS)}
     for _ in range(L):
         live = sessions.is_live
         obs = observation(sessions, history_frames, history_stride)
@@ -263,8 +271,8 @@ def drive(planner: nn.Module, world_model: WorldModel, scenes: list[Scene], sess
         with section(timer, "world_model"):
             result = world_model.step(sessions, action)
         sessions, valid = result.sessions, result.is_valid
-        terms = {name: torch.full((S,), math.nan, dtype=torch.float64) for name in TERM_FIELDS}
-        terms |= {name: torch.zeros(S, dtype=torch.bool) for name in FLAG_FIELDS}
+        terms = {name: torch.zeros(S, dtype=torch.bool) if term.is_flag else
+                 torch.full((S,), math.nan, dtype=torch.float64) for name, term in REWARD_TERMS.items()}
         terminal_index = torch.full((S,), -1, dtype=torch.long)
         speed0 = before.scorer_speed()
         for b in torch.unique(before.scene_index[valid]).tolist():
@@ -272,7 +280,7 @@ def drive(planner: nn.Module, world_model: WorldModel, scenes: list[Scene], sess
             with section(timer, "scoring"):
                 scored = scorers[b].score(result.executed[idx].numpy(), before.frame[idx].numpy(),
                                           before.ego_xyyaw[idx].numpy(), speed0[idx].numpy())
-            for name in (*TERM_FIELDS, *FLAG_FIELDS):
+            for name in REWARD_TERMS:
                 terms[name][idx] = torch.as_tensor(getattr(scored, name)).to(terms[name].dtype)
             terminal_index[idx] = torch.as_tensor(scored.terminal_index, dtype=torch.long)
         sessions = replace(sessions, is_active=sessions.is_active & ~terms["is_terminal"])
@@ -289,14 +297,14 @@ def drive(planner: nn.Module, world_model: WorldModel, scenes: list[Scene], sess
         rec["obs_acceleration"].append(obs.acceleration)
         rec["obs_command"].append(obs.command)
         rec["terminal_index"].append(terminal_index)
-        for name in (*TERM_FIELDS, *FLAG_FIELDS):
+        for name in REWARD_TERMS:
             rec[name].append(terms[name])
     grid = {name: torch.stack(values, dim=1).reshape(B, G, L, *values[0].shape[1:]) for name, values in rec.items()}
     video = sessions.front_video.reshape(B, G, *sessions.front_video.shape[1:])  # (B, G, 1 + L chunk, 3, H, W)
     video_valid = torch.cat([torch.ones(B, G, 1, dtype=torch.bool), grid["is_valid"].repeat_interleave(chunk, -1)], -1)
     faithful = sessions.state.get("is_faithful", torch.ones(S, dtype=torch.bool))
     record = RolloutRecord(
-        scene_id=[s.scene_id for s in scenes], group_size=G, chunk_frames=chunk, **grid, video=video,
+        scene_id=[s.scene_id for s in scenes], group_size=G, chunk_frames=chunk, **step_fields(grid), video=video,
         video_valid=video_valid, is_session_failed=sessions.is_session_failed.reshape(B, G),
         failure_reason=[sessions.failure_reason[b * G:(b + 1) * G] for b in range(B)],
         consumed_generated=sessions.consumed_generated.reshape(B, G), is_faithful=faithful.reshape(B, G))
@@ -360,17 +368,14 @@ def tree_rollout(planner: nn.Module, world_model: WorldModel, scenes: list[Scene
         stages.append(record)
     G = b**Lh
     leaf = torch.arange(G)
-    grids: dict[str, Any] = {}
-    for f in fields(RolloutRecord):
-        first = getattr(stages[0], f.name)
-        if isinstance(first, Tensor) and first.dim() >= 3 and first.shape[:3] == (B, b, 1):
-            grids[f.name] = torch.cat([getattr(rec, f.name)[:, leaf // b ** (Lh - 1 - stage)]
-                                       for stage, rec in enumerate(stages)], dim=2)  # (B, G, L, ...)
+    per_stage = [rec.step_tensors() for rec in stages]
+    grids = {name: torch.cat([steps[name][:, leaf // b ** (Lh - 1 - stage)] for stage, steps in enumerate(per_stage)],
+                             dim=2) for name in per_stage[0]}  # (B, G, L, ...)
     final = stages[-1]
     chunk = final.chunk_frames
     video_valid = torch.cat([torch.ones(B, G, 1, dtype=torch.bool), grids["is_valid"].repeat_interleave(chunk, -1)], -1)
-    record = RolloutRecord(scene_id=final.scene_id, group_size=G, chunk_frames=chunk, **grids, video=final.video,
-                           video_valid=video_valid, is_session_failed=final.is_session_failed,
+    record = RolloutRecord(scene_id=final.scene_id, group_size=G, chunk_frames=chunk, **step_fields(grids),
+                           video=final.video, video_valid=video_valid, is_session_failed=final.is_session_failed,
                            failure_reason=final.failure_reason, consumed_generated=final.consumed_generated,
                            is_faithful=final.is_faithful)
     child = torch.stack([(leaf // b ** (Lh - 1 - stage)) % b for stage in range(Lh)], -1)  # (G, L) branch per stage
@@ -405,12 +410,11 @@ def first_decision_rollout(planner: nn.Module, world_model: WorldModel, scenes: 
         greedy = partial(select_candidates, select="argmax", temperature=temperature)
         rest, _ = drive(planner, world_model, scenes, sessions, Lh - 1, scorers, greedy, history_frames,
                         history_stride, timer)
-        steps_of = {f.name: torch.cat([getattr(first, f.name), getattr(rest, f.name)], dim=2) for f in fields(first)
-                    if isinstance(getattr(first, f.name), Tensor) and getattr(first, f.name).dim() >= 3
-                    and getattr(first, f.name).shape[:3] == (B, G, 1)}
+        later = rest.step_tensors()
+        steps_of = {name: torch.cat([value, later[name]], dim=2) for name, value in first.step_tensors().items()}
         video_valid = torch.cat([torch.ones(B, G, 1, dtype=torch.bool),
                                  steps_of["is_valid"].repeat_interleave(rest.chunk_frames, -1)], -1)
-        record = replace(rest, **steps_of, video_valid=video_valid)
+        record = replace(rest, **step_fields(steps_of), video_valid=video_valid)
     state_of = torch.arange(B * G * Lh).view(B, G, Lh)
     state_of[:, :, 0] = state_of[:, :1, 0]  # (B, G) siblings decide their first step in one state
     return record, torch.zeros(B, G, dtype=torch.bool), state_of

@@ -151,29 +151,63 @@ class ScorerConfig:
         return cls(**{**preset, **overrides})
 
 
-@dataclass
-class RewardTerms:
-    """Per-trajectory reward terms, every field ``[M]``.
+@dataclass(frozen=True)
+class RewardTerm:
+    """One entry of the reward-term registry ``REWARD_TERMS``.
 
-    ``q_prog`` is the value that enters the reward (gated in-house). ``q_ctr`` is NaN where centering is not
-    the quality term or no point had both lane boundaries within ``centering_radius``. ``d_obj`` / ``d_lane``
-    are clearances in metres capped at ``delta_plus`` (0 on contact). ``is_collision`` / ``is_lane_violation``
-    are the geometric contacts; ``is_terminal`` counts only the enabled ones, and ``terminal_index`` is the
-    first trajectory point (0-based) of a terminal contact, -1 for none.
+    ``is_flag``: a bool per step (False where a step was not driven) instead of a float64 (NaN there);
+    ``logged``: how the GRPO stage's per-update log reduces it over the driven steps (``train/<name>``; None: not
+    logged); ``logged_with``: the scorer's ``quality_term`` it is logged with (None: always).
     """
 
-    reward: np.ndarray
-    q_obj: np.ndarray
-    q_lane: np.ndarray
-    q_prog: np.ndarray
-    q_comf: np.ndarray
-    q_ctr: np.ndarray
-    d_obj: np.ndarray
-    d_lane: np.ndarray
-    is_collision: np.ndarray
-    is_lane_violation: np.ndarray
-    is_terminal: np.ndarray
-    terminal_index: np.ndarray
+    name: str
+    description: str
+    is_flag: bool = False
+    logged: Literal["mean", "nanmean"] | None = None
+    logged_with: str | None = None
+
+
+#: THE registry of per-step reward terms (Sec. 4.3, Eq. 8): ``SceneScorer.score`` returns one ``[M]`` array of each
+#: (``RewardTerms``), the rollout engine records each as ``RolloutRecord.<name> [B, G, L]``, and the GRPO log
+#: reduces the ``logged`` ones. A new term is an entry here and a value in ``SceneScorer.score``, nothing else.
+REWARD_TERMS: dict[str, RewardTerm] = {term.name: term for term in (
+    RewardTerm("reward", "r of Eq. 8, the weighted qualities or c_fail on a terminal step"),
+    RewardTerm("q_obj", "object clearance score phi(d_obj)", logged="mean"),
+    RewardTerm("q_lane", "lane-boundary clearance score phi(d_lane)", logged="mean"),
+    RewardTerm("q_prog", "progress score (gated by min(q_obj, q_lane) in-house)", logged="mean"),
+    RewardTerm("q_comf", "comfort score", logged="mean"),
+    RewardTerm("q_ctr", "lane-centering score (NaN off-lane or without the centering term)", logged="nanmean",
+               logged_with="centering"),
+    RewardTerm("d_obj", "object clearance in metres, capped at delta_plus (0 on contact)"),
+    RewardTerm("d_lane", "lane-boundary clearance in metres, capped at delta_plus (0 on contact)"),
+    RewardTerm("is_collision", "the ego box touched an agent box", is_flag=True),
+    RewardTerm("is_lane_violation", "the ego box crossed a drivable-area boundary", is_flag=True),
+    RewardTerm("is_terminal", "an enabled contact ended the session (use_collision, use_lane)", is_flag=True),
+)}
+
+
+class RewardTerms:
+    """Per-trajectory reward terms: one ``[M]`` array per ``REWARD_TERMS`` entry, read as attributes
+    (``terms.q_prog``), and ``terminal_index [M]``, the first trajectory point (0-based) of a terminal contact, -1
+    for none.
+
+    ``q_prog`` is the value that enters the reward (gated in-house). ``q_ctr`` is NaN where centering is not
+    the quality term or no point had both lane boundaries within ``centering_radius``. ``is_collision`` /
+    ``is_lane_violation`` are the geometric contacts; ``is_terminal`` counts only the enabled ones.
+    """
+
+    def __init__(self, terminal_index: np.ndarray, **values: np.ndarray):
+        missing, extra = REWARD_TERMS.keys() - values.keys(), values.keys() - REWARD_TERMS.keys()
+        if missing or extra:
+            raise ValueError(f"RewardTerms needs exactly the registered terms (REWARD_TERMS): missing "
+                             f"{sorted(missing)}, unregistered {sorted(extra)}")
+        self.terminal_index, self.values = terminal_index, values
+
+    def __getattr__(self, name: str) -> np.ndarray:
+        values = self.__dict__.get("values")
+        if values is not None and name in values:
+            return values[name]
+        raise AttributeError(f"RewardTerms has no term {name!r}")
 
 
 def phi(d: np.ndarray | float, delta_minus: float, delta_plus: float) -> np.ndarray:
@@ -797,9 +831,16 @@ class SceneScorer:
         Returns:
             RewardTerms with every field ``[M]``.
         """
-        cfg = self.config
         traj, start_frame, start_xyyaw, start_speed = self._check_inputs(traj, start_frame, start_xyyaw,
                                                                          start_speed)
+        values, terminal_index = self.term_values(traj, start_frame, start_xyyaw, start_speed)
+        return RewardTerms(terminal_index, **values)
+
+    def term_values(self, traj: np.ndarray, start_frame: np.ndarray, start_xyyaw: np.ndarray,
+                    start_speed: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray]:
+        """The value ``[M]`` of every registered reward term (``REWARD_TERMS``) and ``terminal_index [M]`` of
+        checked inputs (``score``'s, arrays); a new term is computed here."""
+        cfg = self.config
         M, n, _ = traj.shape
         frame = np.minimum(start_frame[:, None] + 1 + np.arange(n), self.num_frames - 1)  # (M, n)
         obj_contact, obj_dist, lane_contact, lane_dist = self._clearances(traj.reshape(-1, 3),
@@ -840,7 +881,6 @@ class SceneScorer:
             weights.append(cfg.w_clear)
         q = np.stack(terms, axis=-1) if terms else np.full((M, 0), np.nan)  # (M, m)
         reward = dense_reward(q, np.asarray(weights, dtype=np.float64), is_terminal, cfg.c_fail)
-        return RewardTerms(reward=reward, q_obj=q_obj, q_lane=q_lane, q_prog=q_prog, q_comf=q_comf,
-                           q_ctr=q_ctr, d_obj=d_obj, d_lane=d_lane, is_collision=obj_contact.any(axis=1),
-                           is_lane_violation=lane_contact.any(axis=1), is_terminal=is_terminal,
-                           terminal_index=terminal_index)
+        return dict(reward=reward, q_obj=q_obj, q_lane=q_lane, q_prog=q_prog, q_comf=q_comf, q_ctr=q_ctr, d_obj=d_obj,
+                    d_lane=d_lane, is_collision=obj_contact.any(axis=1), is_lane_violation=lane_contact.any(axis=1),
+                    is_terminal=is_terminal), terminal_index

@@ -304,7 +304,7 @@ class GRPOModule(pl.LightningModule):
     def log_update(self, result: UpdateResult, revision: dict[str, Tensor] | None,
                    grad_norms: dict[str, Tensor]) -> None:
         """Per-update diagnostics (``roxdrive.stages.grpo_logging``), learning rates and timings."""
-        stats = update_statistics(result, self.advantage.a_max, self.scorer_config.quality_term == "centering",
+        stats = update_statistics(result, self.advantage.a_max, self.scorer_config.quality_term,
                                   len(self.hard_queue) if self.hard_queue is not None else 0, self.updates)
         stats |= {**grad_norms, **(revision or {})}
         groups = self.optimizers().param_groups

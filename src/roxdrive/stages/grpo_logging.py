@@ -9,6 +9,8 @@ from torch import Tensor
 
 from roxdrive import grpo
 from roxdrive.grpo_update import UpdateResult
+from roxdrive.rollout import RolloutRecord
+from roxdrive.scoring import REWARD_TERMS
 from roxdrive.timing import Timer
 
 
@@ -24,10 +26,11 @@ NO_REVISION = {"revision/loss": float("nan"), "revision/classification": float("
                "revision/regression": float("nan"), "revision/grad_norm": float("nan"), "revision/samples": 0.0}
 
 
-def update_statistics(result: UpdateResult, a_max: float, has_quality_centering: bool, queue_size: int,
+def update_statistics(result: UpdateResult, a_max: float, quality_term: str, queue_size: int,
                       updates: int) -> dict[str, Tensor]:
-    """``train/*`` of one update: ``a_max`` (the advantage clipping, for ``train/advantage_clipped``),
-    ``has_quality_centering`` (the in-house preset's q_ctr is logged), the queue's size and the update count."""
+    """``train/*`` of one update: ``a_max`` (the advantage clipping, for ``train/advantage_clipped``), the
+    scorer's ``quality_term`` (which registered reward terms are logged: ``scoring.REWARD_TERMS``), the queue's
+    size and the update count."""
     record, returns, adv, keep, filtered = (result.record, result.returns, result.advantages, result.keep,
                                             result.filtered)
     present = ~result.group.is_absent  # (B, G) distinct group members
@@ -54,8 +57,7 @@ def update_statistics(result: UpdateResult, a_max: float, has_quality_centering:
         "train/queue_size": torch.tensor(float(queue_size)),
         "train/updates": torch.tensor(float(updates)),
         "train/reward_step_mean": record.reward[record.is_valid].mean(),
-        **{f"train/{name}": getattr(record, name)[record.is_valid].mean()
-           for name in ("q_prog", "q_comf", "q_obj", "q_lane")},
+        **reward_term_statistics(record, quality_term),
         **{k: torch.tensor(v) for k, v in NO_REVISION.items()},
         **result.terms,
     }
@@ -67,8 +69,6 @@ def update_statistics(result: UpdateResult, a_max: float, has_quality_centering:
               "train/mixed_advantage_share": grpo.advantage_share(adv.advantage, outcomes.is_mixed_group)}
     if result.is_greedy_failure is not None:
         stats["train/greedy_failure_fraction"] = result.is_greedy_failure.float().mean()
-    if has_quality_centering:  # the in-house preset's q_ctr (NaN off-lane)
-        stats["train/q_ctr"] = record.q_ctr[record.is_valid].nanmean()
     if filtered is not None:
         eligible = judged & filtered.is_eligible
         truth = record.is_faithful  # the world model's own error draw (all True when it reports none)
@@ -79,6 +79,17 @@ def update_statistics(result: UpdateResult, a_max: float, has_quality_centering:
                   "train/avfe_rejected_faithful": fraction(~filtered.is_faithful, eligible & truth)}
     else:
         stats["train/faithful_fraction"] = torch.tensor(1.0)
+    return stats
+
+
+def reward_term_statistics(record: RolloutRecord, quality_term: str) -> dict[str, Tensor]:
+    """``train/<name>``: each logged reward term of the registry (``scoring.REWARD_TERMS``) over the driven
+    steps, reduced as the registry says (``mean``, or ``nanmean`` for a term that is NaN off its domain)."""
+    stats = {}
+    for name, term in REWARD_TERMS.items():
+        if term.logged is not None and term.logged_with in (None, quality_term):
+            values = record.terms[name][record.is_valid]
+            stats[f"train/{name}"] = values.mean() if term.logged == "mean" else values.nanmean()
     return stats
 
 
