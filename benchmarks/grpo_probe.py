@@ -28,9 +28,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from roxdrive import grpo  # noqa: E402
 from roxdrive.checkpoints import load_planner  # noqa: E402
 from roxdrive.evaluation import episode_starts, episode_summary, sign_test_pvalue  # noqa: E402
-from roxdrive.planner import PlannerOutput, parameter_groups  # noqa: E402
+from roxdrive.planner import parameter_groups  # noqa: E402
 from roxdrive.render import CameraConfig  # noqa: E402
-from roxdrive.rollout import enumerate_candidates, observation_rows, rollout  # noqa: E402
+from roxdrive.rollout import first_decision_rollout, observation_rows, rollout  # noqa: E402
 from roxdrive.scenes.synthetic import generate_scene, scene_split  # noqa: E402
 from roxdrive.scoring import ScorerConfig  # noqa: E402
 from roxdrive.world_model import EmbeddedWorldModel  # noqa: E402
@@ -69,25 +69,6 @@ def arguments() -> argparse.Namespace:
     p.add_argument("--first-only", type=int, default=0, help="the loss reads only the first decision's log-prob")
     p.add_argument("--c-fail", type=float, default=-5.0, help="terminal cost of the training reward (Eq. 8)")
     return p.parse_args()
-
-
-class FirstBranchPlanner(torch.nn.Module):
-    """At its first call (the rollout's first decision), session g of each window takes the g-th of G distinct
-    candidates (``rollout.enumerate_candidates``); later calls pass the planner's logits through."""
-
-    def __init__(self, planner, branches: int, temperature: float, generator: torch.Generator):
-        super().__init__()
-        self.planner, self.branches, self.temperature, self.generator, self.calls = (planner, branches, temperature,
-                                                                                      generator, 0)
-
-    def forward(self, obs) -> PlannerOutput:
-        out = self.planner(obs)
-        self.calls += 1
-        if self.calls > 1:
-            return out
-        k, _ = enumerate_candidates(out.logits, self.branches, self.temperature, self.generator)
-        logits = torch.full_like(out.logits, -1e9).scatter(1, k[:, None].to(out.logits.device), 0.0)
-        return PlannerOutput(trajectories=out.trajectories, logits=logits)
 
 
 def evaluate(policy, episodes, scorer) -> dict[str, torch.Tensor]:
@@ -148,10 +129,13 @@ def draw_groups(args, policy, wm, windows, scorer, generator) -> tuple[list, int
         else:
             chunk = [next(windows) for _ in range(args.B)]
             drawn += args.B
-        actor = FirstBranchPlanner(policy, args.G, args.temp, generator) if args.first_branch else policy
+        scenes, starts = [c[0] for c in chunk], torch.tensor([c[1] for c in chunk])
         with torch.no_grad():
-            rec = rollout(actor, wm, [c[0] for c in chunk], torch.tensor([c[1] for c in chunk]), args.G, STEPS,
-                          scorer, args.cont if args.first_branch else "sample", args.temp, generator)
+            if args.first_branch:  # G distinct first decisions, then ``--cont`` (the stage's ``first`` mode)
+                rec, _, _ = first_decision_rollout(policy, wm, scenes, starts, args.G, STEPS, scorer, args.temp,
+                                                   generator, history_frames=3, history_stride=4, then=args.cont)
+            else:
+                rec = rollout(policy, wm, scenes, starts, args.G, STEPS, scorer, "sample", args.temp, generator)
         failed = rec.is_failed  # (B, G)
         returns = grpo.discounted_returns(rec.reward, rec.is_valid, args.gamma)
         for b in range(len(chunk)):

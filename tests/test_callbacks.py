@@ -77,7 +77,7 @@ def test_failed_sessions_are_not_sent_to_the_avfe(rollouts):
     calls = []
     failed = dict(rollouts, is_session_failed=torch.tensor([[True, False, False, False, False]]))
     result = AVFEFilter.from_estimator(marker_estimator(rollouts["commanded"][0], calls)).faithful_mask(**failed)
-    assert all(0 not in ids for ids, _ in calls) and not result.is_eligible[0, 0]
+    assert calls and all(0 not in ids for ids, _ in calls) and not result.is_eligible[0, 0]  # the AVFE ran, without 0
 
 
 def test_batched_avfe_verdicts_equal_one_call_per_rollout_length():

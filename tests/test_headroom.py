@@ -125,5 +125,5 @@ data:
     out = capsys.readouterr().out
     assert "on the 4 episodes of" in out  # 2 scenes x 2 episodes from frame 8 and 20
     assert "| planner | episodes | failures | at_fault |" in out
-    assert not [line for line in out.splitlines() if line.startswith(f"| {paths['pretrain']} |") and "." in
-                line.replace(str(paths["pretrain"]), "")]  # every headroom column is a count, printed as one
+    (row,) = [line for line in out.splitlines() if line.startswith(f"| {paths['pretrain']} |")]  # the planner's row
+    assert "." not in row.replace(str(paths["pretrain"]), "")  # every headroom column is a count, printed as one

@@ -138,6 +138,7 @@ def test_lora_step_trains_adapters_and_leaves_base_weights(models, family):
         vla(observation()).logits.logsumexp(-1).sum().backward()
         optimizer.step()
     after = dict(vla.backbone.named_parameters())
+    assert base and lora  # both kinds exist: the checks below are not over empty dicts
     assert all(torch.equal(after[n], v) for n, v in base.items())
     assert all(not torch.equal(after[n], v) for n, v in lora.items())
 

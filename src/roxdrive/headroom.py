@@ -7,8 +7,8 @@ model:
 * **sampled**: ``samples`` rollouts of the same policy at ``temperature`` (Algorithm 1 line 9), all L steps
   sampled; the episode has sampled headroom if any of them is safe;
 * **one-step search**: every one of the K vocabulary candidates as the first decision, then the greedy policy
-  (a search over the vocabulary at the decision that starts the episode); the episode has search headroom if
-  any of the K branches is safe.
+  (``rollout.first_decision_rollout`` with K branches: a search over the vocabulary at the decision that starts
+  the episode); the episode has search headroom if any of the K branches is safe.
 
 Each failure is also classified as at fault or not (``evaluation.at_fault_collisions``, NAVSIM's rule): a
 boundary contact is always the ego's fault, an agent contact only when the ego was moving and the agent was not
@@ -21,32 +21,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from roxdrive.evaluation import at_fault_collisions
-from roxdrive.planner import Planner, PlannerOutput
-from roxdrive.rollout import RolloutRecord, rollout
+from roxdrive.planner import Planner
+from roxdrive.rollout import RolloutRecord, first_decision_rollout, rollout
 from roxdrive.scenes import Scene
 from roxdrive.scoring import ScorerConfig
-
-
-class _FirstStepPlanner(nn.Module):
-    """Forces session ``g`` of every episode to take candidate ``g`` at the first decision (K sessions per
-    episode), then follows the wrapped planner's logits: the one-step vocabulary search of ``headroom``."""
-
-    def __init__(self, planner: nn.Module):
-        super().__init__()
-        self.planner, self.calls = planner, 0
-
-    def forward(self, obs) -> PlannerOutput:
-        out = self.planner(obs)
-        self.calls += 1
-        if self.calls > 1:
-            return out
-        S, K = out.logits.shape
-        forced = torch.arange(S, device=out.logits.device) % K  # (S,) session g of each episode takes k = g
-        logits = torch.full_like(out.logits, -1e9).scatter(1, forced[:, None], 0.0)
-        return PlannerOutput(trajectories=out.trajectories, logits=logits)
 
 
 @dataclass
@@ -97,19 +78,19 @@ def headroom(planner: Planner, make_world_model, scenes: list[Scene], start_fram
         record = rollout(planner, make_world_model(), batch, starts, 1, steps, cfg, "argmax", **window)
         is_failed = ~_safe(record)[:, 0] & ~record.is_session_failed[:, 0]
         failed += [lo + i for i in torch.nonzero(is_failed).flatten().tolist()]
-        lane = (record.is_terminal & record.is_valid & record.is_lane_violation).any(-1)
-        at_fault.append((lane | at_fault_collisions(record, batch, cfg))[:, 0][is_failed])
-        collision.append((record.is_terminal & record.is_valid & record.is_collision).any(-1)[:, 0][is_failed])
+        driven = record.is_terminal & record.is_valid  # (B, 1, L) the terminal step of a failed episode
+        at_fault.append(((driven & record.is_lane_violation).any(-1) | at_fault_collisions(record, batch, cfg))[:, 0]
+                        [is_failed])
+        collision.append((driven & record.is_collision).any(-1)[:, 0][is_failed])
     generator = torch.Generator().manual_seed(seed)
+    search_order = torch.Generator().manual_seed(seed)  # the K first decisions' order (the count ignores it)
     safe_samples, safe_candidates = [], []
     for i in failed:
         sampled = rollout(planner, make_world_model(), [scenes[i]], start_frames[i:i + 1], samples, steps, cfg,
                           "sample", temperature, generator, **window)
         safe_samples.append(int(_safe(sampled).sum()))
-        search = _FirstStepPlanner(planner)
-        searched = rollout(search, make_world_model(), [scenes[i]], start_frames[i:i + 1], planner.num_anchors,
-                           steps, cfg, "argmax",
-                           **window)
+        searched, _, _ = first_decision_rollout(planner, make_world_model(), [scenes[i]], start_frames[i:i + 1],
+                                                planner.num_anchors, steps, cfg, temperature, search_order, **window)
         safe_candidates.append(int(_safe(searched).sum()))
     safe_samples_t, safe_candidates_t = torch.tensor(safe_samples, dtype=torch.long), torch.tensor(safe_candidates,
                                                                                                dtype=torch.long)

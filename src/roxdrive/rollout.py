@@ -388,10 +388,13 @@ def tree_rollout(planner: nn.Module, world_model: WorldModel, scenes: list[Scene
 def first_decision_rollout(planner: nn.Module, world_model: WorldModel, scenes: list[Scene], start_frames: Tensor,
                            branches: int, steps: int, scorer_config: ScorerConfig, temperature: float,
                            generator: torch.Generator | None, history_frames: int, history_stride: int,
-                           timer: Timer | None = None) -> tuple[RolloutRecord, Tensor, Tensor]:
+                           timer: Timer | None = None,
+                           then: Literal["argmax", "sample"] = "argmax") -> tuple[RolloutRecord, Tensor, Tensor]:
     """First-decision groups (ours; docs/grpo.md): the G = ``branches`` sessions of a scene take ``branches``
     distinct first decisions (Gumbel top-k of softmax(z / T), tree mode's first stage), then all of them follow the
-    greedy policy for the other L - 1 steps, so their returns differ only through the first decision.
+    greedy policy for the other L - 1 steps, so their returns differ only through the first decision (``then``:
+    ``sample`` samples the later steps at ``temperature`` with ``generator`` instead). With ``branches`` = K every
+    candidate is a first decision once: the one-step vocabulary search of ``roxdrive.headroom``.
 
     Returns ``(record, is_absent [B, G], state_of [B, G, L])`` as ``tree_rollout`` does: no member is absent, and
     the G siblings share their first state.
@@ -407,8 +410,8 @@ def first_decision_rollout(planner: nn.Module, world_model: WorldModel, scenes: 
                             enumerate_first, history_frames, history_stride, timer)
     record = first
     if Lh > 1:
-        greedy = partial(select_candidates, select="argmax", temperature=temperature)
-        rest, _ = drive(planner, world_model, scenes, sessions, Lh - 1, scorers, greedy, history_frames,
+        later = partial(select_candidates, select=then, temperature=temperature, generator=generator)
+        rest, _ = drive(planner, world_model, scenes, sessions, Lh - 1, scorers, later, history_frames,
                         history_stride, timer)
         later = rest.step_tensors()
         steps_of = {name: torch.cat([value, later[name]], dim=2) for name, value in first.step_tensors().items()}
