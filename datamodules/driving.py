@@ -151,6 +151,9 @@ class SceneGroupedSampler(DistributedSampler):
         group_scenes: scenes per group (>= 1).
         seed: base seed; the epoch's order depends only on (seed, epoch).
         num_replicas, rank: DDP world size and rank; default to the initialized process group, else 1, 0.
+
+    ``skip``: this rank's windows the next epoch iterated leaves out from its start (a resume mid-epoch continues
+    where the checkpoint stopped, ``DrivingDataModule.train_dataloader``); later epochs are whole.
     """
 
     def __init__(self, window_scene: list[int], group_scenes: int, seed: int = 0, num_replicas: int | None = None,
@@ -164,6 +167,7 @@ class SceneGroupedSampler(DistributedSampler):
         super().__init__(window_scene, num_replicas=num_replicas, rank=rank, shuffle=True, seed=seed)
         self.window_scene = np.asarray(window_scene)
         self.group_scenes = group_scenes
+        self.skip = 0
 
     def epoch_order(self) -> list[int]:
         """The whole epoch's window order, before sharding (the same on every rank)."""
@@ -177,7 +181,8 @@ class SceneGroupedSampler(DistributedSampler):
         order = self.epoch_order()
         while order and len(order) < self.total_size:
             order += order[: self.total_size - len(order)]
-        return iter(order[self.rank : self.total_size : self.num_replicas])
+        skip, self.skip = self.skip, 0
+        return iter(order[self.rank : self.total_size : self.num_replicas][skip:])
 
 
 class WindowDataset(Dataset):
@@ -509,7 +514,14 @@ class DrivingDataModule(pl.LightningDataModule):
 
     def train_dataloader(self) -> DataLoader:
         if not self.train_stream:
-            return self._loader("train", shuffle=True)
+            loader = self._loader("train", shuffle=True)
+            trainer = self.trainer
+            if trainer is not None and trainer.global_step and isinstance(loader.sampler, SceneGroupedSampler):
+                # a resume mid-epoch: the epoch's order is (seed, epoch)'s, so the batches the checkpoint had
+                # consumed (accumulate_grad_batches per optimizer step) are skipped
+                consumed = trainer.global_step * trainer.accumulate_grad_batches
+                loader.sampler.skip = consumed % len(loader) * self.batch_size
+            return loader
         trainer = self.trainer
         stream = SceneStream(self.synthetic_seed, self.synthetic_scenes, self.stream_windows_per_scene, self.batch_size,
                              self.window_spec(), self.synthetic_duration_s,

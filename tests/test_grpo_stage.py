@@ -442,3 +442,62 @@ def test_a_non_finite_logit_of_a_kept_rollout_is_an_error_before_any_step(tmp_pa
     advantage = torch.tensor([[1.0, -1.0]], dtype=torch.float64)
     with pytest.raises(FloatingPointError, match="RL loss is not finite"):
         rule.losses(group, advantage, torch.ones(1, 2, dtype=torch.bool))
+
+
+# -------------------------------------------------------------------------------- resume equivalence
+class UpdateProbe(Callback):
+    """Per update: the logged losses and the update rule's returns, kept masks and windows."""
+
+    KEYS = ("loss/total", "loss/cl_grpo", "loss/kl", "loss/entropy", "train/return_mean", "train/grad_norm")
+
+    def __init__(self):
+        self.losses, self.results = [], []
+
+    def on_train_start(self, trainer, pl_module):
+        rule, results = pl_module.rule, self.results
+        call = rule.__call__
+
+        class Recording(type(rule)):  # the same rule; every result is kept
+            def __call__(self, *args, **kwargs):
+                result = call(*args, **kwargs)
+                results.append(result)
+                return result
+
+        rule.__class__ = Recording
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
+        self.losses.append([float(trainer.callback_metrics[k]) for k in self.KEYS])
+
+
+def test_four_updates_straight_equal_a_crash_at_update_three_and_a_resume(world, tmp_path):
+    """The update after a resume is the update the uninterrupted run made: same windows, rollouts (the sampler,
+    the world model's error draws, the AVFE's noise), losses, returns, kept masks, and the same final weights."""
+
+    def run(root, crash: bool, ckpt_path=None):
+        probe = UpdateProbe()
+        callbacks = [AVFEFilter(checkpoint=world["avfe"]), HardSceneQueue(every_n_updates=2, max_steps_per_scene=2),
+                     probe, ModelCheckpoint(dirpath=root / "ckpt", save_last=True, every_n_train_steps=1)]
+        module = grpo_module(world)
+        pl.seed_everything(0, verbose=False)
+        fit = trainer(root, 4, [*callbacks, Crash(after=3)] if crash else callbacks, plugins=[SafeCheckpointIO()])
+        if crash:
+            with pytest.raises(RuntimeError, match="killed"):
+                fit.fit(module, datamodule(world))
+        else:
+            fit.fit(module, datamodule(world), ckpt_path=ckpt_path)
+        return module, probe
+
+    straight, whole = run(tmp_path / "straight", crash=False)
+    _, before_crash = run(tmp_path / "crashed", crash=True)
+    assert len(whole.losses) == 4 and len(before_crash.losses) == 3
+    resumed, after = run(tmp_path / "resumed", crash=False, ckpt_path=str(tmp_path / "crashed" / "ckpt" / "last.ckpt"))
+    assert len(after.losses) == 1 and resumed.updates == 4  # the resumed run made update 4 only
+    assert before_crash.losses == whole.losses[:3]
+    expected, got = whole.results[3], after.results[0]
+    assert got.batch.scene_id == expected.batch.scene_id and torch.equal(got.batch.start_frame, expected.batch.start_frame)
+    assert torch.equal(got.record.index, expected.record.index)  # the same sampled decisions ...
+    assert torch.equal(got.record.is_faithful, expected.record.is_faithful)  # ... world-model error draws ...
+    assert torch.equal(got.record.obs_frames, expected.record.obs_frames)  # ... and observed frames
+    assert torch.equal(got.keep, expected.keep) and torch.equal(got.returns, expected.returns)
+    assert after.losses[0] == whole.losses[3]
+    assert torch.equal(policy_vector(resumed), policy_vector(straight))
