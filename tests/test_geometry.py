@@ -258,3 +258,23 @@ def test_wrap_angle_of_numpy_arrays_by_hand() -> None:
     single = g.wrap_angle(np.float32(4.0))
     assert isinstance(single, np.ndarray) and single.dtype == np.float64
     assert float(single) == pytest.approx(4.0 - 2 * math.pi)
+
+
+def test_ego_speed_accel_against_constant_acceleration_by_hand():
+    """x(t) = v0 t + a t^2 / 2 along a heading of 0.7 rad, plus a sideways drift that a longitudinal speed ignores.
+    Backward differences of a quadratic: speed at frame k = v0 + a (t_k - dt / 2), acceleration = a exactly; the
+    first frames clamp to the first difference (acceleration 0 at frame 1)."""
+    from roxdrive.geometry import ego_speed_accel
+
+    rate, v0, a, yaw = 12.0, 3.0, 1.5, 0.7
+    t = np.arange(10) / rate
+    s = v0 * t + 0.5 * a * t**2  # (10,) metres along the heading
+    lateral = 0.2 * t  # metres to the left, never along the heading
+    heading, left = np.array([np.cos(yaw), np.sin(yaw)]), np.array([-np.sin(yaw), np.cos(yaw)])
+    xy = s[:, None] * heading + lateral[:, None] * left
+    xyyaw = np.concatenate([xy, np.full((10, 1), yaw)], axis=1)
+    for k in (2, 5, 9):
+        speed, accel = ego_speed_accel(xyyaw, k, rate)
+        assert speed == pytest.approx(v0 + a * (t[k] - 0.5 / rate), abs=1e-9)
+        assert accel == pytest.approx(a, abs=1e-9)
+    assert ego_speed_accel(xyyaw, 1, rate) == pytest.approx((v0 + a * 0.5 / rate, 0.0), abs=1e-9)
