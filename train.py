@@ -26,6 +26,7 @@ from lightning.pytorch.loggers import WandbLogger
 from lightning.pytorch.plugins.io import TorchCheckpointIO
 
 from callbacks import RunSummary, StageTimer
+from roxdrive.checkpoints import load_checkpoint_file
 from roxdrive.errors import debug_requested, readable_errors
 from roxdrive.stages.checkpoint_io import SafeCheckpointIO
 
@@ -113,6 +114,14 @@ class RoXDriveCLI(LightningCLI):
         else:
             super().parse_arguments(parser, args)
         self.options.update(config_options(self.config))
+
+    def _parse_ckpt_path(self) -> None:
+        """Lightning's CLI reads ``--ckpt_path``'s hyperparameters here, before any stage sees the file: a file that is
+        no checkpoint is the project's ``CheckpointError`` (``load_checkpoint_file``), not torch's unpickling text."""
+        ckpt_path = self.config[self.config.subcommand].get("ckpt_path") if self.config.get("subcommand") else None
+        if ckpt_path and Path(ckpt_path).is_file():
+            load_checkpoint_file(ckpt_path)
+        super()._parse_ckpt_path()
 
     def instantiate_trainer(self, **kwargs: Any) -> Trainer:
         """The trainer, loading checkpoints through ``SafeCheckpointIO`` and with quiet wandb loggers."""

@@ -82,6 +82,19 @@ def test_train_py_wrong_stage_checkpoint_and_debug(tmp_path):
     assert debug.returncode == 1 and "Traceback" in debug.stderr and "CheckpointError" in debug.stderr
 
 
+def test_train_py_corrupt_ckpt_path_and_missing_planner_checkpoint(tmp_path):
+    corrupt = tmp_path / "corrupt.ckpt"
+    corrupt.write_text("not a checkpoint")
+    res = run([str(REPO / "train.py"), "fit", "--config", "grpo", "--ckpt_path", str(corrupt)], tmp_path)
+    assert res.returncode == 2 and "Traceback" not in res.stderr, res.stderr[-3000:]  # torch words the reason
+    assert res.stderr.startswith(f"error: checkpoint {corrupt} is unreadable (") and len(res.stderr.splitlines()) <= 3
+    missing = str(tmp_path / "none.ckpt")
+    res = run([str(REPO / "train.py"), "fit", "--config", "grpo", "--model.init_args.planner_checkpoint", missing],
+              tmp_path)  # the GRPO stage starts from a pretrain checkpoint: the hint is the pretrain command
+    assert_readable(res, f"checkpoint {missing} does not exist; produce it with `python train.py fit --config "
+                         "configs/pretrain.yaml`", f"--model.init_args.planner_checkpoint {missing}")
+
+
 def test_scenes_cli(tmp_path):
     res = run(["-m", "roxdrive.scenes", "convert-nuscenes", "--dataroot", str(tmp_path / "none"), "--out",
                str(tmp_path / "out")], tmp_path)

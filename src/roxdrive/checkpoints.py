@@ -92,12 +92,13 @@ def load_checkpoint_file(path: str | os.PathLike) -> Any:
 
 def load_stage_checkpoint(path: str | os.PathLike, stages: tuple[str, ...] | str) -> dict[str, Any]:
     """Load a checkpoint on CPU (``load_checkpoint_file``) and check that one of ``stages`` wrote it; errors say
-    which command to run."""
+    which command to run (for a missing file, the first stage's: a GRPO run continues from a pretrain checkpoint, so
+    ``("pretrain", "grpo")`` names the pretrain command)."""
     stages = (stages,) if isinstance(stages, str) else tuple(stages)
     path = Path(path)
-    if not path.is_file():
-        hint = " or ".join(f"`{STAGE_COMMANDS[s]}`" for s in stages if s in STAGE_COMMANDS)
-        raise CheckpointError(f"checkpoint {path} does not exist; produce it with {hint}")
+    if not path.is_file():  # the first stage listed is the one that makes such a file from scratch
+        hint = f"; produce it with `{STAGE_COMMANDS[stages[0]]}`" if stages[0] in STAGE_COMMANDS else ""
+        raise CheckpointError(f"checkpoint {path} does not exist{hint}")
     ckpt = load_checkpoint_file(path)
     found = ckpt.get(STAGE_KEY) if isinstance(ckpt, dict) else None
     if found not in stages:

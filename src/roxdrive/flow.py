@@ -1,6 +1,5 @@
-"""Rectified-Flow math of the Action-Vision Faithfulness Evaluator (paper Sec. 4.2, Eq. 5,
-rf_action_error, traj_loss; App. D and
-"More Implementation Details").
+"""Rectified-Flow math of the Action-Vision Faithfulness Evaluator (paper Sec. 4.2: Eq. 5 as ``rf_interpolate``,
+``rf_target`` and ``rf_loss``, the geometric term as ``geo_loss``; App. D and "More Implementation Details").
 
 Noise convention: ``sigma = 0`` is clean data, ``sigma = 1`` is pure Gaussian noise; the straight path is
 ``a_sigma = (1 - sigma) a + sigma eps`` and its velocity ``d a_sigma / d sigma = eps - a``.

@@ -281,7 +281,7 @@ def resample_poses(poses: Tensor, times: Tensor, new_times: Tensor) -> Tensor:
 def log_speed_accel(recent: Tensor, rate: float) -> tuple[Tensor, Tensor]:
     """Longitudinal speed (m/s) and acceleration (m/s^2) ``[...]`` at the last of three poses ``recent [..., 3, 3]``
     (frames now-2, now-1, now; global x, y, yaw) by backward differences, as the DataModule computes them from a
-    log (``datamodules.driving.ego_speed_accel``): v_k = ((x_k - x_{k-1}) cos yaw_k + (y_k - y_{k-1}) sin yaw_k)
+    log (``roxdrive.geometry.ego_speed_accel``): v_k = ((x_k - x_{k-1}) cos yaw_k + (y_k - y_{k-1}) sin yaw_k)
     * rate, a = (v_now - v_{now-1}) * rate."""
     d = recent[..., 1:, :2] - recent[..., :-1, :2]  # (..., 2, 2) steps into now-1 and now
     yaw = recent[..., 1:, 2]
