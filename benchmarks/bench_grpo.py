@@ -4,12 +4,12 @@ Usage: ``python benchmarks/bench_grpo.py [--config configs/grpo_paper.yaml] [--u
 [--world-model config|precomputed] [--avfe-reference] [--tensor-boxes] [override ...]``
 
 Builds the model, the data and the ``AVFEFilter`` / ``HardSceneQueue`` callbacks from the stage config exactly as
-``python train.py fit`` would (extra arguments are CLI overrides, e.g. ``--model.init_args.group_size 6``), then
+``python train.py fit`` would (extra arguments are CLI overrides, e.g. ``--model.init_args.group.size 6``), then
 runs ``--warmup + --updates`` RL updates without logger, checkpoints or validation, prints ``callbacks.StageTimer``'s
 summary and the breakdown of the ``--updates`` timed updates (the warm-up ones excluded) in ms per update and
 shares:
 
-* mining: ``scene_selection: greedy_failures``'s greedy rollout of every candidate window (``mining``: its world
+* mining: ``selection.scenes: greedy_failures``'s greedy rollout of every candidate window (``mining``: its world
   model, policy and scoring together);
 * world model: ``reset`` and ``step`` of every other rollout (``world_model`` section);
 * policy: the planner's forward passes: in the rollout (with the candidate choice), the loss's re-run with

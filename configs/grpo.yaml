@@ -6,20 +6,20 @@
 #   python train.py test --config configs/eval.yaml --model.init_args.planner runs/grpo/checkpoints/last.ckpt
 # The paper's settings are configs/grpo_paper.yaml (AVFE filter, hard-scene queue, sampled groups, G 4); every
 # departure below is a row of docs/grpo.md's departures table, with the measurement that justifies it:
-#   group_mode first, G 8     the 8 sessions of a window take 8 distinct first decisions, then drive greedily, so
+#   group.mode first, size 8  the 8 sessions of a window take 8 distinct first decisions, then drive greedily, so
 #                             their returns differ only through that decision (headroom: every greedy failure of
 #                             the pretrained planner has a safe first decision in the vocabulary)
-#   temperature 0.5           the 8 first decisions are drawn from softmax(z / 0.5): plausible alternatives to
+#   group.temperature 0.5     the 8 first decisions are drawn from softmax(z / 0.5): plausible alternatives to
 #                             the greedy choice rather than anchors the policy never takes
-#   scene_selection greedy_failures, mined_share 0.5: of the 8 windows of an update, 4 are windows (of 64
+#   selection greedy_failures, mined_share 0.5: of the 8 windows of an update, 4 are windows (of 64
 #                             candidates) that the current policy fails greedily, 4 plain ones that keep teaching
 #                             progress
-#   advantage_scale batch     all-safe groups carry 70 % of |A| under Eq. 9's per-group std, 13 % under the batch std
-#   backbone_lr_scale 1.0     the image encoder learns at the heads' lr (paper 0.1): the pretrained features do
+#   advantage.scale batch     all-safe groups carry 70 % of |A| under Eq. 9's per-group std, 13 % under the batch std
+#   optimisation.backbone_lr_scale 1.0: the image encoder learns at the heads' lr (paper 0.1): the pretrained features do
 #                             not separate the windows that fail, so RL at 0.1x only moved the logits
 #   no AVFE filter, faithful world model: at eta 0.75 the AVFE keeps 38 % of the faithful sessions
 #   train_stream              no training scene repeats (no overfitting to 51 training scenes)
-#   lr 3e-4 constant, beta 0.05 (paper 0.4 nuScenes / 0.01 in-house)
+#   optimisation.lr 3e-4 constant, regularisation.beta 0.05 (paper 0.4 nuScenes / 0.01 in-house)
 #   no hard-scene queue: it revises stored training scenes, and streamed scenes are not stored
 # lambda, gamma and the clipping are the paper's.
 model:

@@ -126,7 +126,7 @@ def test_run_config_applies_the_protocol_and_only_the_variants_knob(tmp_path):
     same = [ablations.run_config(base, v, 0, 40, tmp_path / name, "p", "a") for v, name in
             ((ablations.ALL_ROLLOUTS, "x"), (ablations.ROWS["group_size_scenes"].variants[-1], "y"))]
     assert ablations.run_id(same[0], []) == ablations.run_id(same[1], [])
-    assert ablations.run_id(same[0], []) != ablations.run_id(same[0], ["--model.init_args.lr", "1e-4"])
+    assert ablations.run_id(same[0], []) != ablations.run_id(same[0], ["--model.init_args.optimisation.lr", "1e-4"])
     assert ablations.run_id(same[0], []) != ablations.run_id(config, [])
     # the loader's worker count and streamed renderers move work between cores, not numbers: the same run
     loader = ablations.run_config(base, ablations.ALL_ROLLOUTS, 0, 40, tmp_path / "z", "p", "a")
