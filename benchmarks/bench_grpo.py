@@ -242,7 +242,7 @@ def run(args: argparse.Namespace, overrides: list[str], parser: argparse.Argumen
     callbacks = [c for c in cli.trainer.callbacks if isinstance(c, (AVFEFilter, HardSceneQueue))]
     standin = args.world_model == "precomputed"
     if standin:
-        horizon = model.hparams.steps * model.world_model.chunk_frames
+        horizon = model.group.steps * model.world_model.chunk_frames
         model.world_model = PrecomputedWorldModel(model.world_model, horizon)
         model.world_model.timer = model.timer
         callbacks.append(PrepareFrames())

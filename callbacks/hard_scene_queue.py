@@ -22,8 +22,8 @@ Decisions taken here, once:
 * "At most 10 steps per hard scene": a hard scene contributes the logged (expert) states of its first
   ``max_steps_per_scene`` decision steps, frames ``start + l * decision_frames`` (only those with a full
   history and a full expert future), each an imitation sample (observation + expert future) for L_hard.
-* The queue holds scene ids and start frames only; the samples are re-read through the DataModule's
-  training dataset when a revision runs, so ``state_dict`` is small and a resumed run continues with the
+* The queue holds scene ids and start frames only; the samples are re-read through the DataModule when a revision
+  runs (``roxdrive.grpo.RevisionData``: the stored scenes by id, the revision samples of their logged states), so ``state_dict`` is small and a resumed run continues with the
   same queue. Under DDP each rank keeps its own queue (its scenes stay on it); ``state_dict`` gathers every
   rank's queue into the checkpoint and ``load_state_dict`` deals the saved entries out again round-robin
   over the ranks of the resumed run (the same queues when the world size is unchanged).
@@ -39,9 +39,8 @@ import lightning.pytorch as pl
 import torch.distributed as dist
 from torch import Tensor
 
-from datamodules.driving import collate, imitation_item
 from roxdrive.batches import ImitationBatch
-from roxdrive.grpo import rank_entries, revision_frames
+from roxdrive.grpo import RevisionData, rank_entries, revision_frames
 
 
 @dataclass(frozen=True)
@@ -119,28 +118,26 @@ class HardSceneQueue(pl.Callback):
         return revision_frames(start_frame, num_frames, decision_frames, before, future_frames,
                                self.max_steps_per_scene)
 
-    def pop_batch(self, datamodule: Any, decision_frames: int) -> ImitationBatch | None:
+    def pop_batch(self, datamodule: RevisionData, decision_frames: int) -> ImitationBatch | None:
         """Empty the queue into one imitation batch of logged states (None when there is nothing to revise).
 
-        ``datamodule`` is the running ``DrivingDataModule``; its training dataset re-reads the scenes and its
-        history / future settings shape the samples (they must match the planner's).
+        ``datamodule`` is the running DataModule (``roxdrive.grpo.RevisionData``): it re-reads the stored scenes, and
+        its history / future settings shape the samples (they must match the planner's).
         """
-        dataset = datamodule.train_dataset
-        entries = {entry.scene_id: entry for entry, _ in dataset.windows}
-        missing = [h.scene_id for h in self.queue if h.scene_id not in entries]
+        num_frames = {h.scene_id: datamodule.stored_scene_frames(h.scene_id) for h in self.queue}
+        missing = [sid for sid, n in num_frames.items() if n is None]
         if missing:
-            raise ValueError(f"hard scenes {missing} are not in the training split of {datamodule.root}; the queue "
-                             "was saved with another dataset")
+            raise ValueError(f"hard scenes {missing} are not in the training split of the DataModule; the queue was "
+                             "saved with another dataset")
         before = (datamodule.history_frames - 1) * datamodule.history_stride
-        items = [imitation_item(dataset.store, entries[h.scene_id], t, datamodule)
-                 for h in self.queue
-                 for t in self.revision_frames(h.start_frame, entries[h.scene_id].num_frames, decision_frames,
-                                               before, datamodule.future_frames)]
+        states = [(h.scene_id, t) for h in self.queue
+                  for t in self.revision_frames(h.start_frame, num_frames[h.scene_id], decision_frames, before,
+                                                datamodule.future_frames)]
         self.queue.clear()
-        if not items:
+        if not states:
             return None
         self.revisions += 1
-        return collate(items)
+        return datamodule.revision_samples(states)
 
     def state_dict(self) -> dict[str, Any]:
         """The queue of every rank (``queues``, one list per rank; gathered under DDP) and the counters.

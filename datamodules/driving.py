@@ -495,6 +495,23 @@ class DrivingDataModule(pl.LightningDataModule):
         self.setup("fit")
         return self.datasets["train"]
 
+    def stored_scene_frames(self, scene_id: str) -> int | None:
+        """``roxdrive.grpo.RevisionData``: the number of frames of the stored training scene ``scene_id`` (None: the
+        training split has no such scene)."""
+        entry = self._training_entries().get(scene_id)
+        return None if entry is None else entry.num_frames
+
+    def revision_samples(self, states: list[tuple[str, int]]) -> ImitationBatch | None:
+        """``roxdrive.grpo.RevisionData``: one imitation batch of the logged states ``(scene_id, frame)`` of stored
+        training scenes (hard-scene revision, Eq. 12); None for no state."""
+        if not states:
+            return None
+        dataset, entries = self.train_dataset, self._training_entries()
+        return collate([imitation_item(dataset.store, entries[sid], t, self) for sid, t in states])
+
+    def _training_entries(self) -> dict[str, IndexEntry]:
+        return {entry.scene_id: entry for entry, _ in self.train_dataset.windows}
+
     @property
     def val_dataset(self) -> WindowDataset:
         self.setup("validate")

@@ -291,6 +291,24 @@ def revision_frames(start_frame: int, num_frames: int, decision_frames: int, bef
     return [t for t in frames if t - before >= 0 and t + future_frames <= num_frames - 1]
 
 
+class RevisionData(Protocol):
+    """What hard-scene revision (Eq. 12) asks of the DataModule (``datamodules.DrivingDataModule`` implements it):
+    the stored training scenes by id and the imitation samples of their logged states."""
+
+    history_frames: int  #: frames the planner observes ...
+    history_stride: int  #: ... this many frames apart
+    future_frames: int  #: expert frames an imitation sample holds
+
+    def stored_scene_frames(self, scene_id: str) -> int | None:
+        """The number of frames of the stored training scene ``scene_id`` (None: no such scene)."""
+        ...
+
+    def revision_samples(self, states: list[tuple[str, int]]) -> Any:
+        """One ``ImitationBatch`` of the logged states ``(scene_id, frame)`` of stored training scenes (None for
+        no state)."""
+        ...
+
+
 class HardSceneReplay(Protocol):
     """What the GRPO stage asks of its hard-scene queue D_hard (Algorithm 1 lines 16-19;
     ``callbacks.HardSceneQueue``)."""
@@ -309,7 +327,7 @@ class HardSceneReplay(Protocol):
         """Whether update ``update`` (1-based) revises."""
         ...
 
-    def pop_batch(self, datamodule: Any, decision_frames: int) -> Any:
+    def pop_batch(self, datamodule: RevisionData, decision_frames: int) -> Any:
         """Empty the queue into one ``ImitationBatch`` of logged states (None when there is nothing)."""
         ...
 

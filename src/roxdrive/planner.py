@@ -46,7 +46,6 @@ from typing import Any
 
 import torch
 import torch.nn.functional as F
-from lightning.pytorch.core.mixins import HyperparametersMixin
 from torch import Tensor, nn
 
 from roxdrive.geometry import wrap_angle
@@ -88,7 +87,7 @@ def _status_features(obs: Any, speed_scale: float, accel_scale: float) -> Tensor
     return torch.cat([obs.speed[:, None] / speed_scale, obs.acceleration[:, None] / accel_scale, one_hot], dim=-1)
 
 
-class Planner(HyperparametersMixin, nn.Module, ABC):
+class Planner(nn.Module, ABC):
     """Base class of every planner: the contract in this module's docstring.
 
     Args:
@@ -107,13 +106,15 @@ class Planner(HyperparametersMixin, nn.Module, ABC):
         self._vocabulary_checked = False
 
     def save_init_args(self, init_locals: dict[str, Any], ignore: tuple[str, ...] = ()) -> None:
-        """Record this class's own ``__init__`` arguments (``locals()``) as ``hparams``, which ``config`` serializes.
-
-        Lightning's argument-free ``save_hyperparameters`` walks every enclosing ``__init__`` frame, so a planner
-        built inside another module's ``__init__`` would also record (and warn about) that module's arguments.
-        """
+        """Record this class's own ``__init__`` arguments (``locals()``) as ``hparams``, which ``config`` serializes
+        (only the class's own: a planner built inside another module's ``__init__`` records nothing of it)."""
         names = [n for n in inspect.signature(type(self).__init__).parameters if n != "self" and n not in ignore]
-        self.save_hyperparameters({n: init_locals[n] for n in names})
+        self._init_args = {n: init_locals[n] for n in names}
+
+    @property
+    def hparams(self) -> dict[str, Any]:
+        """The ``__init__`` arguments ``save_init_args`` recorded (empty when it was not called)."""
+        return dict(self.__dict__.get("_init_args", {}))
 
     def set_vocabulary(self, anchors: Tensor | Vocabulary) -> None:
         """Copy ``anchors [K, n, 3]`` (ego frame) into the ``vocabulary`` buffer; K and n must match."""
