@@ -10,15 +10,19 @@ One fixed protocol for every GRPO row:
 * training: ``configs/grpo.yaml`` (the recipe that lowers held-out failures, docs/grpo.md) with the embedded world
   model drawing 30 % of its sessions unfaithful (``unfaithful_prob 0.3``, the paper's setting has a filter to
   test), ``--updates`` updates, no validation during training; a row's variant changes only its own knob;
-* evaluation: the held-out benchmark of ``configs/eval.yaml`` (400 greedy episodes of generator seed 1, which no
-  stage draws from) against the faithful embedded world model, every trained policy paired episode by episode
-  with its row's reference variant of the same seed and with the pretrained planner.
+* evaluation: the development set of ``configs/eval.yaml`` (600 greedy episodes on 200 scenes of generator seed 1,
+  which no training path draws; docs/grpo.md "The benchmark protocol") against the faithful embedded world model,
+  every trained policy paired with its row's reference variant of the same seed and with the pretrained planner it
+  was trained from (named by its weights hash): episode and scene flips and their exact sign tests.
 
-Each run (row variant x seed) writes ``<results>/<run id>.json`` (its metrics, its per-episode outcomes, its wall
-time and its config); a run whose file exists is not trained again, so an interrupted sweep continues where it
-stopped, and a variant shared by two rows (eta = inf is "all rollouts") is trained once. After every run
-``docs/results.md`` is written again from every file there: one table per row with the mean and the spread over
-seeds, the per-seed paired tests, the verdict on the paper's claim (``claim_verdict``) and each run's command.
+Each run (row variant x seed) writes ``<results>/<set>/<run id>.json`` (its metrics, its per-episode outcomes, its
+wall time and its config; ``<set>`` is the eval data folder's name, ``eval_dev`` for the development set); a run
+whose file exists is not trained again, so an interrupted sweep continues where it stopped, and a variant shared by
+two rows (eta = inf is "all rollouts") is trained once. After every run ``docs/results.md`` is written again from
+every file there: per set (the current one first, then the sets of older protocols, ``heldout``: 25 scenes x 16
+episodes before it), one table per row with the mean and the spread over seeds, the per-seed paired tests, the
+verdict on the paper's claim (``claim_verdict``), a figure of the per-seed failures (``docs/figures``) and each
+run's command.
 
 Rows (``--only``): ``filter`` (all rollouts / AVFE at eta 0.75 / the oracle filter), ``eta`` ({0.5, 0.75, 1.0,
 1.5, inf}), ``group_size_budget`` (G in {2, 4, 6, 8} at 64 rollouts per update), ``group_size_scenes`` (G in
@@ -44,14 +48,18 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import torch
+import matplotlib
 import yaml
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from roxdrive.checkpoints import load_planner  # noqa: E402
-from roxdrive.evaluation import PlannerOutcomes, closed_loop_outcomes, paired_flips, sign_test_pvalue  # noqa: E402
+from roxdrive.checkpoints import load_planner, weights_hash  # noqa: E402
+from roxdrive.evaluation import PlannerOutcomes, closed_loop_outcomes, paired_flips  # noqa: E402
+from roxdrive.metrics.paired import sign_test_pvalue  # noqa: E402
 from roxdrive.reports import config_episodes, embedded_world_model  # noqa: E402
 from roxdrive.scoring import ScorerConfig  # noqa: E402
 
@@ -213,37 +221,56 @@ class HeldOut:
                                     history_frames=self.dm.history_frames, history_stride=self.dm.history_stride)
 
 
-def outcome_record(outcomes: PlannerOutcomes) -> dict:
-    """JSON-ready outcomes: the metrics row and the per-episode flags as strings of 0 / 1."""
-    return {"metrics": outcomes.metrics, "is_counted": "".join("1" if v else "0" for v in outcomes.is_counted.tolist()),
-            "is_failed": "".join("1" if v else "0" for v in outcomes.is_failed.tolist())}
+#: episodes per scene of the held-out set before the protocol (``data/heldout``: 25 scenes x 16 episodes 12 frames
+#: apart, in scene order, every one of them driven), whose stored records carry no scene ids.
+LEGACY_EPISODES_PER_SCENE = 16
 
 
 def record_outcomes(record: dict) -> PlannerOutcomes:
-    """The inverse of ``outcome_record``."""
+    """A stored run's outcomes (``PlannerOutcomes.to_record``); a record of the old held-out set gets its scene
+    ids from that set's layout (``LEGACY_EPISODES_PER_SCENE``) and has no per-episode DS."""
+    if "scene" not in record:
+        record = record | {"scene": [f"scene {i // LEGACY_EPISODES_PER_SCENE}"
+                                     for i in range(len(record["is_counted"]))]}
+    return PlannerOutcomes.from_record(record)
 
-    def bits(text: str) -> torch.Tensor:
-        return torch.tensor([c == "1" for c in text], dtype=torch.bool)
 
-    return PlannerOutcomes(record["metrics"], bits(record["is_counted"]), bits(record["is_failed"]))
+def eval_set_name(eval_config: Path) -> str:
+    """The name of an eval config's held-out set: its data folder's name (``eval_dev``, ``eval_test``)."""
+    config = yaml.safe_load(Path(eval_config).read_text())
+    return Path(config["data"]["init_args"]["root"]).name
 
 
 # -------------------------------------------------------------------------------------------- verdicts
-def claim_verdict(pairs: list[tuple[int, int]], alpha: float = ALPHA, min_seeds: int = MIN_SEEDS) -> str:
-    """The verdict on "better has fewer failures than worse" from per-seed flips ``(fewer, more)`` of ``better``
-    paired with ``worse``: ``reproduced`` when every seed's exact sign test has p < alpha in the claimed direction,
-    ``not reproduced`` when every seed's is significant against it, otherwise ``inconclusive (p >= 0.05)``; with
-    fewer than ``min_seeds`` seeds no direction is claimed (``inconclusive (k of 3 seeds)``)."""
+def claim_verdict(pairs: list[tuple[int, int, int, int]], alpha: float = ALPHA, min_seeds: int = MIN_SEEDS) -> str:
+    """The verdict on "better has fewer failures than worse" from per-seed flips ``(fewer, more, scenes fewer,
+    scenes more)`` of ``better`` paired with ``worse``: ``reproduced`` when in every seed the exact sign tests of
+    both the episode and the scene flips have p < alpha in the claimed direction (the scene is the unit of evidence,
+    docs/grpo.md), ``not reproduced`` when in every seed both are significant against it, otherwise ``inconclusive
+    (p >= 0.05)``; with fewer than ``min_seeds`` seeds no direction is claimed (``inconclusive (k of 3 seeds)``)."""
     if not pairs:
         return "not measured"
     if len(pairs) < min_seeds:
         return f"inconclusive ({len(pairs)} of {min_seeds} seeds)"
-    significant = [sign_test_pvalue(fewer, more) < alpha for fewer, more in pairs]
-    if all(significant) and all(fewer > more for fewer, more in pairs):
+    significant = [sign_test_pvalue(f, m) < alpha and sign_test_pvalue(sf, sm) < alpha for f, m, sf, sm in pairs]
+    if all(significant) and all(f > m and sf > sm for f, m, sf, sm in pairs):
         return "reproduced"
-    if all(significant) and all(fewer < more for fewer, more in pairs):
+    if all(significant) and all(f < m and sf < sm for f, m, sf, sm in pairs):
         return "not reproduced"
     return f"inconclusive (p >= {alpha:g})"
+
+
+def flip_counts(reference: PlannerOutcomes, other: PlannerOutcomes) -> tuple[int, int, int, int]:
+    """``(fewer, more, scenes fewer, scenes more)``: ``other``'s episode and scene flips against ``reference``."""
+    flips = paired_flips(reference, other, resamples=1)
+    return tuple(int(flips[f"closed_loop/{k}"]) for k in ("fewer_failures", "more_failures", "scenes_fewer_failures",
+                                                          "scenes_more_failures"))
+
+
+def shown_flips(counts: tuple[int, int, int, int]) -> str:
+    """Episode and scene flips with their p-values: ``f / m, p (episodes); sf / sm, p (scenes)``."""
+    f, m, sf, sm = counts
+    return f"{f} / {m}, {sign_test_pvalue(f, m):.2g}; scenes {sf} / {sm}, {sign_test_pvalue(sf, sm):.2g}"
 
 
 def spread(values: list[float], decimals: int) -> str:
@@ -258,11 +285,12 @@ def spread(values: list[float], decimals: int) -> str:
 
 # ---------------------------------------------------------------------------------------------- report
 def grpo_table(row: Row, results: dict[tuple[str, int], dict], pretrained: PlannerOutcomes | None,
-               seeds: list[int], updates: int) -> list[str]:
-    """One row's markdown: the variants (mean and spread over seeds), the per-seed pairings, the claims."""
+               seeds: list[int], updates: int, figure: Path | None = None) -> list[str]:
+    """One row's markdown: the variants (mean and spread over seeds), the per-seed pairings, the claims, and (with
+    ``figure``) the per-seed failures drawn there (``row_figure``) and embedded."""
     lines = [f"## {row.title} (`--only {row.key}`)", "", f"Paper: {row.paper}. Every variant is paired, seed by "
-             f"seed, with **{row.reference}** of the same seed (flips: episodes it turns failed -> safe / safe -> "
-             "failed) and with the pretrained planner.", "",
+             f"seed, with **{row.reference}** of the same seed (flips: episodes, then scenes, it turns failed -> "
+             "safe / safe -> failed, each with its exact sign test) and with the pretrained planner.", "",
              "| variant | knob | seeds | " + " | ".join(h for _, h, _ in COLUMNS)
              + " | failures per seed | vs reference: fewer / more, p | vs pretrained: fewer / more, p "
              "| rollouts kept in training | wall time per seed |", "|" + "---|" * (len(COLUMNS) + 8)]
@@ -280,13 +308,8 @@ def grpo_table(row: Row, results: dict[tuple[str, int], dict], pretrained: Plann
         cells = [spread([o.metrics[f"closed_loop/{k}"] for o in outs.values()], d) for k, _, d in COLUMNS]
 
         def pairing(base: dict[int, PlannerOutcomes], outs: dict[int, PlannerOutcomes] = outs) -> str:
-            parts = []
-            for s, o in outs.items():
-                if s in base:
-                    flips = paired_flips(base[s], o)
-                    parts.append(f"{flips['closed_loop/fewer_failures']:.0f} / {flips['closed_loop/more_failures']:.0f}"
-                                 f", {flips['closed_loop/sign_test_p']:.2g}")
-            return "; ".join(parts) or "-"
+            return " \\| ".join(f"s{s}: {shown_flips(flip_counts(base[s], o))}" for s, o in outs.items()
+                                 if s in base) or "-"
 
         vs_ref = "(reference)" if variant.name == row.reference else pairing(reference)
         vs_pre = pairing({s: pretrained for s in outs}) if pretrained is not None else "-"
@@ -300,17 +323,43 @@ def grpo_table(row: Row, results: dict[tuple[str, int], dict], pretrained: Plann
     lines += ["", "| claim | source | per-seed flips of the better one vs the other (fewer / more, p) | verdict |",
               "|---|---|---|---|"]
     for claim in row.claims:
-        pairs = []
-        for s in seeds:
-            if (claim.better, s) in results and (claim.worse, s) in results:
-                flips = paired_flips(record_outcomes(results[(claim.worse, s)]),
-                                     record_outcomes(results[(claim.better, s)]))
-                pairs.append((int(flips["closed_loop/fewer_failures"]), int(flips["closed_loop/more_failures"])))
-        shown = "; ".join(f"{f} / {m}, {sign_test_pvalue(f, m):.2g}" for f, m in pairs) or "-"
+        pairs = [flip_counts(record_outcomes(results[(claim.worse, s)]), record_outcomes(results[(claim.better, s)]))
+                 for s in seeds if (claim.better, s) in results and (claim.worse, s) in results]
+        shown = " \\| ".join(shown_flips(pair) for pair in pairs) or "-"
         lines.append(f"| {claim.better} < {claim.worse} | {claim.source} | {shown} | **{claim_verdict(pairs)}** |")
+    if figure is not None and row_figure(row, results, pretrained, seeds, figure):
+        lines += ["", f"![{row.title}: failures per seed]({os.path.relpath(figure, REPO / 'docs')})"]
     lines += ["", f"Command: `python benchmarks/ablations.py --only {row.key} --seeds {' '.join(map(str, seeds))} "
               f"--updates {updates}`; each run's config is `runs/ablations/<run id>/config.yaml`.", ""]
     return lines
+
+
+def row_figure(row: Row, results: dict[tuple[str, int], dict], pretrained: PlannerOutcomes | None,
+               seeds: list[int], path: Path) -> bool:
+    """Each variant's held-out failures as one point a seed around their mean (a bar), the pretrained planner as a
+    line; written to ``path`` (PNG). False when no variant of the row has a run."""
+    names = [v.name for v in row.variants if any((v.name, s) in results for s in seeds)]
+    if not names:
+        return False
+    fig, ax = plt.subplots(figsize=(1.6 + 1.5 * len(names), 3.4))
+    for x, name in enumerate(names):
+        values = [record_outcomes(results[(name, s)]).metrics["closed_loop/failures"] for s in seeds
+                  if (name, s) in results]
+        ax.bar(x, sum(values) / len(values), width=0.6, color="#9ecae1")
+        ax.scatter([x + 0.12 * (i - (len(values) - 1) / 2) for i in range(len(values))], values, color="#08519c",
+                   zorder=3, s=18)
+    if pretrained is not None:
+        ax.axhline(pretrained.metrics["closed_loop/failures"], color="#d62728", linestyle="--",
+                   label="pretrained planner")
+        ax.legend(fontsize=7)
+    ax.set_xticks(range(len(names)), names, rotation=20, ha="right", fontsize=7)
+    ax.set_ylabel("held-out failures")
+    ax.set_title(f"{row.title} (points: seeds; bars: mean)", fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return True
 
 
 def knob(variant: Variant) -> str:
@@ -433,21 +482,24 @@ def compute_line(results: dict[str, dict[tuple[str, int], dict]], l_geo_by_budge
             "is in its table; times on a shared machine)."]
 
 
-def write_report(args: argparse.Namespace, pretrained: dict | None) -> None:
-    """Write ``args.doc`` from every result file in ``args.results``: every row with a result or in ``--only``.
+#: what the report says of each held-out set a stored result was read on (by its folder name).
+SET_TITLES = {
+    "eval_dev": "the development set (`configs/eval.yaml`: 200 scenes of generator seed 1 x 3 time-disjoint episodes)",
+    "eval_test": "the test set (`configs/eval_test.yaml`: 200 scenes of generator seed 2 x 3 time-disjoint episodes)",
+    "heldout": ("the old held-out set, before the benchmark protocol (25 scenes of generator seed 1 x 16 episodes 1 s "
+                "apart; its knobs were chosen on it, so it is a development set; scene ids from its layout, no "
+                "per-episode DS)"),
+}
 
-    Each (row, variant, seed) finds its run by the run's identity (``run_id`` of its ``run_config``), so two rows
-    whose variants share a name (G = 2 at a fixed budget and at fixed scenes) never read each other's runs."""
-    stored: dict[str, dict] = {}
-    l_geo_by_budget: dict[int, list[dict]] = {}
-    for path in sorted(args.results.glob("*.json")):
-        record = json.loads(path.read_text())
-        if record.get("kind") == "grpo" and record["updates"] == args.updates and record["episodes"] == args.n_episodes:
-            stored[path.stem] = record
-        elif record.get("kind") == L_GEO:
-            l_geo_by_budget.setdefault(record["steps"], []).append(record)
-    l_geo_by_budget = {steps: sorted(runs, key=lambda r: r["seed"]) for steps, runs in l_geo_by_budget.items()}
-    l_geo = l_geo_by_budget.get(args.l_geo_steps, [])
+
+def set_sections(args: argparse.Namespace, folder: Path) -> tuple[list[str], dict]:
+    """The report's GRPO rows read on the held-out set whose results are in ``folder`` (its ``pretrained.json`` and
+    run records), and the rows' stored results (for the run-time line)."""
+    pretrained = json.loads((folder / "pretrained.json").read_text())
+    episodes = pretrained["episodes"]
+    stored = {path.stem: record for path in sorted(folder.glob("*.json"))
+              if (record := json.loads(path.read_text())).get("kind") == "grpo" and record["updates"] == args.updates
+              and record["episodes"] == episodes}
     base = yaml.safe_load(args.base_config.read_text())
     seeds = sorted({record["seed"] for record in stored.values()})
 
@@ -464,22 +516,51 @@ def write_report(args: argparse.Namespace, pretrained: dict | None) -> None:
         return found
 
     results = {key: row_results(row) for key, row in ROWS.items()}
-    pre = record_outcomes(pretrained) if pretrained is not None else None
+    pre = record_outcomes(pretrained)
+    lines = [f"# Read on {SET_TITLES.get(folder.name, folder.name)}", "",
+             f"{episodes} greedy episodes on {len(set(pre.scene))} scenes, `{repo_relative(folder)}`; the pretrained "
+             f"planner `{pretrained['planner']}`" + (f" [weights {pretrained['planner_hash']}]"
+                                                   if "planner_hash" in pretrained else "") + ".", ""]
+    present = {key for record in stored.values() for key in record["row_keys"]}
+    for key in (k for k in ROWS if k in present or k in args.only):
+        lines += grpo_table(ROWS[key], results[key], pre, seeds, args.updates,
+                            args.figures / f"ablation_{key}_{folder.name}.png")
+    return lines, results
+
+
+def write_report(args: argparse.Namespace) -> None:
+    """Write ``args.doc`` from every result file in ``args.results``: the GRPO rows of each held-out set folder
+    with a ``pretrained.json`` (the current set first), then the L_geo row (``<results>/l_geo_*.json``).
+
+    Each (row, variant, seed) finds its run by the run's identity (``run_id`` of its ``run_config``), so two rows
+    whose variants share a name (G = 2 at a fixed budget and at fixed scenes) never read each other's runs."""
+    l_geo_by_budget: dict[int, list[dict]] = {}
+    for path in sorted(args.results.glob("*.json")):
+        record = json.loads(path.read_text())
+        if record.get("kind") == L_GEO:
+            l_geo_by_budget.setdefault(record["steps"], []).append(record)
+    l_geo_by_budget = {steps: sorted(runs, key=lambda r: r["seed"]) for steps, runs in l_geo_by_budget.items()}
+    l_geo = l_geo_by_budget.get(args.l_geo_steps, [])
+    folders = sorted((f.parent for f in args.results.glob("*/pretrained.json")),
+                     key=lambda f: (f.name != args.set_name, f.name))
+    sections, all_results = [], {}
+    for folder in folders:
+        lines, results = set_sections(args, folder)
+        sections += lines
+        all_results |= {f"{folder.name}/{key}": row for key, row in results.items()}
     lines = ["# Ablations on the embedded benchmark", "",
              "Written by `python benchmarks/ablations.py` (docs of the protocol: its docstring). Training: "
              f"`configs/grpo.yaml`, {args.updates} updates, the embedded world model with 30 % unfaithful sessions; "
-             f"evaluation: {args.n_episodes} held-out greedy episodes of `configs/eval.yaml` (generator seed 1) against "
-             "the faithful embedded world model. Failures are all failures (collision or lane violation), not only "
+             "evaluation: greedy episodes of a held-out set (each section names the set it was read on) against the "
+             "faithful embedded world model. Failures are all failures (collision or lane violation), not only "
              "at-fault ones. Failures and the other columns give the mean over seeds and (min-max); a claim is "
-             f"reproduced only when the exact sign test of every seed's paired flips, over at least {MIN_SEEDS} seeds, "
-             f"has p < {ALPHA:g} in its direction, not reproduced when every seed's is significant against it, "
-             "inconclusive otherwise.", "", *compute_line(results, l_geo_by_budget, args.jobs), ""]
-    present = {key for record in stored.values() for key in record["row_keys"]} | ({L_GEO} if l_geo else set())
-    for key in (k for k in ROW_KEYS if k in present or k in args.only):
-        if key == L_GEO:
-            lines += l_geo_table(l_geo, l_geo_by_budget)
-        else:
-            lines += grpo_table(ROWS[key], results[key], pre, seeds, args.updates)
+             f"reproduced only when the exact sign tests of every seed's paired flips, episodes and scenes alike, "
+             f"over at least {MIN_SEEDS} seeds, have p < {ALPHA:g} in its direction, not reproduced when every "
+             "seed's are significant against it, inconclusive otherwise.", "",
+             *compute_line(all_results, l_geo_by_budget, args.jobs), "", *sections]
+    if l_geo or L_GEO in args.only:
+        lines += ["# The AVFE stage (no held-out set: the validation split of the training data)", "",
+                  *l_geo_table(l_geo, l_geo_by_budget)]
     args.doc.parent.mkdir(parents=True, exist_ok=True)
     args.doc.write_text("\n".join(lines).rstrip() + "\n")
 
@@ -548,8 +629,7 @@ def repo_relative(path: str | Path) -> str:
 
 def evaluate_main(checkpoint: str, out: str, args: argparse.Namespace) -> None:
     """``--evaluate CKPT OUT``: the held-out outcomes of one checkpoint, written as JSON."""
-    record = outcome_record(HeldOut(args.eval_config, args.episodes).outcomes(checkpoint))
-    Path(out).write_text(json.dumps(record))
+    Path(out).write_text(json.dumps(HeldOut(args.eval_config, args.episodes).outcomes(checkpoint).to_record()))
 
 
 def main() -> None:
@@ -569,6 +649,7 @@ def main() -> None:
     parser.add_argument("--results", type=Path, default=REPO / "benchmarks/results/ablations")
     parser.add_argument("--runs", type=Path, default=REPO / "runs/ablations")
     parser.add_argument("--doc", type=Path, default=REPO / "docs/results.md")
+    parser.add_argument("--figures", type=Path, default=REPO / "docs/figures", help="folder of the rows' figures")
     parser.add_argument("--report", action="store_true", help="only write --doc from the stored results")
     parser.add_argument("--evaluate", nargs=2, metavar=("CKPT", "OUT"), help=argparse.SUPPRESS)
     parser.add_argument("fit_overrides", nargs="*", help="arguments appended to every GRPO `train.py fit` (after --)")
@@ -576,13 +657,13 @@ def main() -> None:
     if args.evaluate:
         evaluate_main(*args.evaluate, args)
         return
-    pretrained_file = args.results / "pretrained.json"
+    args.set_name = eval_set_name(args.eval_config)
+    set_results = args.results / args.set_name
+    pretrained_file = set_results / "pretrained.json"
     if args.report:
-        if not pretrained_file.exists():
-            parser.error(f"--report: {pretrained_file} does not exist (no ablation has run into --results)")
-        pretrained = json.loads(pretrained_file.read_text())
-        args.n_episodes = pretrained["episodes"]
-        write_report(args, pretrained)
+        if not list(args.results.glob("*/pretrained.json")) and not list(args.results.glob("l_geo_*.json")):
+            parser.error(f"--report: no results in {args.results} (no ablation has run into --results)")
+        write_report(args)
         print(f"{args.doc} written from {args.results}")
         return
     t0 = time.perf_counter()
@@ -590,15 +671,16 @@ def main() -> None:
         if not (REPO / path).exists() and not Path(path).exists():
             parser.error(f"{path} does not exist: run `python train.py fit --config configs/pretrain.yaml` and "
                          "`python train.py fit --config configs/avfe.yaml` first")
-    args.results.mkdir(parents=True, exist_ok=True)
+    set_results.mkdir(parents=True, exist_ok=True)
     base = yaml.safe_load(args.base_config.read_text())
     held_out = HeldOut(args.eval_config, args.episodes)
     args.n_episodes = len(held_out.scenes)
     pretrained = json.loads(pretrained_file.read_text()) if pretrained_file.exists() else None
     identity = {"episodes": args.n_episodes, "planner": repo_relative(args.planner_checkpoint),
+                "planner_hash": weights_hash(load_planner(args.planner_checkpoint)),
                 "eval_config": repo_relative(args.eval_config)}
     if pretrained is None or any(pretrained.get(k) != v for k, v in identity.items()):
-        pretrained = outcome_record(held_out.outcomes(args.planner_checkpoint)) | identity
+        pretrained = held_out.outcomes(args.planner_checkpoint).to_record() | identity
         pretrained_file.write_text(json.dumps(pretrained))
 
     jobs: dict[str, dict] = {}
@@ -618,10 +700,10 @@ def main() -> None:
                 for names, name in (("variant_names", variant.name), ("row_keys", key)):
                     if name not in jobs[rid]["record"][names]:
                         jobs[rid]["record"][names].append(name)
-    done = {p.stem for p in args.results.glob("*.json")}
+    done = {p.stem for p in set_results.glob("*.json")} | {p.stem for p in args.results.glob("l_geo_*.json")}
     pending = [job for rid, job in jobs.items() if rid not in done]
     for rid in set(jobs) & done:  # a run another row already trained: it now answers to this row's names too
-        path, record = args.results / f"{rid}.json", jobs[rid]["record"]
+        path, record = set_results / f"{rid}.json", jobs[rid]["record"]
         stored = json.loads(path.read_text())
         for names in ("variant_names", "row_keys"):
             stored[names] = list(dict.fromkeys(stored[names] + record[names]))
@@ -634,8 +716,9 @@ def main() -> None:
 
     def finish(name: str, record: dict) -> None:
         with lock:
-            (args.results / f"{name}.json").write_text(json.dumps(record, indent=1))
-            write_report(args, pretrained)
+            folder = args.results if record.get("kind") == L_GEO else set_results
+            (folder / f"{name}.json").write_text(json.dumps(record, indent=1))
+            write_report(args)
             print(f"done {name}: {record.get('variant_names', ['l_geo'])} seed {record['seed']} "
                   f"({(time.perf_counter() - t0) / 60:.1f} min)", flush=True)
 
@@ -653,7 +736,7 @@ def main() -> None:
             pool.submit(attempt, job["id"], lambda job=job: train_and_evaluate(job, args, threads))
         for seed in l_geo_seeds:
             pool.submit(attempt, f"l_geo_seed{seed}_{args.l_geo_steps}", lambda seed=seed: l_geo_run(seed, args, threads))
-    write_report(args, pretrained)
+    write_report(args)
     print(f"{args.doc} written; total wall time {(time.perf_counter() - t0) / 60:.1f} min")
     if failed:
         sys.exit(f"{len(failed)} run(s) failed: {', '.join(failed)}")

@@ -1,5 +1,10 @@
-# Closed-loop evaluation on the embedded benchmark (paper Sec. 5: evaluation metrics, Tables 3-4):
+# Closed-loop evaluation on the embedded benchmark's DEVELOPMENT set (paper Sec. 5: evaluation metrics, Tables 3-4):
 #   python train.py test --config configs/eval.yaml
+# The development set: 200 scenes of generator seed 1 (no stage trains on it), 3 time-disjoint episodes each
+# (starts 8, 98, 188: no two 4 s windows overlap) = 600 greedy episodes. Every knob is chosen on this set; the test
+# set (configs/eval_test.yaml, seed 2, same shape) is read only to report a finished recipe (docs/grpo.md).
+# The table pairs the planner with `reference` (the pretrained planner) on the same episodes: episode and scene flips,
+# their exact sign tests and scene-bootstrap 95 % intervals of the failure-rate and DS differences.
 # Another planner: --model.init_args.planner runs/grpo/checkpoints/last.ckpt (a pretrain or grpo stage checkpoint)
 # or --model.init_args.planner constant_velocity (the baseline). Presets: configs/nuscenes/eval.yaml (2 x 24),
 # configs/inhouse/eval.yaml (10 x 8). Prints the table, writes closed_loop.csv / closed_loop.md and bev/*.png into
@@ -12,15 +17,16 @@ model:
   init_args:
     planner: runs/pretrain/checkpoints/last.ckpt
     preset: embedded          # 4 steps x 12 frames = 48 frames (4 s), greedy argmax
-    episodes_per_scene: 16    # 16 episodes 12 frames apart per scene: 25 x 16 = 400 held-out episodes
-    episode_stride: 12
+    reference: runs/pretrain/checkpoints/last.ckpt   # the paired table's reference row (null: one row)
+    episodes_per_scene: 3     # 3 episodes 90 frames apart per scene: 200 x 3 = 600 held-out episodes
+    episode_stride: 90
 data:
   class_path: datamodules.DrivingDataModule
   init_args:
     source: synthetic
-    root: data/heldout        # the held-out benchmark (docs/grpo.md): 25 scenes of generator seed 1, a seed no
-    synthetic_seed: 1         # stage draws from (the dataset and the GRPO training stream are seed 0), all in
-    synthetic_scenes: 25      # the test split; generated here on first use
+    root: data/eval_dev       # the development set (docs/grpo.md): 200 scenes of generator seed 1, a seed no
+    synthetic_seed: 1         # training path may draw (the dataset and the GRPO training stream are seed 0), all
+    synthetic_scenes: 200     # in the test split; generated here on first use
     synthetic_split_fractions: [0.0, 0.0, 1.0]
     task: closed_loop
     batch_size: 8

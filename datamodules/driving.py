@@ -29,10 +29,16 @@ Task = Literal["imitation", "inverse_dynamics", "closed_loop"]
 # --------------------------------------------------------------------------------------------- sources
 def _prepare_synthetic(root: Path, num_scenes: int, seed: int, duration_s: float,
                        split_fractions: tuple[float, float, float]) -> None:
-    """Generate the embedded synthetic dataset into ``root`` unless it is already there."""
+    """Generate the embedded synthetic dataset into ``root`` unless it is already there; a folder there that holds
+    other scenes (another generator seed, scene count or split) is a ``SceneError`` that says so."""
+    from roxdrive.scenes.synthetic import generate_dataset, generated_mismatch, summarize
+
     if (root / "index.json").is_file():
+        problem = generated_mismatch(SceneIndex(root), seed, num_scenes, split_fractions)
+        if problem is not None:
+            raise SceneError(f"{root}: synthetic_seed / synthetic_scenes: this folder is not the config's dataset: "
+                             f"{problem}; point root at another folder, or delete this one to generate it again")
         return
-    from roxdrive.scenes.synthetic import generate_dataset, summarize
 
     log.info("generating %d synthetic scenes (seed %d) into %s", num_scenes, seed, root)
     generate_dataset(root, num_scenes=num_scenes, seed=seed, duration_s=duration_s, split_fractions=split_fractions)
@@ -478,8 +484,7 @@ class DrivingDataModule(pl.LightningDataModule):
         SOURCES[self.source](Path(self.root), self)
 
     def setup(self, stage: str | None = None) -> None:
-        if not (Path(self.root) / "index.json").is_file():
-            self.prepare_data()
+        self.prepare_data()
         wanted = {"fit": ("train", "val"), "validate": ("val",), "test": ("test",), "predict": ("test",)}
         for split in wanted.get(stage, ("train", "val", "test")):
             if split not in self.datasets:
@@ -495,7 +500,18 @@ class DrivingDataModule(pl.LightningDataModule):
         self.setup("validate")
         return self.datasets["val"]
 
+    def check_trainable(self, split: str) -> None:
+        """Refuse to train or validate (``split`` train or val) on a held-out generator seed
+        (``roxdrive.scenes.synthetic.HELD_OUT_SEEDS``): no training path may draw the benchmark's scenes."""
+        from roxdrive.scenes.synthetic import HELD_OUT_SEEDS
+
+        if self.source == "synthetic" and split in ("train", "val") and self.synthetic_seed in HELD_OUT_SEEDS:
+            raise SceneError(f"{self.root}: synthetic_seed: seed {self.synthetic_seed} is the held-out "
+                             f"{HELD_OUT_SEEDS[self.synthetic_seed]}; no stage trains or validates on it (split "
+                             f"{split!r}): use another seed (the training data is seed 0)")
+
     def _loader(self, split: str, shuffle: bool) -> DataLoader:
+        self.check_trainable(split)
         if split not in self.datasets:
             self.datasets[split] = WindowDataset(self, split)
         dataset, sampler = self.datasets[split], None
@@ -510,6 +526,7 @@ class DrivingDataModule(pl.LightningDataModule):
     def train_dataloader(self) -> DataLoader:
         if not self.train_stream:
             return self._loader("train", shuffle=True)
+        self.check_trainable("train")
         trainer = self.trainer
         stream = SceneStream(self.synthetic_seed, self.synthetic_scenes, self.stream_windows_per_scene, self.batch_size,
                              self.window_spec(), self.synthetic_duration_s,
@@ -534,6 +551,7 @@ class DrivingDataModule(pl.LightningDataModule):
 
     # --------------------------------------------------------------- statistics from poses (no pixels)
     def _split_scenes(self, split: str):
+        self.check_trainable(split)
         index = SceneIndex(self.root)
         entries = index.split(split)
         if self.max_scenes is not None:

@@ -28,7 +28,8 @@ spec.loader.exec_module(ablations)
 
 def outcomes(failed: str, counted: str | None = None) -> PlannerOutcomes:
     bits = lambda text: torch.tensor([c == "1" for c in text])  # noqa: E731
-    return PlannerOutcomes({}, bits(counted or "1" * len(failed)), bits(failed))
+    return PlannerOutcomes({}, bits(counted or "1" * len(failed)), bits(failed),
+                           tuple(f"scene {i // 2}" for i in range(len(failed))))
 
 
 def test_paired_flips_count_only_episodes_both_drove():
@@ -44,13 +45,29 @@ def test_paired_flips_count_only_episodes_both_drove():
 def test_claim_verdict_needs_every_seed_significant_in_one_direction():
     # 10 / 0: p = 2 / 2^10 = 0.00195; 6 / 1: p = 2 * 8 / 128 = 0.125
     assert math.isclose(2 / 2**10, ablations.sign_test_pvalue(10, 0))
-    assert ablations.claim_verdict([(10, 0), (12, 1), (9, 0)]) == "reproduced"
-    assert ablations.claim_verdict([(0, 10), (1, 12), (0, 9)]) == "not reproduced"
-    assert ablations.claim_verdict([(10, 0), (6, 1), (9, 0)]) == "inconclusive (p >= 0.05)"
-    assert ablations.claim_verdict([(10, 0), (0, 10), (9, 0)]) == "inconclusive (p >= 0.05)"
-    assert ablations.claim_verdict([(10, 0), (12, 1)]) == "inconclusive (2 of 3 seeds)"  # too few seeds to claim
-    assert ablations.claim_verdict([(10, 0), (12, 1)], min_seeds=2) == "reproduced"
+    # (episodes fewer, more, scenes fewer, more): 6 / 0 scenes has p = 2 / 64 = 0.031, 5 / 0 p = 0.0625
+    assert ablations.claim_verdict([(10, 0, 6, 0), (12, 1, 7, 0), (9, 0, 6, 0)]) == "reproduced"
+    assert ablations.claim_verdict([(0, 10, 0, 6), (1, 12, 0, 7), (0, 9, 0, 6)]) == "not reproduced"
+    assert ablations.claim_verdict([(10, 0, 6, 0), (6, 1, 6, 0), (9, 0, 6, 0)]) == "inconclusive (p >= 0.05)"
+    assert ablations.claim_verdict([(10, 0, 6, 0), (0, 10, 0, 6), (9, 0, 6, 0)]) == "inconclusive (p >= 0.05)"
+    # the episodes are significant in every seed, but one seed's gain sits in too few scenes: no claim
+    assert ablations.claim_verdict([(10, 0, 6, 0), (12, 1, 5, 0), (9, 0, 6, 0)]) == "inconclusive (p >= 0.05)"
+    assert ablations.claim_verdict([(10, 0, 6, 0), (12, 1, 6, 0)]) == "inconclusive (2 of 3 seeds)"
+    assert ablations.claim_verdict([(10, 0, 6, 0), (12, 1, 6, 0)], min_seeds=2) == "reproduced"
     assert ablations.claim_verdict([]) == "not measured"
+
+
+def test_flip_counts_pair_episodes_and_scenes():
+    # scenes of 2 episodes: scene 0 loses a failure, scene 1 gains one, scene 2 loses two
+    ref, other = outcomes("100011"), outcomes("000100")
+    assert ablations.flip_counts(ref, other) == (3, 1, 2, 1)
+    assert ablations.shown_flips((3, 1, 2, 1)) == "3 / 1, 0.62; scenes 2 / 1, 1"
+
+
+def test_records_of_the_old_held_out_set_get_their_scenes_from_its_layout():
+    old = {"metrics": {}, "is_counted": "1" * 32, "is_failed": "1" + "0" * 31}
+    assert ablations.record_outcomes(old).scene == tuple(f"scene {i // 16}" for i in range(32))
+    assert ablations.record_outcomes(old).driving_score is None
 
 
 def test_spread_is_mean_and_range():
@@ -145,22 +162,28 @@ def test_report_finds_each_rows_runs_by_identity_not_by_variant_name(tmp_path):
     it; G = 8 at 8 scenes is the same run in both rows."""
     base_config = REPO / "configs/grpo.yaml"
     base = yaml.safe_load(base_config.read_text())
-    args = argparse.Namespace(results=tmp_path / "results", runs=tmp_path / "runs", doc=tmp_path / "results.md",
-                              updates=40, n_episodes=4, l_geo_steps=2000, only=[], base_config=base_config,
-                              planner_checkpoint="p.ckpt", avfe_checkpoint="a.ckpt", fit_overrides=[], jobs=2)
-    args.results.mkdir()
+    args = argparse.Namespace(results=tmp_path / "results", runs=tmp_path / "runs",
+                              doc=tmp_path / "results.md", updates=40, l_geo_steps=2000, only=[],
+                              base_config=base_config, planner_checkpoint="p.ckpt", avfe_checkpoint="a.ckpt",
+                              fit_overrides=[], jobs=2, set_name="eval_dev", figures=tmp_path / "figures")
+    folder = args.results / "eval_dev"
+    folder.mkdir(parents=True)
+    pretrained = outcomes("1111").to_record() | {"episodes": 4, "planner": "p"}
+    pretrained["metrics"] = {f"closed_loop/{k}": 4.0 for k, _, _ in ablations.COLUMNS}
+    (folder / "pretrained.json").write_text(json.dumps(pretrained))
     scenes_row = ablations.ROWS["group_size_scenes"]
     for variant, failed, rows in ((scenes_row.variants[0], "1100", ["group_size_scenes"]),  # G = 2
                                   (scenes_row.variants[-1], "1000", ["group_size_scenes", "group_size_budget"])):
         config = ablations.run_config(base, variant, 0, 40, args.runs, "p.ckpt", "a.ckpt")
         rid = ablations.run_id(config, [])
-        record = ablations.outcome_record(outcomes(failed)) | {
+        record = outcomes(failed).to_record() | {
             "kind": "grpo", "id": rid, "seed": 0, "updates": 40, "episodes": 4, "variant_names": [variant.name],
             "row_keys": rows, "wall_s": 60.0}
         record["metrics"] = {f"closed_loop/{k}": float(failed.count("1")) for k, _, _ in ablations.COLUMNS}
-        (args.results / f"{rid}.json").write_text(json.dumps(record))
-    ablations.write_report(args, None)
+        (folder / f"{rid}.json").write_text(json.dumps(record))
+    ablations.write_report(args)
     doc = args.doc.read_text()
+    assert "# Read on the development set" in doc and (args.figures / "ablation_group_size_scenes_eval_dev.png").is_file()
     budget = doc[doc.index("(`--only group_size_budget`)"):doc.index("(`--only group_size_scenes`)")]
     scenes = doc[doc.index("(`--only group_size_scenes`)"):]
     assert "| G = 2 | group_size 2, scenes_per_update 32 | not run |" in budget
@@ -202,12 +225,13 @@ def test_the_driver_writes_paired_tables_end_to_end(tmp_path):
     command = [sys.executable, str(REPO / "benchmarks/ablations.py"), "--only", "filter", "hard_scene", "--seeds", "0",
                "--updates", "2", "--episodes", "8", "--jobs", "2", "--base-config", str(base), "--eval-config",
                str(held_out), "--planner-checkpoint", world["planner"], "--avfe-checkpoint", world["avfe"],
-               "--results", str(out / "results"), "--runs", str(out / "runs"), "--doc", str(out / "results.md")]
+               "--results", str(out / "results"), "--runs", str(out / "runs"), "--figures", str(out / "figures"),
+               "--doc", str(out / "results.md")]
     res = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     assert "5 GRPO runs" in res.stdout and "total wall time" in res.stdout
 
-    records = [json.loads(p.read_text()) for p in (out / "results").glob("*.json") if p.stem != "pretrained"]
+    records = [json.loads(p.read_text()) for p in (out / "results" / "data").glob("*.json") if p.stem != "pretrained"]
     assert len(records) == 5 and all(r["episodes"] == 8 and len(r["is_failed"]) == 8 for r in records)
     assert all(0 <= r["train"]["train/kept_fraction"] <= 1 for r in records)  # the training log is summarised
     by_name = {name: r for r in records for name in r["variant_names"]}
@@ -217,7 +241,7 @@ def test_the_driver_writes_paired_tables_end_to_end(tmp_path):
 
     doc = (out / "results.md").read_text()
     assert "## AVFE filter vs all rollouts vs the oracle filter (`--only filter`)" in doc
-    assert "## hard-scene revision (Eq. 12) on / off" in doc and "8 held-out greedy episodes" in doc
+    assert "## hard-scene revision (Eq. 12) on / off" in doc and "8 greedy episodes on 1 scenes" in doc
     # every pairing in the doc is recomputed here from the stored per-episode outcomes
     ref = ablations.record_outcomes(by_name["all rollouts"])
     for name in ("AVFE, eta 0.75", "oracle filter"):
@@ -225,8 +249,9 @@ def test_the_driver_writes_paired_tables_end_to_end(tmp_path):
         fewer = sum(r and not m for r, m in zip(ref.is_failed.tolist(), mine.is_failed.tolist(), strict=True))
         more = sum(m and not r for r, m in zip(ref.is_failed.tolist(), mine.is_failed.tolist(), strict=True))
         p = min(1.0, 2 * sum(math.comb(fewer + more, i) for i in range(min(fewer, more) + 1)) / 2 ** (fewer + more))
+        scene_fewer, scene_more = int(fewer > more), int(more > fewer)  # one held-out scene
         line = next(ln for ln in doc.splitlines() if ln.startswith(f"| {name} |"))
-        assert f"| {fewer} / {more}, {p:.2g} |" in line
+        assert f"| s0: {fewer} / {more}, {p:.2g}; scenes {scene_fewer} / {scene_more}," in line
     assert doc.count("| **inconclusive (1 of 3 seeds)** |") == 4  # three filter claims, one hard-scene claim
 
     again = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=300)

@@ -98,7 +98,7 @@ def test_every_stage_config_builds_model_data_and_trainer(config, tmp_path, monk
 
         overrides += ["--model.init_args.planner.init_args.model_name_or_path",
                       str(build("qwen3_vl", tmp_path / "vla_model"))]
-    for key in ("planner_checkpoint", "planner"):
+    for key in ("planner_checkpoint", "planner", "reference"):
         if isinstance(model.get(key), str):  # a checkpoint path (the pretrain stage's planner is a class)
             overrides += [f"--model.init_args.{key}", fixtures["planner"]]
     if "vocabulary" in model and "planner_checkpoint" in model:

@@ -13,14 +13,15 @@ from torch import nn
 
 from datamodules import DrivingDataModule
 from roxdrive.avfe import AVFE, InverseDynamicsVelocityField
-from roxdrive.checkpoints import CheckpointError, planner_meta, stamp
+from roxdrive.checkpoints import CheckpointError, planner_meta, stamp, weights_hash
 from roxdrive.evaluation import (
     ClosedLoopEvaluator,
     ClosedLoopMetrics,
+    closed_loop_outcomes,
     compare_planners,
     episode_starts,
     episode_summary,
-    sign_test_pvalue,
+    paired_flips,
 )
 from roxdrive.planner import CameraPlanner, ConstantVelocityPlanner, PlannerOutput
 from roxdrive.reports import (
@@ -209,9 +210,37 @@ def test_eval_stage_runs_end_to_end(tmp_path, scenes, capsys):
     folder = tmp_path / "runs" / "lightning_logs" / "version_0"
     assert (folder / "closed_loop.csv").is_file() and "driving_score" in (folder / "closed_loop.md").read_text()
     assert len(list((folder / "bev").glob("*.png"))) == 2
-    assert "| constant_velocity | 1 | 0 |" in capsys.readouterr().out
+    assert f"| constant_velocity [{weights_hash(ConstantVelocityPlanner())}] | 1 | 0 |" in capsys.readouterr().out
     with pytest.raises(ValueError, match="preset"):
         ClosedLoopEvalModule(planner="constant_velocity", preset="carla")
+
+
+def test_eval_stage_prints_the_paired_table_with_its_reference(tmp_path, scenes, capsys):
+    for scene in scenes:
+        write_scene(scene, tmp_path / "data" / f"{scene.scene_id}.npz")
+    write_index(tmp_path / "data")
+    planner, paths = planner_checkpoints(tmp_path)
+    dm = DrivingDataModule(source="scenes", root=str(tmp_path / "data"), task="closed_loop", batch_size=2,
+                           num_workers=0, image_height=16, image_width=32, rollout_frames=48)
+    module = ClosedLoopEvalModule(planner=str(paths["pretrain"]), reference="constant_velocity", steps=2,
+                                  chunk_frames=CHUNK, episodes_per_scene=3, episode_stride=6, bev_images=0)
+    trainer = pl.Trainer(accelerator="cpu", logger=CSVLogger(tmp_path / "runs"), enable_progress_bar=False,
+                         enable_checkpointing=False, enable_model_summary=False)
+    trainer.test(module, datamodule=dm)
+    out, metrics = capsys.readouterr().out, trainer.callback_metrics
+    # the same two planners, driven apart on the same episodes and paired outside the stage
+    start = dm.window_spec().before  # a test scene's one closed-loop window starts after its history
+    episodes, starts = episode_starts(scenes, torch.tensor([start, start]), 3, 6, 2 * CHUNK)
+    expect = paired_flips(
+        closed_loop_outcomes(ConstantVelocityPlanner(), EmbeddedWorldModel(TINY_CAMERA, chunk_frames=CHUNK), episodes,
+                             starts, 2),
+        closed_loop_outcomes(planner.eval(), EmbeddedWorldModel(TINY_CAMERA, chunk_frames=CHUNK), episodes, starts, 2))
+    for key in ("closed_loop/fewer_failures", "closed_loop/more_failures", "closed_loop/scenes_fewer_failures",
+                "closed_loop/scenes_more_failures", "closed_loop/episodes", "closed_loop/scenes"):
+        assert metrics[key].item() == expect[key], key
+    assert metrics["closed_loop/scenes"].item() == 2 and metrics["closed_loop/episodes"].item() == 6
+    assert f"constant_velocity [{weights_hash(ConstantVelocityPlanner())}] (reference)" in out
+    assert f"[{weights_hash(planner)}]" in out and "scene flips fewer / more" in out
 
 
 def test_evaluator_pictures_and_sessions(scenes):
@@ -323,20 +352,6 @@ class StandStill(nn.Module):
 
     def forward(self, obs):
         return PlannerOutput(torch.zeros(len(obs.speed), 1, CHUNK, 3), torch.zeros(len(obs.speed), 1))
-
-
-def test_sign_test_on_hand_numbers_and_by_enumeration():
-    assert sign_test_pvalue(0, 0) == 1.0
-    assert sign_test_pvalue(1, 6) == pytest.approx(2 * (1 + 7) / 2**7)  # 0.125
-    assert sign_test_pvalue(0, 5) == pytest.approx(2 / 32) and sign_test_pvalue(5, 0) == sign_test_pvalue(0, 5)
-    assert sign_test_pvalue(3, 3) == 1.0
-    for n in range(1, 11):  # brute force: every sign pattern of n flips, the share at least as lopsided
-        patterns = np.array(np.meshgrid(*[[0, 1]] * n)).reshape(n, -1).sum(axis=0)  # "fewer" count of each
-        for fewer in range(n + 1):
-            extreme = np.abs(patterns - n / 2) >= abs(fewer - n / 2)
-            assert sign_test_pvalue(fewer, n - fewer) == pytest.approx(extreme.mean()), (n, fewer)
-    with pytest.raises(ValueError, match=">= 0"):
-        sign_test_pvalue(-1, 2)
 
 
 def test_episode_starts_keep_the_episodes_that_fit():

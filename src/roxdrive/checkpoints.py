@@ -10,6 +10,7 @@ resume, ``validate`` / ``test --ckpt_path``).
 
 from __future__ import annotations
 
+import hashlib
 import os
 import re
 from collections.abc import Mapping
@@ -185,3 +186,17 @@ def load_planner(path: str | os.PathLike, planner: Planner | None = None,
     except RuntimeError as err:
         raise CheckpointError(f"checkpoint {path}: planner weights do not fit {type(planner).__name__}: {err}") from err
     return planner
+
+
+def weights_hash(module: torch.nn.Module) -> str:
+    """The content hash of a module's weights (the first 12 hex digits of SHA-256 over every state entry's name,
+    dtype, shape and bytes, in order): the identity of a paired table's reference, equal exactly when the weights
+    are (bit-identical training gives the same hash). A module without state hashes to the name of its class."""
+    state = module.state_dict()
+    if not state:
+        return type(module).__name__
+    digest = hashlib.sha256()
+    for name, value in state.items():
+        digest.update(f"{name}:{value.dtype}:{tuple(value.shape)}".encode())
+        digest.update(value.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes())
+    return digest.hexdigest()[:12]

@@ -4,8 +4,9 @@
   violations, progress, comfort, clearance (or centering) and the Driving Score
   DS = 1_safe (5 q_prog + 3 q_comf + q_obj + q_lane) / 10.
 * ``compare_planners`` gives the table of several planners on the same episodes and world model, each paired
-  with the first: the episodes it turns from failed to safe and back, and the exact sign test of those flips
-  (``sign_test_pvalue``), so a before/after table says whether a change is beyond the noise. Its two halves,
+  with the first: the episodes and the scenes it turns from failed to safe and back, the exact sign tests of those
+  flips and scene-bootstrap intervals of the failure-rate and DS differences (``roxdrive.metrics.paired``), so a
+  before/after table says whether a change is beyond the noise. Its two halves,
   ``closed_loop_outcomes`` (one planner's row and per-episode failures) and ``paired_flips`` (two planners'
   outcomes paired), let a sweep evaluate each policy once and pair them later (``benchmarks/ablations.py``).
 
@@ -24,6 +25,7 @@ from torch import Tensor, nn
 from torchmetrics import Metric
 
 from roxdrive.checkpoints import load_planner
+from roxdrive.metrics.paired import BOOTSTRAP_RESAMPLES, paired_statistics
 from roxdrive.planner import ConstantVelocityPlanner
 from roxdrive.rollout import RolloutRecord, rollout
 from roxdrive.scenes import Scene
@@ -210,22 +212,33 @@ def episode_starts(scenes: list[Scene], start_frames: Tensor, per_scene: int, st
     return [scene for scene, _ in episodes], torch.tensor([start for _, start in episodes], dtype=torch.long)
 
 
-def sign_test_pvalue(n_fewer: int, n_more: int) -> float:
-    """Exact two-sided sign test (McNemar's exact test) of paired episode flips: the probability, if each flip
-    were equally likely either way, of a split at least as lopsided as ``n_fewer`` : ``n_more``."""
-    if n_fewer < 0 or n_more < 0:
-        raise ValueError(f"flip counts must be >= 0, got {n_fewer} and {n_more}")
-    n = n_fewer + n_more
-    tail = sum(math.comb(n, i) for i in range(min(n_fewer, n_more) + 1)) / 2**n
-    return min(1.0, 2.0 * tail)
-
-
 class PlannerOutcomes(NamedTuple):
     """One planner's closed-loop table row and its per-episode outcomes ``[E]`` (``closed_loop_outcomes``)."""
 
     metrics: dict[str, float]
     is_counted: Tensor  #: bool: the episode ran and was scored
     is_failed: Tensor  #: bool: the episode ended unsafe (a collision or a lane violation)
+    scene: tuple[str, ...]  #: the episode's scene id: the unit of the scene-level statistics
+    driving_score: Tensor | None = None  #: float: the episode's DS (``episode_summary``); None in old records
+
+    def to_record(self) -> dict:
+        """JSON-ready outcomes: the metrics row, the per-episode flags as strings of 0 / 1, the scene ids and DS."""
+        record = {"metrics": self.metrics, "is_counted": "".join("1" if v else "0" for v in self.is_counted.tolist()),
+                  "is_failed": "".join("1" if v else "0" for v in self.is_failed.tolist()), "scene": list(self.scene)}
+        if self.driving_score is not None:
+            record["driving_score"] = [None if math.isnan(v) else round(v, 6) for v in self.driving_score.tolist()]
+        return record
+
+    @classmethod
+    def from_record(cls, record: dict) -> PlannerOutcomes:
+        """The inverse of ``to_record`` (DS to 6 decimals; a record without per-episode DS gives None)."""
+
+        def bits(text: str) -> Tensor:
+            return torch.tensor([c == "1" for c in text], dtype=torch.bool)
+
+        ds = record.get("driving_score")
+        return cls(record["metrics"], bits(record["is_counted"]), bits(record["is_failed"]), tuple(record["scene"]),
+                   None if ds is None else torch.tensor([math.nan if v is None else v for v in ds]))
 
 
 def closed_loop_outcomes(planner: nn.Module, world_model: WorldModel, scenes: list[Scene], start_frames: Tensor,
@@ -236,27 +249,31 @@ def closed_loop_outcomes(planner: nn.Module, world_model: WorldModel, scenes: li
     evaluator = ClosedLoopEvaluator(world_model, steps, scorer_config, history_frames=history_frames,
                                     history_stride=history_stride)
     planner.eval()
-    counted, failed = [], []
+    counted, failed, ds = [], [], []
     for lo in range(0, len(scenes), batch_size):
         episode = episode_summary(evaluator(planner, scenes[lo:lo + batch_size], start_frames[lo:lo + batch_size]))
         counted.append(episode["is_counted"].flatten())
         failed.append(~episode["is_safe"].flatten())
+        ds.append(episode["driving_score"].flatten())
     return PlannerOutcomes({k: float(v) for k, v in evaluator.metrics.compute().items()}, torch.cat(counted),
-                           torch.cat(failed))
+                           torch.cat(failed), tuple(scene.scene_id for scene in scenes), torch.cat(ds))
 
 
-def paired_flips(reference: PlannerOutcomes, other: PlannerOutcomes) -> dict[str, float]:
-    """``other`` paired with ``reference`` over the episodes both drove: ``closed_loop/fewer_failures`` (the
-    reference failed, ``other`` is safe), ``closed_loop/more_failures`` (the reverse) and
-    ``closed_loop/sign_test_p``, their ``sign_test_pvalue``."""
-    if reference.is_counted.shape != other.is_counted.shape:
+def paired_flips(reference: PlannerOutcomes, other: PlannerOutcomes, resamples: int = BOOTSTRAP_RESAMPLES,
+                 seed: int = 0) -> dict[str, float]:
+    """``other`` paired with ``reference`` over the episodes both drove (``metrics.paired.paired_statistics``):
+    ``closed_loop/fewer_failures`` (the reference failed, ``other`` is safe), ``closed_loop/more_failures`` (the
+    reverse) and ``closed_loop/sign_test_p``; the same per scene (``closed_loop/scenes_fewer_failures``, ...,
+    ``closed_loop/scene_sign_test_p``); the scene-bootstrap intervals of the failure-rate and DS differences."""
+    if reference.is_counted.shape != other.is_counted.shape or reference.scene != other.scene:
         raise ValueError(f"paired outcomes need the same episodes: {reference.is_counted.numel()} and "
-                         f"{other.is_counted.numel()} episodes")
-    both = reference.is_counted & other.is_counted
-    fewer = int((both & reference.is_failed & ~other.is_failed).sum())
-    more = int((both & ~reference.is_failed & other.is_failed).sum())
-    return {"closed_loop/fewer_failures": float(fewer), "closed_loop/more_failures": float(more),
-            "closed_loop/sign_test_p": sign_test_pvalue(fewer, more)}
+                         f"{other.is_counted.numel()} episodes (or other scenes)")
+    with_ds = reference.driving_score is not None and other.driving_score is not None
+    stats = paired_statistics(np.asarray(reference.scene), (reference.is_counted & other.is_counted).numpy(),
+                              reference.is_failed.numpy(), other.is_failed.numpy(),
+                              reference.driving_score.numpy() if with_ds else None,
+                              other.driving_score.numpy() if with_ds else None, resamples, seed)
+    return stats.as_metrics()
 
 
 def compare_planners(planners: dict[str, nn.Module], make_world_model, scenes: list[Scene], start_frames: Tensor,

@@ -52,6 +52,8 @@ from roxdrive.world_model import EmbeddedWorldModel, WorldModel
 #: table columns that count episodes or sessions (printed as integers; every other column with 3 decimals).
 COUNT_COLUMNS = ("obj_collisions", "lane_violations", "failures", "at_fault_collisions", "at_fault_failures",
                  "fewer_failures", "more_failures", "episodes", "failed_sessions", "videos", "unfaithful",
+                 # the paired statistics (roxdrive.metrics.paired.PairedStatistics)
+                 "scenes", "scenes_fewer_failures", "scenes_more_failures",
                  # the headroom table (roxdrive.headroom.Headroom.summary)
                  "at_fault", "not_at_fault", "safe_sample", "safe_candidate", "avoidable", "unavoidable",
                  "unavoidable_at_fault")
@@ -68,8 +70,8 @@ def format_table(rows: dict[str, dict[str, float]], title: str = "method",
                  counts: Sequence[str] = COUNT_COLUMNS) -> str:
     """A markdown table: one row per name, one column per key (``table_columns``, ``closed_loop/`` dropped).
 
-    Columns named in ``counts`` are printed as integers, ``sign_test_p`` with two significant digits (a p-value
-    below 0.0005 stays readable), the others with three decimals (a rate of 1 stays ``1.000``, so counts and rates
+    Columns named in ``counts`` are printed as integers, p-values (``sign_test_p``, ``scene_sign_test_p``) with two
+    significant digits (a p-value below 0.0005 stays readable), the others with three decimals (a rate of 1 stays ``1.000``, so counts and rates
     cannot be confused); a key a row lacks prints as ``nan``.
     """
     keys = table_columns(rows)
@@ -79,13 +81,45 @@ def format_table(rows: dict[str, dict[str, float]], title: str = "method",
         v = float(v)
         if column in counts and math.isfinite(v):
             return f"{v:.0f}"
-        return f"{v:.2g}" if column == "sign_test_p" else f"{v:.3f}"
+        return f"{v:.2g}" if column.endswith("sign_test_p") else f"{v:.3f}"
 
     lines = ["| " + " | ".join([title, *short]) + " |", "|" + "---|" * (len(short) + 1)]
     for name, row in rows.items():
         cells = [cell(row.get(k, math.nan), c) for k, c in zip(keys, short, strict=True)]
         lines.append("| " + " | ".join([name, *cells]) + " |")
     return "\n".join(lines)
+
+
+def format_paired(rows: dict[str, dict[str, float]]) -> str:
+    """The paired statistics of the rows that have them (``evaluation.paired_flips``), one line each: episodes and
+    scenes, the episode and scene flips (fewer / more failures than the reference) with their exact sign tests, and
+    the differences from the reference with their scene-bootstrap 95 % intervals."""
+    lines = ["| planner vs reference | episodes | scenes | episode flips fewer / more | episode p | scene flips "
+             "fewer / more | scene p | failure-rate diff [95 % CI] | DS diff [95 % CI] |", "|" + "---|" * 9]
+    for name, row in rows.items():
+        if "closed_loop/scene_sign_test_p" not in row:
+            continue
+        r = {k.split("/")[-1]: float(v) for k, v in row.items()}
+        lines.append(f"| {name} | {r['episodes']:.0f} | {r['scenes']:.0f} | {r['fewer_failures']:.0f} / "
+                     f"{r['more_failures']:.0f} | {r['sign_test_p']:.2g} | {r['scenes_fewer_failures']:.0f} / "
+                     f"{r['scenes_more_failures']:.0f} | {r['scene_sign_test_p']:.2g} | {r['failure_rate_diff']:+.3f} "
+                     f"[{r['failure_rate_diff_low']:+.3f}, {r['failure_rate_diff_high']:+.3f}] | "
+                     f"{r['driving_score_diff']:+.3f} [{r['driving_score_diff_low']:+.3f}, "
+                     f"{r['driving_score_diff_high']:+.3f}] |")
+    return "\n".join(lines)
+
+
+#: the columns of the closed-loop table a paired table shows beside its paired statistics (``format_paired``).
+PAIRED_COLUMNS = tuple(f"closed_loop/{k}" for k in ("failures", "at_fault_failures", "obj_collisions",
+                                                     "lane_violations", "progress", "comfort", "driving_score",
+                                                     "episodes"))
+
+
+def format_comparison(rows: dict[str, dict[str, float]]) -> str:
+    """A paired closed-loop table: every row's ``PAIRED_COLUMNS``, then ``format_paired`` of the paired rows."""
+    metrics = format_table({name: {k: row[k] for k in PAIRED_COLUMNS if k in row} for name, row in rows.items()},
+                           "planner")
+    return metrics + "\n\n" + format_paired(rows)
 
 
 def write_table(rows: dict[str, dict[str, float]], folder: str | Path, stem: str, title: str = "method") -> list[Path]:

@@ -67,6 +67,8 @@ AGENT_GAP_M = 0.1  # distance (m) admitted agents keep from each other
 HARD_FRACTION = 0.3  # share of hard scenes (narrower gaps, closer crossings, denser traffic)
 MIN_DURATION_S = 20.0
 FRAME_RATE = 12.0  # Hz of the scenes ``generate_dataset`` writes
+#: generator seeds of the held-out benchmark (docs/grpo.md "The benchmark protocol"): no training path draws them.
+HELD_OUT_SEEDS = {1: "development set (configs/eval.yaml)", 2: "test set (configs/eval_test.yaml)"}
 MAX_ATTEMPTS = 40
 PASS_MARGIN_S = 1.5  # a driver passes a crossing walker/cyclist only if it is clear this long before it arrives
 MAP_STEP_M = 0.5  # spacing of lane and boundary polylines
@@ -845,6 +847,30 @@ def generate_dataset(out: str | Path, num_scenes: int, seed: int = 0, duration_s
         paths.append(path)
     write_index(out)
     return paths
+
+
+def generated_mismatch(index: SceneIndex, seed: int, num_scenes: int,
+                       split_fractions: Sequence[float] = (0.8, 0.1, 0.1)) -> str | None:
+    """Why a generated folder's ``index`` is not scenes ``0 .. num_scenes-1`` of generator ``seed`` cut by
+    ``split_fractions`` (each scene id records its seed and index, its split is recomputed), or None if it is."""
+    fractions = _check_fractions(split_fractions)
+    found = []
+    for entry in index.entries:
+        try:
+            info = parse_scene_id(entry.scene_id)
+        except ValueError:
+            return f"it holds {entry.scene_id!r}, which is not a generated scene"
+        found.append((info["seed"], info["index"], entry.split))
+    seeds = sorted({f[0] for f in found})
+    if seeds != [seed]:
+        return f"it holds scenes of generator seed(s) {seeds}, the config asks for seed {seed}"
+    if sorted(f[1] for f in found) != list(range(num_scenes)):
+        return f"it holds {len(found)} scenes, the config asks for {num_scenes} (indices 0 .. {num_scenes - 1})"
+    wrong = [i for s_, i, split in found if split != scene_split(seed, i, fractions)]
+    if wrong:
+        return (f"scene {wrong[0]}'s split differs from the config's synthetic_split_fractions {list(fractions)} "
+                f"({len(wrong)} scenes)")
+    return None
 
 
 def summarize(out: str | Path) -> str:
