@@ -340,7 +340,7 @@ class GRPOModule(pl.LightningModule):
         self.reference_metrics.to(self.device)
 
     def validation_episodes(self, batch: ClosedLoopBatch) -> tuple[list, Tensor]:
-        """Scenes and start frames ``[E]`` of the validation episodes of a batch (``val_episodes_per_scene``)."""
+        """Scenes and start frames ``[E]`` of the validation episodes of a batch (``validation.episodes_per_scene``)."""
         v = self.validation
         return episode_starts(batch.scenes, batch.start_frame, v.episodes_per_scene, v.episode_stride,
                               self.group.steps * self.evaluator.world_model.chunk_frames)
