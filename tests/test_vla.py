@@ -216,7 +216,8 @@ def test_grpo_sample_then_tree_trains_the_policy_only_and_reloads_into_eval(pret
             "--data.init_args.image_height", str(TINY_CAMERA.height), "--data.init_args.image_width",
             str(TINY_CAMERA.width), "--data.init_args.rollout_frames", str(CHUNK * STEPS)]
     cli = train.main(["test", "--config", "configs/eval.yaml", "--model.init_args.planner",
-                      str(tmp_path / "tree" / "last.ckpt"), "--model.init_args.steps", str(STEPS),
+                      str(tmp_path / "tree" / "last.ckpt"), "--model.init_args.reference",
+                      str(tmp_path / "ckpt" / "last.ckpt"), "--model.init_args.steps", str(STEPS),
                       "--model.init_args.chunk_frames", str(CHUNK), "--trainer.logger", "false",
                       "--trainer.default_root_dir", str(tmp_path / "eval"), *data])
     reloaded = cli.model.planner
@@ -237,9 +238,10 @@ def test_update_log_prob_equals_the_rollout_log_prob(pretrained):
     module = grpo_module(pretrained)
     trainer = fit(module, pretrained, 1)
     batch = next(iter(trainer.datamodule.train_dataloader()))
-    record, _, state_of = module.rollout(batch)
+    group = module.rule.rollout(batch)
+    record = group.record
     rows = torch.nonzero(record.is_valid.flatten()).flatten()
-    logits, _ = module.policy_logits(record, state_of, rows)  # the states re-run in other batches, with gradients
+    logits, _ = module.rule.policy_logits(record, group.state_of, rows)  # the states re-run in other batches
     recomputed = grpo.selected_logprob(logits, record.index.flatten()[rows])
     assert len(rows) >= 6 and logits.requires_grad
     torch.testing.assert_close(recomputed.detach(), record.log_prob.flatten()[rows].float(), atol=1e-5, rtol=1e-5)
