@@ -58,10 +58,15 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from roxdrive.checkpoints import load_planner, weights_hash  # noqa: E402
-from roxdrive.evaluation import PlannerOutcomes, closed_loop_outcomes, paired_flips  # noqa: E402
+from roxdrive.evaluation import (  # noqa: E402
+    PlannerOutcomes,
+    closed_loop_outcomes,
+    config_episodes,  # noqa: E402
+    paired_flips,
+)
 from roxdrive.metrics.paired import sign_test_pvalue  # noqa: E402
-from roxdrive.reports import config_episodes, embedded_world_model  # noqa: E402
 from roxdrive.scoring import ScorerConfig  # noqa: E402
+from roxdrive.world_model import embedded_world_model  # noqa: E402
 
 #: the significance level of a direction claim (every seed's paired test must be below it).
 ALPHA = 0.05

@@ -22,10 +22,10 @@ import time
 import torch
 from bench_render import tensor_boxes
 
+from roxdrive.action_following import expert_actions
 from roxdrive.geometry import ego_to_global_xyyaw
 from roxdrive.render import CameraConfig, front_views
 from roxdrive.render_reference import reference_front
-from roxdrive.reports import expert_actions
 from roxdrive.scenes.synthetic import generate_scene
 from roxdrive.world_model import EmbeddedWorldModel
 

@@ -35,11 +35,16 @@ sys.path.insert(0, str(REPO))
 import roxdrive.world_model  # noqa: E402
 import train  # noqa: E402
 from roxdrive.checkpoints import load_planner  # noqa: E402
-from roxdrive.evaluation import closed_loop_outcomes, paired_flips  # noqa: E402
+from roxdrive.evaluation import (  # noqa: E402
+    closed_loop_outcomes,
+    config_episodes,  # noqa: E402
+    paired_flips,
+)
 from roxdrive.render import SceneRenderer  # noqa: E402
 from roxdrive.render_reference import reference_front  # noqa: E402
-from roxdrive.reports import config_episodes, embedded_world_model, format_table  # noqa: E402
 from roxdrive.scoring import ScorerConfig  # noqa: E402
+from roxdrive.tables import format_table  # noqa: E402
+from roxdrive.world_model import embedded_world_model  # noqa: E402
 
 RENDERERS = ("fused", "reference")
 

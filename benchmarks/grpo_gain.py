@@ -46,14 +46,16 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from roxdrive.checkpoints import load_planner, weights_hash  # noqa: E402
-from roxdrive.evaluation import ClosedLoopEvaluator, PlannerOutcomes, closed_loop_outcomes, paired_flips  # noqa: E402
-from roxdrive.reports import (  # noqa: E402
+from roxdrive.evaluation import (  # noqa: E402
+    ClosedLoopEvaluator,
+    PlannerOutcomes,
+    closed_loop_outcomes,
     config_episodes,
-    embedded_world_model,
-    format_comparison,
-    rollout_pictures,
+    paired_flips,
 )
 from roxdrive.scoring import ScorerConfig  # noqa: E402
+from roxdrive.tables import format_comparison, rollout_pictures  # noqa: E402
+from roxdrive.world_model import embedded_world_model  # noqa: E402
 
 
 def grpo_checkpoints(config: dict) -> tuple[str, str]:

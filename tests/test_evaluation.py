@@ -12,6 +12,7 @@ from lightning.pytorch.loggers import CSVLogger
 from torch import nn
 
 from datamodules import DrivingDataModule
+from roxdrive.action_following import action_following, action_following_row, trajectory_errors
 from roxdrive.avfe import AVFE, InverseDynamicsVelocityField
 from roxdrive.checkpoints import CheckpointError, planner_meta, stamp, weights_hash
 from roxdrive.evaluation import (
@@ -23,19 +24,12 @@ from roxdrive.evaluation import (
     episode_summary,
     paired_flips,
 )
+from roxdrive.evaluation.__main__ import main
 from roxdrive.planner import CameraPlanner, ConstantVelocityPlanner, PlannerOutput
-from roxdrive.reports import (
-    action_following,
-    action_following_row,
-    draw_bev,
-    format_table,
-    main,
-    rollout_pictures,
-    trajectory_errors,
-)
 from roxdrive.rollout import RolloutRecord, rollout, select_candidates
 from roxdrive.scenes import write_index, write_scene
 from roxdrive.stages.evaluation import ClosedLoopEvalModule
+from roxdrive.tables import draw_bev, format_table, rollout_pictures
 from roxdrive.vocabulary import Vocabulary
 from roxdrive.world_model import EmbeddedWorldModel
 

@@ -11,12 +11,13 @@ import pytest
 import torch
 from closed_loop_scenes import TINY_CAMERA, straight_scene
 
+from roxdrive.action_following import action_following_row
 from roxdrive.avfe import AVFE, InverseDynamicsVelocityField
+from roxdrive.evaluation.__main__ import main
 from roxdrive.faithfulness import faithfulness_score
 from roxdrive.flow import sample_sigma
 from roxdrive.geometry import ego_to_global_xyyaw, global_to_ego_xyyaw, xyyaw_to_tokens
 from roxdrive.render import SceneRenderer
-from roxdrive.reports import action_following_row, main
 from roxdrive.scenes import write_index, write_scene
 from roxdrive.stages.avfe import AVFEModule
 from roxdrive.world_model import FAITHFUL, EmbeddedWorldModel

@@ -104,7 +104,7 @@ def test_closed_loop_table_counts_at_fault_columns_beside_all_failures():
 def test_headroom_command_searches_the_episodes_of_a_test_config(tmp_path, capsys):
     from test_evaluation import planner_checkpoints
 
-    from roxdrive.reports import main
+    from roxdrive.evaluation.__main__ import main
     from roxdrive.scenes import write_index, write_scene
 
     _, paths = planner_checkpoints(tmp_path)

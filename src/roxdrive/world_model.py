@@ -762,3 +762,11 @@ class EmbeddedWorldModel(SessionWorldModel):
         out = images.new_empty(len(index), self.chunk_frames, 1, *images.shape[1:])  # undrawn frames: never read
         out[:, draw, 0] = images.reshape(len(index), int(draw.sum()), *images.shape[1:])
         return out
+
+
+def embedded_world_model(dm, chunk: int, unfaithful_prob: float = 0.0, seed: int = 0) -> EmbeddedWorldModel:
+    """The embedded world model of a closed-loop evaluation on ``dm``'s camera, rate and history window, drawing only
+    the frames the planner observes (``observed_history``: closed-loop metrics read no video)."""
+    return EmbeddedWorldModel(dm.camera_config(), chunk_frames=chunk, unfaithful_prob=unfaithful_prob,
+                              frame_rate=dm.frame_rate, context_frames=(dm.history_frames - 1) * dm.history_stride + 1,
+                              seed=seed, observed_history=(dm.history_frames, dm.history_stride))

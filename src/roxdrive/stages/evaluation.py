@@ -32,15 +32,9 @@ from roxdrive.evaluation import (
     load_eval_planner,
     paired_flips,
 )
-from roxdrive.reports import (
-    embedded_world_model,
-    format_comparison,
-    format_table,
-    rollout_pictures,
-    write_table,
-)
 from roxdrive.scoring import ScorerConfig
-from roxdrive.world_model import SessionWorldModel
+from roxdrive.tables import format_comparison, format_table, rollout_pictures, write_table
+from roxdrive.world_model import SessionWorldModel, embedded_world_model
 
 
 class ClosedLoopEvalModule(pl.LightningModule):

@@ -54,13 +54,13 @@ from roxdrive.grpo_update import (
 )
 from roxdrive.losses import imitation_loss
 from roxdrive.planner import Planner, parameter_groups
-from roxdrive.reports import embedded_world_model, rollout_pictures
 from roxdrive.rollout import RolloutRecord, group_mode
 from roxdrive.scoring import ScorerConfig
 from roxdrive.stages.grpo_logging import timing_statistics, update_statistics
+from roxdrive.tables import rollout_pictures
 from roxdrive.timing import Timer
 from roxdrive.vocabulary import VocabularyError
-from roxdrive.world_model import EmbeddedWorldModel, SessionWorldModel
+from roxdrive.world_model import EmbeddedWorldModel, SessionWorldModel, embedded_world_model
 
 #: state_dict prefixes that are never saved: pi_ref is rebuilt from ``planner_checkpoint``, a world model that is an
 #: ``nn.Module`` from its own config.

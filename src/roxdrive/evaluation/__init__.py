@@ -10,13 +10,17 @@
   ``closed_loop_outcomes`` (one planner's row and per-episode failures) and ``paired_flips`` (two planners'
   outcomes paired), let a sweep evaluate each policy once and pair them later (``benchmarks/ablations.py``).
 
-Tables, BEV pictures, the action-following study (Table 2) and the command line are in ``roxdrive.reports``;
-``python -m roxdrive.evaluation {action-following, closed-loop} ...`` runs ``roxdrive.reports.main``.
+* ``config_episodes``: the closed-loop episodes a ``train.py test`` config evaluates.
+
+Tables and pictures are ``roxdrive.tables``, the action-following study (Table 2) ``roxdrive.action_following``, and
+the command line ``python -m roxdrive.evaluation {action-following, closed-loop, headroom}`` is this package's
+``__main__``.
 """
 
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from typing import Literal, NamedTuple
 
 import numpy as np
@@ -24,6 +28,7 @@ import torch
 from torch import Tensor, nn
 from torchmetrics import Metric
 
+from roxdrive.batches import build_datamodule
 from roxdrive.checkpoints import load_planner
 from roxdrive.metrics.paired import BOOTSTRAP_RESAMPLES, paired_statistics
 from roxdrive.planner import ConstantVelocityPlanner
@@ -292,7 +297,20 @@ def compare_planners(planners: dict[str, nn.Module], make_world_model, scenes: l
             for i, (name, out) in enumerate(outcomes.items())}
 
 
-if __name__ == "__main__":
-    from roxdrive.reports import main
+def config_episodes(path: str | Path) -> tuple[object, list[Scene], Tensor, int, int]:
+    """The closed-loop episodes that a ``train.py test`` config evaluates (``configs/eval.yaml``: the held-out
+    benchmark, docs/grpo.md): its ``data`` block's test scenes cut by its model's ``episodes_per_scene`` and
+    ``episode_stride`` for its ``preset``. Returns the DataModule, the episodes' scenes and start frames, L and
+    the frames per step."""
+    import yaml
 
-    main()
+    config = yaml.safe_load(open(path))
+    model, data = config["model"]["init_args"], config["data"]
+    steps, chunk = PRESETS[model.get("preset", "embedded")]
+    dm = build_datamodule(data["class_path"], **data.get("init_args", {}))
+    dm.setup("test")
+    dataset = dm.datasets["test"]
+    items = [dataset[i] for i in range(len(dataset))]
+    scenes, starts = episode_starts([it["scene"] for it in items], torch.tensor([it["start_frame"] for it in items]),
+                                    model.get("episodes_per_scene", 1), model.get("episode_stride", 12), steps * chunk)
+    return dm, scenes, starts, steps, chunk
