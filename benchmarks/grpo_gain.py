@@ -27,7 +27,6 @@ back instead of rerun; the summary table of each eval config is written to ``<re
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import re
 import subprocess
@@ -45,14 +44,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from roxdrive.checkpoints import load_planner, weights_hash  # noqa: E402
-from roxdrive.evaluation import ClosedLoopEvaluator, PlannerOutcomes, closed_loop_outcomes, paired_flips  # noqa: E402
-from roxdrive.reports import (  # noqa: E402
-    config_episodes,
-    embedded_world_model,
-    format_comparison,
-    rollout_pictures,
-)
+from roxdrive.checkpoints import load_planner  # noqa: E402
+from roxdrive.evaluation import ClosedLoopEvaluator, PlannerOutcomes, paired_flips  # noqa: E402
+from roxdrive.reports import HeldOutSet, embedded_world_model, format_comparison, rollout_pictures  # noqa: E402
 from roxdrive.scoring import ScorerConfig  # noqa: E402
 
 
@@ -85,33 +79,6 @@ def checkpoints_along(folder: Path) -> list[tuple[int, Path]]:
         if match:
             found.append((int(match[1]), path))
     return sorted(found)
-
-
-class HeldOutSet:
-    """The episodes of one eval config and a store of per-planner outcomes on them (keyed by weights hash)."""
-
-    def __init__(self, eval_config: Path, results: Path):
-        self.name = eval_config.stem
-        self.dm, self.scenes, self.starts, self.steps, self.chunk = config_episodes(eval_config)
-        self.folder = results / self.name
-        self.folder.mkdir(parents=True, exist_ok=True)
-
-    def outcomes(self, checkpoint: Path) -> tuple[str, PlannerOutcomes]:
-        planner = load_planner(checkpoint)
-        key = weights_hash(planner)
-        stored = self.folder / f"{key}.json"
-        if stored.exists():
-            return key, PlannerOutcomes.from_record(json.loads(stored.read_text()))
-        out = closed_loop_outcomes(planner, embedded_world_model(self.dm, self.chunk), self.scenes, self.starts,
-                                   self.steps, ScorerConfig.nuscenes(), history_frames=self.dm.history_frames,
-                                   history_stride=self.dm.history_stride)
-        stored.write_text(json.dumps(out.to_record() | {"checkpoint": str(checkpoint)}))
-        return key, out
-
-    def describe(self) -> str:
-        return (f"{len(self.scenes)} greedy episodes on {len(set(s.scene_id for s in self.scenes))} scenes "
-                f"({self.dm.root}, generator seed {self.dm.synthetic_seed}, {self.steps} x {self.chunk} frames, "
-                "faithful embedded world model)")
 
 
 def summary_table(runs: dict[int, dict]) -> list[str]:

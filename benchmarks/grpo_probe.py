@@ -10,10 +10,10 @@ out ``--G`` sampled sessions each (4 x 12 frames), optionally keeps only groups 
 (``--mixed``, dynamic sampling) or only windows the current greedy policy fails (``--mine``), and takes one AdamW
 step on Eqs. 9-11 with the advantage divisor ``--scale``, ``--beta`` KL(pi_theta || pi_ref) and ``--lam``
 entropy, all at softmax(z / ``--temp``) as the stage computes them; ``--c-fail`` sets the training reward's
-terminal cost (the evaluation keeps the paper's -5). The pretrained planner and the policy (every ``--eval-every`` updates and at the end) drive the 400
-held-out episodes of ``configs/eval.yaml`` (generator seed 1, 25 scenes x 16 episodes) greedily against the
-faithful embedded world model; each line pairs them: failures, collisions, lane violations, progress, DS, flips
-and the exact sign test.
+terminal cost (the evaluation keeps the paper's -5). The pretrained planner and the policy (every ``--eval-every`` updates and at the end) drive the
+held-out episodes of ``configs/eval.yaml`` (the development set: generator seed 1, 200 scenes x 3 episodes) greedily
+against the faithful embedded world model; each line pairs them: failures, collisions, lane violations, progress,
+DS, flips and the exact sign test.
 """
 import argparse
 import copy
@@ -27,7 +27,8 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from roxdrive import grpo  # noqa: E402
 from roxdrive.checkpoints import load_planner  # noqa: E402
-from roxdrive.evaluation import episode_starts, episode_summary, sign_test_pvalue  # noqa: E402
+from roxdrive.evaluation import episode_starts, episode_summary  # noqa: E402
+from roxdrive.metrics.paired import sign_test_pvalue  # noqa: E402
 from roxdrive.planner import PlannerOutput, parameter_groups  # noqa: E402
 from roxdrive.render import CameraConfig  # noqa: E402
 from roxdrive.rollout import enumerate_candidates, observation_rows, rollout  # noqa: E402
@@ -56,7 +57,9 @@ def arguments() -> argparse.Namespace:
                    "the rest plain windows (default: all --B)")
     p.add_argument("--wps", type=int, default=2, help="windows per streamed scene")
     p.add_argument("--temp", type=float, default=1.0)
-    p.add_argument("--eval-scenes", type=int, default=25)
+    p.add_argument("--eval-scenes", type=int, default=200, help="held-out scenes (the development set: 200)")
+    p.add_argument("--eval-episodes", type=int, default=3, help="episodes per held-out scene, --eval-stride apart")
+    p.add_argument("--eval-stride", type=int, default=90, help="frames between a scene's episode starts")
     p.add_argument("--eval-seed", type=int, default=1)
     p.add_argument("--eval-every", type=int, default=0)
     p.add_argument("--seed", type=int, default=0)
@@ -172,7 +175,8 @@ def main() -> None:
     train_scorer = ScorerConfig.nuscenes(c_fail=args.c_fail)
     t0 = time.time()
     eval_scenes = [generate_scene(args.eval_seed, i, scene_split(args.eval_seed, i)) for i in range(args.eval_scenes)]
-    episodes = episode_starts(eval_scenes, torch.full((len(eval_scenes),), START0), 16, 12, SPAN)
+    episodes = episode_starts(eval_scenes, torch.full((len(eval_scenes),), START0), args.eval_episodes,
+                              args.eval_stride, SPAN)
     print(f"{len(episodes[0])} held-out episodes (seed {args.eval_seed})", flush=True)
     policy = load_planner(args.planner)
     reference = copy.deepcopy(policy).requires_grad_(False).eval()

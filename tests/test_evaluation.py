@@ -13,7 +13,7 @@ from torch import nn
 
 from datamodules import DrivingDataModule
 from roxdrive.avfe import AVFE, InverseDynamicsVelocityField
-from roxdrive.checkpoints import CheckpointError, planner_meta, stamp, weights_hash
+from roxdrive.checkpoints import CheckpointError, load_planner, planner_meta, stamp, weights_hash
 from roxdrive.evaluation import (
     ClosedLoopEvaluator,
     ClosedLoopMetrics,
@@ -236,9 +236,9 @@ def test_eval_stage_prints_the_paired_table_with_its_reference(tmp_path, scenes,
                              starts, 2),
         closed_loop_outcomes(planner.eval(), EmbeddedWorldModel(TINY_CAMERA, chunk_frames=CHUNK), episodes, starts, 2))
     for key in ("closed_loop/fewer_failures", "closed_loop/more_failures", "closed_loop/scenes_fewer_failures",
-                "closed_loop/scenes_more_failures", "closed_loop/episodes", "closed_loop/scenes"):
+                "closed_loop/scenes_more_failures", "closed_loop/paired_episodes", "closed_loop/paired_scenes"):
         assert metrics[key].item() == expect[key], key
-    assert metrics["closed_loop/scenes"].item() == 2 and metrics["closed_loop/episodes"].item() == 6
+    assert metrics["closed_loop/paired_scenes"].item() == 2 and metrics["closed_loop/paired_episodes"].item() == 6
     assert f"constant_velocity [{weights_hash(ConstantVelocityPlanner())}] (reference)" in out
     assert f"[{weights_hash(planner)}]" in out and "scene flips fewer / more" in out
 
@@ -311,10 +311,13 @@ def test_closed_loop_command_compares_planners(tmp_path, scenes, capsys):
     assert ("| planner | obj_collisions | lane_violations | failures | at_fault_collisions | at_fault_failures | "
             "progress | comfort | clearance |") in out
     # constant velocity drives into the parked car ahead: a collision, at fault
-    assert f"| {paths['grpo']} |" in out and "| constant_velocity | 1 | 0 | 1 | 1 | 1 |" in out
-    assert "fewer_failures | more_failures | sign_test_p |" in out
+    grpo, cv = (f"{paths['grpo']} [{weights_hash(load_planner(paths['grpo']))}]",
+                f"constant_velocity [{weights_hash(ConstantVelocityPlanner())}]")
+    assert f"| {grpo} |" in out and f"| {cv} | 1 | 0 | 1 | 1 | 1 |" in out
+    assert "| episode flips fewer / more | episode p | scene flips fewer / more | scene p |" in out
+    assert f"| {cv} | 2 | 2 | 0 / 1 |" in out  # paired with the first planner: 2 episodes on 2 scenes
     rows = list(csv.reader(open(tmp_path / "closed_loop.csv")))
-    assert [r[0] for r in rows] == ["planner", str(paths["grpo"]), "constant_velocity"]
+    assert [r[0] for r in rows] == ["planner", grpo, cv] and "closed_loop/scene_sign_test_p" in rows[0]
 
 
 def test_faithful_world_model_row_equals_the_logged_video_row(scenes):

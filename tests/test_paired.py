@@ -35,7 +35,7 @@ OTHER_DS = np.array([0.6, 0.6, 0.6, 0.0, 0.7, 0.7, 0.0, 0.8, 0.5])
 
 def test_episode_and_scene_flips_by_hand():
     stats = paired_statistics(SCENE, np.ones(9, bool), REF_FAILED, OTHER_FAILED, REF_DS, OTHER_DS, resamples=50)
-    assert (stats.episodes, stats.scenes) == (9, 3)
+    assert (stats.paired_episodes, stats.paired_scenes) == (9, 3)
     assert (stats.fewer_failures, stats.more_failures) == (2, 1)
     assert stats.sign_test_p == pytest.approx(1.0)  # 2 : 1 -> 2 * (1 + 3) / 8 = 1
     assert (stats.scenes_fewer_failures, stats.scenes_more_failures) == (1, 1)  # A better, B worse, C a tie
@@ -47,7 +47,7 @@ def test_episode_and_scene_flips_by_hand():
 def test_uncounted_episodes_and_empty_scenes_are_left_out():
     counted = np.array([1, 1, 0, 0, 0, 0, 1, 1, 1], dtype=bool)  # scene B drove nothing both times
     stats = paired_statistics(SCENE, counted, REF_FAILED, OTHER_FAILED, resamples=20)
-    assert (stats.episodes, stats.scenes) == (5, 2)
+    assert (stats.paired_episodes, stats.paired_scenes) == (5, 2)
     assert (stats.fewer_failures, stats.more_failures) == (2, 0)
     assert (stats.scenes_fewer_failures, stats.scenes_more_failures) == (1, 0)
     assert stats.failure_rate_diff == pytest.approx(-2 / 5)

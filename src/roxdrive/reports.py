@@ -20,9 +20,11 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import math
 import sys
 from collections.abc import Sequence
+from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
@@ -31,10 +33,13 @@ from PIL import Image, ImageDraw
 from torch import Tensor
 
 from roxdrive.batches import DATAMODULE, build_datamodule
+from roxdrive.checkpoints import weights_hash
 from roxdrive.errors import DEBUG_ENV, argparse_options, debug_requested, readable_errors
 from roxdrive.evaluation import (
     CONSTANT_VELOCITY,
     PRESETS,
+    PlannerOutcomes,
+    closed_loop_outcomes,
     compare_planners,
     episode_starts,
     load_eval_planner,
@@ -42,6 +47,7 @@ from roxdrive.evaluation import (
 from roxdrive.faithfulness import faithfulness_score, is_faithful
 from roxdrive.geometry import box_corners, global_to_ego_xyyaw, wrap_angle
 from roxdrive.headroom import headroom
+from roxdrive.metrics.paired import PairedStatistics
 from roxdrive.render import CATEGORY_COLORS, CameraConfig, SceneRenderer
 from roxdrive.rollout import RolloutRecord, device_of
 from roxdrive.scenes import Scene
@@ -53,7 +59,7 @@ from roxdrive.world_model import EmbeddedWorldModel, WorldModel
 COUNT_COLUMNS = ("obj_collisions", "lane_violations", "failures", "at_fault_collisions", "at_fault_failures",
                  "fewer_failures", "more_failures", "episodes", "failed_sessions", "videos", "unfaithful",
                  # the paired statistics (roxdrive.metrics.paired.PairedStatistics)
-                 "scenes", "scenes_fewer_failures", "scenes_more_failures",
+                 "paired_episodes", "paired_scenes", "scenes_fewer_failures", "scenes_more_failures",
                  # the headroom table (roxdrive.headroom.Headroom.summary)
                  "at_fault", "not_at_fault", "safe_sample", "safe_candidate", "avoidable", "unavoidable",
                  "unavoidable_at_fault")
@@ -100,7 +106,7 @@ def format_paired(rows: dict[str, dict[str, float]]) -> str:
         if "closed_loop/scene_sign_test_p" not in row:
             continue
         r = {k.split("/")[-1]: float(v) for k, v in row.items()}
-        lines.append(f"| {name} | {r['episodes']:.0f} | {r['scenes']:.0f} | {r['fewer_failures']:.0f} / "
+        lines.append(f"| {name} | {r['paired_episodes']:.0f} | {r['paired_scenes']:.0f} | {r['fewer_failures']:.0f} / "
                      f"{r['more_failures']:.0f} | {r['sign_test_p']:.2g} | {r['scenes_fewer_failures']:.0f} / "
                      f"{r['scenes_more_failures']:.0f} | {r['scene_sign_test_p']:.2g} | {r['failure_rate_diff']:+.3f} "
                      f"[{r['failure_rate_diff_low']:+.3f}, {r['failure_rate_diff_high']:+.3f}] | "
@@ -109,15 +115,10 @@ def format_paired(rows: dict[str, dict[str, float]]) -> str:
     return "\n".join(lines)
 
 
-#: the columns of the closed-loop table a paired table shows beside its paired statistics (``format_paired``).
-PAIRED_COLUMNS = tuple(f"closed_loop/{k}" for k in ("failures", "at_fault_failures", "obj_collisions",
-                                                     "lane_violations", "progress", "comfort", "driving_score",
-                                                     "episodes"))
-
-
 def format_comparison(rows: dict[str, dict[str, float]]) -> str:
-    """A paired closed-loop table: every row's ``PAIRED_COLUMNS``, then ``format_paired`` of the paired rows."""
-    metrics = format_table({name: {k: row[k] for k in PAIRED_COLUMNS if k in row} for name, row in rows.items()},
+    """A paired closed-loop table: every row's closed-loop metrics, then ``format_paired`` of the paired rows."""
+    paired = {f"closed_loop/{f.name}" for f in fields(PairedStatistics)}
+    metrics = format_table({name: {k: v for k, v in row.items() if k not in paired} for name, row in rows.items()},
                            "planner")
     return metrics + "\n\n" + format_paired(rows)
 
@@ -364,6 +365,41 @@ def config_episodes(path: str | Path) -> tuple[object, list[Scene], Tensor, int,
     return dm, scenes, starts, steps, chunk
 
 
+class HeldOutSet:
+    """The episodes of one eval config (``config_episodes``: the development or the test set of the benchmark
+    protocol) and a store of each planner's greedy outcomes on them against the faithful embedded world model,
+    ``<results>/<config stem>/<weights hash>.json``: a planner whose weights were evaluated on the same episodes is
+    read back."""
+
+    def __init__(self, eval_config: Path, results: Path):
+        self.name = eval_config.stem
+        self.dm, self.scenes, self.starts, self.steps, self.chunk = config_episodes(eval_config)
+        self.folder = results / self.name
+        self.folder.mkdir(parents=True, exist_ok=True)
+
+    def outcomes(self, checkpoint: str | Path) -> tuple[str, PlannerOutcomes]:
+        """The weights hash of the planner ``checkpoint`` names (a checkpoint or ``constant_velocity``) and its
+        outcomes (stored, or driven now and stored)."""
+        planner = load_eval_planner(str(checkpoint), max(36, self.chunk))
+        key = weights_hash(planner)
+        stored = self.folder / f"{key}.json"
+        if stored.exists():
+            out = PlannerOutcomes.from_record(json.loads(stored.read_text()))
+            if out.scene == tuple(scene.scene_id for scene in self.scenes):  # the same episodes: read back
+                return key, out
+        out = closed_loop_outcomes(planner, embedded_world_model(self.dm, self.chunk), self.scenes, self.starts,
+                                   self.steps, ScorerConfig.nuscenes(), history_frames=self.dm.history_frames,
+                                   history_stride=self.dm.history_stride)
+        stored.write_text(json.dumps(out.to_record() | {"checkpoint": str(checkpoint)}))
+        return key, out
+
+    def describe(self) -> str:
+        """The episodes, scenes, folder and generator seed, in words."""
+        return (f"{len(self.scenes)} greedy episodes on {len(set(s.scene_id for s in self.scenes))} scenes "
+                f"({self.dm.root}, generator seed {self.dm.synthetic_seed}, {self.steps} x {self.chunk} frames, "
+                "faithful embedded world model)")
+
+
 def embedded_world_model(dm, chunk: int, unfaithful_prob: float = 0.0, seed: int = 0) -> EmbeddedWorldModel:
     """The embedded world model of a closed-loop evaluation on ``dm``'s camera, rate and history window, drawing only
     the frames the planner observes (``observed_history``: closed-loop metrics read no video)."""
@@ -402,19 +438,24 @@ def _action_following_main(args: argparse.Namespace) -> None:
 
 
 def _closed_loop_main(args: argparse.Namespace) -> None:
-    steps, chunk = PRESETS[args.preset]
-    dm, scenes, starts = _split_items(args, steps * chunk)
-    scenes, starts = episode_starts(scenes, starts, args.episodes_per_scene, args.episode_stride, steps * chunk)
+    if args.config is not None:  # a held-out set of the benchmark protocol: its episodes and preset
+        dm, scenes, starts, steps, chunk = config_episodes(args.config)
+        where = f"{args.config} ({dm.root})"
+    else:
+        steps, chunk = PRESETS[args.preset]
+        dm, scenes, starts = _split_items(args, steps * chunk)
+        scenes, starts = episode_starts(scenes, starts, args.episodes_per_scene, args.episode_stride, steps * chunk)
+        where = f"the {args.split} split of {args.root}"
     scorer = ScorerConfig.inhouse() if args.preset == "inhouse" else ScorerConfig.nuscenes()
     planners = {spec: load_eval_planner(spec, max(36, chunk)) for spec in args.planner}
-
     rows = compare_planners(planners, lambda: embedded_world_model(dm, chunk, args.unfaithful_prob, args.seed), scenes,
                             starts, steps, scorer, args.batch_size,
                             dm.history_frames, dm.history_stride)
-    print(f"Closed-loop evaluation ({len(scenes)} episodes of the {args.split} split, preset {args.preset}: {steps} "
-          f"steps x {chunk} frames, argmax, embedded world model unfaithful_prob {args.unfaithful_prob:g}; "
-          f"fewer/more_failures and sign_test_p pair each planner with {args.planner[0]})")
-    print(format_table(rows, "planner"))
+    rows = {f"{name} [{weights_hash(planners[name])}]": row for name, row in rows.items()}
+    print(f"Closed-loop evaluation ({len(scenes)} episodes on {len({s.scene_id for s in scenes})} scenes of {where}: "
+          f"{steps} steps x {chunk} frames, argmax, embedded world model unfaithful_prob {args.unfaithful_prob:g}; "
+          f"each planner is paired with {args.planner[0]}, the reference)")
+    print(format_comparison(rows) if len(rows) > 1 else format_table(rows, "planner"))
     if args.out:
         for path in write_table(rows, args.out, "closed_loop", "planner"):
             print(f"wrote {path}")
@@ -455,6 +496,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     cl.add_argument("--unfaithful-prob", type=float, default=0.0, help="the embedded world model's error rate")
     cl.add_argument("--episodes-per-scene", type=int, default=1, help="episodes per scene (the GRPO validation: 16)")
     cl.add_argument("--episode-stride", type=int, default=12, help="frames between a scene's episode starts")
+    cl.add_argument("--config", default=None, help="take the episodes (and preset) of this test config instead of the "
+                    "data options: configs/eval.yaml (the development set) or configs/eval_test.yaml (the test set)")
     hr = sub.add_parser("headroom", help="for each greedy failure: is any sampled rollout or first-step candidate "
                         "safe, and is the failure at fault (docs/grpo.md)")
     hr.add_argument("--config", default="configs/eval.yaml", help="the test config whose episodes to search")

@@ -50,8 +50,8 @@ def bootstrap_interval(per_scene_sum: np.ndarray, per_scene_count: np.ndarray, i
 class PairedStatistics:
     """The paired comparison of ``other`` with ``reference`` (counts over the episodes and scenes both drove)."""
 
-    episodes: int
-    scenes: int
+    paired_episodes: int  #: episodes both planners drove
+    paired_scenes: int  #: scenes with such an episode
     fewer_failures: int  #: episodes the reference failed and ``other`` drove safely
     more_failures: int  #: the reverse
     sign_test_p: float  #: exact sign test of the episode flips
@@ -105,7 +105,7 @@ def paired_statistics(scene: np.ndarray, is_counted: np.ndarray, reference_faile
         ds = float(ds_scene.sum() / count.sum())
         ds_low, ds_high = bootstrap_interval(ds_scene, count, indices, confidence)
     return PairedStatistics(
-        episodes=int(is_counted.sum()), scenes=len(labels), fewer_failures=fewer, more_failures=more,
+        paired_episodes=int(is_counted.sum()), paired_scenes=len(labels), fewer_failures=fewer, more_failures=more,
         sign_test_p=sign_test_pvalue(fewer, more),
         scenes_fewer_failures=int((failure_delta < 0).sum()), scenes_more_failures=int((failure_delta > 0).sum()),
         scene_sign_test_p=sign_test_pvalue(int((failure_delta < 0).sum()), int((failure_delta > 0).sum())),
