@@ -4,10 +4,11 @@ Usage: ``python benchmarks/grpo_gain.py [--config configs/grpo.yaml] [--seeds 0 
 [--eval-config configs/eval.yaml [configs/eval_test.yaml]] [--skip-train] [--no-along-training]
 [-- FIT OVERRIDES ...]``
 
-1. Trains GRPO once per seed with ``python train.py fit --config <config> --seed_everything S`` into
-   ``runs/grpo_gain/seed<S>/`` (default ``configs/grpo.yaml``; its pretrain checkpoint must exist: run
-   ``configs/pretrain.yaml`` first); arguments after ``--`` go to every ``fit`` (``-- --trainer.max_steps 20``).
-   ``--skip-train`` evaluates the checkpoints already there.
+1. Trains GRPO once per seed S with ``python train.py fit --config runs/grpo_gain/seed<S>/config.yaml``: the
+   config (default ``configs/grpo.yaml``; its pretrain checkpoint must exist: run ``configs/pretrain.yaml`` first)
+   with ``seed_everything``, the rollout sampler's ``seed`` and the world model's ``seed`` set to S, writing into
+   ``runs/grpo_gain/seed<S>/``; arguments after ``--`` go to every ``fit`` (``-- --trainer.max_steps 20``). A seed
+   whose run finished with the same config is not trained again; ``--skip-train`` evaluates what is there.
 2. Evaluates, on each eval config (default the development set ``configs/eval.yaml``; add ``configs/eval_test.yaml``
    only to report a finished recipe: docs/grpo.md "The benchmark protocol"), the reference checkpoint each run was
    trained from (the config's ``planner_checkpoint``, named by its weights hash) and each run's ``last.ckpt``,
@@ -59,9 +60,15 @@ def grpo_checkpoints(config: dict) -> tuple[str, str]:
     raise ValueError("the GRPO config has no ModelCheckpoint callback: nothing to evaluate after training")
 
 
-def seed_config(config: dict, run_dir: Path) -> dict:
-    """``config`` with its checkpoints and logger moved into ``run_dir`` (one folder a seed)."""
+def seed_config(config: dict, run_dir: Path, seed: int) -> dict:
+    """``config`` with every seed set to ``seed`` (``seed_everything``, the rollout sampler's ``seed``, the world
+    model's error draws) and its checkpoints and logger moved into ``run_dir`` (one folder a seed)."""
     config = yaml.safe_load(yaml.safe_dump(config))
+    config["seed_everything"] = seed
+    model = config["model"]["init_args"]
+    model["seed"] = seed
+    if isinstance(model.get("world_model"), dict):
+        model["world_model"].setdefault("init_args", {})["seed"] = seed
     for callback in config["trainer"]["callbacks"]:
         if callback["class_path"].endswith("ModelCheckpoint"):
             callback["init_args"]["dirpath"] = str(run_dir / "checkpoints")
@@ -173,15 +180,20 @@ def main() -> None:
     t0 = time.perf_counter()
     for seed in args.seeds:
         run_dir = args.runs / f"seed{seed}"
-        if args.skip_train:
+        text = yaml.safe_dump(seed_config(config, run_dir, seed) | {"fit_overrides": args.fit_overrides},
+                              sort_keys=False)
+        done = (run_dir / "checkpoints" / "last.ckpt").exists() and (run_dir / "run.yaml").exists() and (
+            (run_dir / "run.yaml").read_text() == text)
+        if args.skip_train or done:  # a finished run of the same config is not trained again
             continue
         run_dir.mkdir(parents=True, exist_ok=True)
-        (run_dir / "config.yaml").write_text(yaml.safe_dump(seed_config(config, run_dir), sort_keys=False))
+        (run_dir / "config.yaml").write_text(yaml.safe_dump(seed_config(config, run_dir, seed), sort_keys=False))
         t = time.perf_counter()
         with open(run_dir / "fit.log", "w") as log:
             subprocess.run([sys.executable, str(REPO / "train.py"), "fit", "--config", str(run_dir / "config.yaml"),
-                            "--seed_everything", str(seed), *args.fit_overrides], check=True, cwd=REPO,
+                            *args.fit_overrides], check=True, cwd=REPO,
                            stdout=log, stderr=subprocess.STDOUT, env=os.environ | {"WANDB_MODE": "offline"})
+        (run_dir / "run.yaml").write_text(text)
         times[f"training seed {seed}"] = time.perf_counter() - t
         print(f"trained seed {seed} in {times[f'training seed {seed}'] / 60:.1f} min ({run_dir / 'fit.log'})",
               flush=True)

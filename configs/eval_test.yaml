@@ -8,7 +8,7 @@
 # Another planner: --model.init_args.planner runs/grpo/checkpoints/last.ckpt (a pretrain or grpo stage checkpoint)
 # or --model.init_args.planner constant_velocity (the baseline). Presets: configs/nuscenes/eval.yaml (2 x 24),
 # configs/inhouse/eval.yaml (10 x 8). Prints the table, writes closed_loop.csv / closed_loop.md and bev/*.png into
-# runs/eval, logs BEV pictures to wandb. Several planners in one table, and Table 2 (action following):
+# runs/eval_test, logs BEV pictures to wandb. Several planners in one table, and Table 2 (action following):
 #   python -m roxdrive.evaluation closed-loop --planner runs/pretrain/checkpoints/last.ckpt constant_velocity
 #   python -m roxdrive.evaluation action-following --avfe runs/avfe/checkpoints/last.ckpt --unfaithful-prob 0 0.5
 # See docs/world_model.md.

@@ -65,7 +65,7 @@ trainer:
   max_steps: 60
   max_time: "00:01:00:00"
   val_check_interval: 60       # one closed-loop validation (96 episodes), after the last update; grpo_gain.py
-  check_val_every_n_epoch: null  # evaluates the 400 held-out episodes
+  check_val_every_n_epoch: null  # evaluates the 600 development-set episodes (configs/eval.yaml)
   num_sanity_val_steps: 0
   log_every_n_steps: 1
   logger:
