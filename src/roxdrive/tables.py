@@ -7,6 +7,7 @@ from __future__ import annotations
 import csv
 import math
 from collections.abc import Sequence
+from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +16,7 @@ from PIL import Image, ImageDraw
 from torch import Tensor
 
 from roxdrive.geometry import box_corners, global_to_ego_xyyaw
+from roxdrive.metrics.paired import PairedStatistics
 from roxdrive.render import CATEGORY_COLORS
 from roxdrive.rollout import RolloutRecord
 from roxdrive.scenes import Scene
@@ -25,7 +27,7 @@ from roxdrive.scoring import ScorerConfig
 COUNT_COLUMNS = ("obj_collisions", "lane_violations", "failures", "at_fault_collisions", "at_fault_failures",
                  "fewer_failures", "more_failures", "episodes", "failed_sessions", "videos", "unfaithful",
                  # the paired statistics (roxdrive.metrics.paired.PairedStatistics)
-                 "scenes", "scenes_fewer_failures", "scenes_more_failures",
+                 "paired_episodes", "paired_scenes", "scenes_fewer_failures", "scenes_more_failures",
                  # the headroom table (roxdrive.headroom.Headroom.summary)
                  "at_fault", "not_at_fault", "safe_sample", "safe_candidate", "avoidable", "unavoidable",
                  "unavoidable_at_fault")
@@ -72,7 +74,7 @@ def format_paired(rows: dict[str, dict[str, float]]) -> str:
         if "closed_loop/scene_sign_test_p" not in row:
             continue
         r = {k.split("/")[-1]: float(v) for k, v in row.items()}
-        lines.append(f"| {name} | {r['episodes']:.0f} | {r['scenes']:.0f} | {r['fewer_failures']:.0f} / "
+        lines.append(f"| {name} | {r['paired_episodes']:.0f} | {r['paired_scenes']:.0f} | {r['fewer_failures']:.0f} / "
                      f"{r['more_failures']:.0f} | {r['sign_test_p']:.2g} | {r['scenes_fewer_failures']:.0f} / "
                      f"{r['scenes_more_failures']:.0f} | {r['scene_sign_test_p']:.2g} | {r['failure_rate_diff']:+.3f} "
                      f"[{r['failure_rate_diff_low']:+.3f}, {r['failure_rate_diff_high']:+.3f}] | "
@@ -81,15 +83,10 @@ def format_paired(rows: dict[str, dict[str, float]]) -> str:
     return "\n".join(lines)
 
 
-#: the columns of the closed-loop table a paired table shows beside its paired statistics (``format_paired``).
-PAIRED_COLUMNS = tuple(f"closed_loop/{k}" for k in ("failures", "at_fault_failures", "obj_collisions",
-                                                     "lane_violations", "progress", "comfort", "driving_score",
-                                                     "episodes"))
-
-
 def format_comparison(rows: dict[str, dict[str, float]]) -> str:
-    """A paired closed-loop table: every row's ``PAIRED_COLUMNS``, then ``format_paired`` of the paired rows."""
-    metrics = format_table({name: {k: row[k] for k in PAIRED_COLUMNS if k in row} for name, row in rows.items()},
+    """A paired closed-loop table: every row's closed-loop metrics, then ``format_paired`` of the paired rows."""
+    paired = {f"closed_loop/{f.name}" for f in fields(PairedStatistics)}
+    metrics = format_table({name: {k: v for k, v in row.items() if k not in paired} for name, row in rows.items()},
                            "planner")
     return metrics + "\n\n" + format_paired(rows)
 

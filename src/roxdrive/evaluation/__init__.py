@@ -10,7 +10,8 @@
   ``closed_loop_outcomes`` (one planner's row and per-episode failures) and ``paired_flips`` (two planners'
   outcomes paired), let a sweep evaluate each policy once and pair them later (``benchmarks/ablations.py``).
 
-* ``config_episodes``: the closed-loop episodes a ``train.py test`` config evaluates.
+* ``config_episodes``: the closed-loop episodes a ``train.py test`` config evaluates; ``HeldOutSet`` those of
+  one held-out set with a store of each planner's outcomes on them.
 
 Tables and pictures are ``roxdrive.tables``, the action-following study (Table 2) ``roxdrive.action_following``, and
 the command line ``python -m roxdrive.evaluation {action-following, closed-loop, headroom}`` is this package's
@@ -19,6 +20,7 @@ the command line ``python -m roxdrive.evaluation {action-following, closed-loop,
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 from typing import Literal, NamedTuple
@@ -29,13 +31,13 @@ from torch import Tensor, nn
 from torchmetrics import Metric
 
 from roxdrive.batches import build_datamodule
-from roxdrive.checkpoints import load_planner
+from roxdrive.checkpoints import load_planner, weights_hash
 from roxdrive.metrics.paired import BOOTSTRAP_RESAMPLES, paired_statistics
 from roxdrive.planner import ConstantVelocityPlanner
 from roxdrive.rollout import RolloutRecord, rollout
 from roxdrive.scenes import Scene
 from roxdrive.scoring import ScorerConfig, contacted_agents, driving_score, is_at_fault_collision
-from roxdrive.world_model import WorldModel
+from roxdrive.world_model import WorldModel, embedded_world_model
 
 #: (decision steps L, frames per step) of the paper's and the embedded closed-loop benchmarks.
 PRESETS = {"nuscenes": (2, 24), "inhouse": (10, 8), "embedded": (4, 12)}
@@ -314,3 +316,38 @@ def config_episodes(path: str | Path) -> tuple[object, list[Scene], Tensor, int,
     scenes, starts = episode_starts([it["scene"] for it in items], torch.tensor([it["start_frame"] for it in items]),
                                     model.get("episodes_per_scene", 1), model.get("episode_stride", 12), steps * chunk)
     return dm, scenes, starts, steps, chunk
+
+
+class HeldOutSet:
+    """The episodes of one eval config (``config_episodes``: the development or the test set of the benchmark
+    protocol) and a store of each planner's greedy outcomes on them against the faithful embedded world model,
+    ``<results>/<config stem>/<weights hash>.json``: a planner whose weights were evaluated on the same episodes is
+    read back."""
+
+    def __init__(self, eval_config: Path, results: Path):
+        self.name = eval_config.stem
+        self.dm, self.scenes, self.starts, self.steps, self.chunk = config_episodes(eval_config)
+        self.folder = results / self.name
+        self.folder.mkdir(parents=True, exist_ok=True)
+
+    def outcomes(self, checkpoint: str | Path) -> tuple[str, PlannerOutcomes]:
+        """The weights hash of the planner ``checkpoint`` names (a checkpoint or ``constant_velocity``) and its
+        outcomes (stored, or driven now and stored)."""
+        planner = load_eval_planner(str(checkpoint), max(36, self.chunk))
+        key = weights_hash(planner)
+        stored = self.folder / f"{key}.json"
+        if stored.exists():
+            out = PlannerOutcomes.from_record(json.loads(stored.read_text()))
+            if out.scene == tuple(scene.scene_id for scene in self.scenes):  # the same episodes: read back
+                return key, out
+        out = closed_loop_outcomes(planner, embedded_world_model(self.dm, self.chunk), self.scenes, self.starts,
+                                   self.steps, ScorerConfig.nuscenes(), history_frames=self.dm.history_frames,
+                                   history_stride=self.dm.history_stride)
+        stored.write_text(json.dumps(out.to_record() | {"checkpoint": str(checkpoint)}))
+        return key, out
+
+    def describe(self) -> str:
+        """The episodes, scenes, folder and generator seed, in words."""
+        return (f"{len(self.scenes)} greedy episodes on {len(set(s.scene_id for s in self.scenes))} scenes "
+                f"({self.dm.root}, generator seed {self.dm.synthetic_seed}, {self.steps} x {self.chunk} frames, "
+                "faithful embedded world model)")

@@ -23,6 +23,7 @@ from torch import Tensor
 
 from roxdrive.action_following import action_following
 from roxdrive.batches import DATAMODULE, build_datamodule
+from roxdrive.checkpoints import weights_hash
 from roxdrive.errors import DEBUG_ENV, argparse_options, debug_requested, readable_errors
 from roxdrive.evaluation import (
     CONSTANT_VELOCITY,
@@ -35,7 +36,7 @@ from roxdrive.evaluation import (
 from roxdrive.headroom import headroom
 from roxdrive.scenes import Scene
 from roxdrive.scoring import ScorerConfig
-from roxdrive.tables import format_table, write_table
+from roxdrive.tables import format_comparison, format_table, write_table
 from roxdrive.world_model import embedded_world_model
 
 
@@ -80,19 +81,24 @@ def _action_following_main(args: argparse.Namespace) -> None:
 
 
 def _closed_loop_main(args: argparse.Namespace) -> None:
-    steps, chunk = PRESETS[args.preset]
-    dm, scenes, starts = _split_items(args, steps * chunk)
-    scenes, starts = episode_starts(scenes, starts, args.episodes_per_scene, args.episode_stride, steps * chunk)
+    if args.config is not None:  # a held-out set of the benchmark protocol: its episodes and preset
+        dm, scenes, starts, steps, chunk = config_episodes(args.config)
+        where = f"{args.config} ({dm.root})"
+    else:
+        steps, chunk = PRESETS[args.preset]
+        dm, scenes, starts = _split_items(args, steps * chunk)
+        scenes, starts = episode_starts(scenes, starts, args.episodes_per_scene, args.episode_stride, steps * chunk)
+        where = f"the {args.split} split of {args.root}"
     scorer = ScorerConfig.inhouse() if args.preset == "inhouse" else ScorerConfig.nuscenes()
     planners = {spec: load_eval_planner(spec, max(36, chunk)) for spec in args.planner}
-
     rows = compare_planners(planners, lambda: embedded_world_model(dm, chunk, args.unfaithful_prob, args.seed), scenes,
                             starts, steps, scorer, args.batch_size,
                             dm.history_frames, dm.history_stride)
-    print(f"Closed-loop evaluation ({len(scenes)} episodes of the {args.split} split, preset {args.preset}: {steps} "
-          f"steps x {chunk} frames, argmax, embedded world model unfaithful_prob {args.unfaithful_prob:g}; "
-          f"fewer/more_failures and sign_test_p pair each planner with {args.planner[0]})")
-    print(format_table(rows, "planner"))
+    rows = {f"{name} [{weights_hash(planners[name])}]": row for name, row in rows.items()}
+    print(f"Closed-loop evaluation ({len(scenes)} episodes on {len({s.scene_id for s in scenes})} scenes of {where}: "
+          f"{steps} steps x {chunk} frames, argmax, embedded world model unfaithful_prob {args.unfaithful_prob:g}; "
+          f"each planner is paired with {args.planner[0]}, the reference)")
+    print(format_comparison(rows) if len(rows) > 1 else format_table(rows, "planner"))
     if args.out:
         for path in write_table(rows, args.out, "closed_loop", "planner"):
             print(f"wrote {path}")
@@ -133,6 +139,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     cl.add_argument("--unfaithful-prob", type=float, default=0.0, help="the embedded world model's error rate")
     cl.add_argument("--episodes-per-scene", type=int, default=1, help="episodes per scene (the GRPO validation: 16)")
     cl.add_argument("--episode-stride", type=int, default=12, help="frames between a scene's episode starts")
+    cl.add_argument("--config", default=None, help="take the episodes (and preset) of this test config instead of the "
+                    "data options: configs/eval.yaml (the development set) or configs/eval_test.yaml (the test set)")
     hr = sub.add_parser("headroom", help="for each greedy failure: is any sampled rollout or first-step candidate "
                         "safe, and is the failure at fault (docs/grpo.md)")
     hr.add_argument("--config", default="configs/eval.yaml", help="the test config whose episodes to search")
