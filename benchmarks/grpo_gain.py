@@ -136,7 +136,7 @@ def flip_picture(held_out: HeldOutSet, reference: Path, trained: Path, before: P
                  after: PlannerOutcomes, path: Path) -> str | None:
     """The BEV of the first episode ``before`` failed and ``after`` drove safely, the two side by side (the same
     episode and world model); returns its caption, or None when no episode flipped that way."""
-    from PIL import Image
+    from PIL import Image, ImageDraw
 
     flipped = torch.nonzero(before.is_counted & after.is_counted & before.is_failed & ~after.is_failed).flatten()
     if not len(flipped):
@@ -149,6 +149,7 @@ def flip_picture(held_out: HeldOutSet, reference: Path, trained: Path, before: P
                                         ScorerConfig.nuscenes(), history_frames=held_out.dm.history_frames,
                                         history_stride=held_out.dm.history_stride)
         caption, image = rollout_pictures(evaluator(load_planner(checkpoint).eval(), scenes, starts), scenes, 1)[0]
+        ImageDraw.Draw(image).text((4, image.height - 14), label, fill=(255, 255, 255))
         images.append((f"{label}: {caption}", image))
     canvas = Image.new("RGB", (sum(im.width for _, im in images) + 8, images[0][1].height), (255, 255, 255))
     canvas.paste(images[0][1], (0, 0))

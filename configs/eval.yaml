@@ -5,7 +5,7 @@
 # set (configs/eval_test.yaml, seed 2, same shape) is read only to report a finished recipe (docs/grpo.md).
 # The table pairs the planner with `reference` (the pretrained planner) on the same episodes: episode and scene flips,
 # their exact sign tests and scene-bootstrap 95 % intervals of the failure-rate and DS differences.
-# Another planner: --model.init_args.planner runs/grpo/checkpoints/last.ckpt (a pretrain or grpo stage checkpoint)
+# Another planner: --model.init_args.planner runs/pretrain/checkpoints/last.ckpt (a pretrain or grpo stage checkpoint)
 # or --model.init_args.planner constant_velocity (the baseline). Presets: configs/nuscenes/eval.yaml (2 x 24),
 # configs/inhouse/eval.yaml (10 x 8). Prints the table, writes closed_loop.csv / closed_loop.md and bev/*.png into
 # runs/eval, logs BEV pictures to wandb. Several planners in one table, and Table 2 (action following):
@@ -15,9 +15,9 @@
 model:
   class_path: roxdrive.stages.evaluation.ClosedLoopEvalModule
   init_args:
-    planner: runs/pretrain/checkpoints/last.ckpt
+    planner: runs/grpo/checkpoints/last.ckpt         # the post-trained policy (configs/grpo.yaml) ...
     preset: embedded          # 4 steps x 12 frames = 48 frames (4 s), greedy argmax
-    reference: runs/pretrain/checkpoints/last.ckpt   # the paired table's reference row (null: one row)
+    reference: runs/pretrain/checkpoints/last.ckpt   # ... paired with the planner it was trained from (null: one row)
     episodes_per_scene: 3     # 3 episodes 90 frames apart per scene: 200 x 3 = 600 held-out episodes
     episode_stride: 90
 data:
