@@ -1,4 +1,4 @@
-"""World models that fail on request, for the Ray pool's fault tests: importable by the pool's actors (the test
+"""A world model that fails on request, for the Ray pool's fault tests: importable by the pool's actors (the test
 session puts tests/ on their PYTHONPATH)."""
 
 import os
@@ -8,21 +8,22 @@ from roxdrive.world_model import EmbeddedWorldModel
 
 
 class FailOnMarker(EmbeddedWorldModel):
-    """The embedded model, except that the first ``generate`` to find the file ``marker`` (and remove it: one actor
-    only) ends its process (``fault: exit``, a crashed generator) or sleeps ``hang_s`` (``fault: hang``)."""
+    """The embedded model, except that the first ``generate`` to take the file ``marker`` (it removes it, so one
+    actor only) ends its process if the file says ``exit`` (a crashed generator) or sleeps ``hang_s`` if it says
+    ``hang`` (a hung one)."""
 
-    def __init__(self, marker: str, fault: str = "exit", hang_s: float = 60.0, **kwargs):
+    def __init__(self, marker: str, hang_s: float = 60.0, **kwargs):
         super().__init__(**kwargs)
-        if fault not in ("exit", "hang"):
-            raise ValueError(f"fault={fault!r}: choose exit or hang")
-        self.marker, self.fault, self.hang_s = marker, fault, hang_s
+        self.marker, self.hang_s = marker, hang_s
 
     def generate(self, sessions, index, commanded, frames):
         try:
+            with open(self.marker) as f:
+                fault = f.read().strip()
             os.remove(self.marker)
         except FileNotFoundError:
             return super().generate(sessions, index, commanded, frames)
-        if self.fault == "exit":
+        if fault == "exit":
             os._exit(1)
         time.sleep(self.hang_s)
         return super().generate(sessions, index, commanded, frames)

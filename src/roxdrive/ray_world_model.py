@@ -421,8 +421,8 @@ class RayWorldModel(SessionWorldModel):
         for actor in torch.unique(placed).tolist():
             rows = torch.nonzero(placed == actor).flatten()
             part, scene_ids = session_rows(sessions, rows)
-            ref = None
-            if actor not in self.retired:
+            ref = None  # no call for an actor with no live session: it would not advance them
+            if actor not in self.retired and bool(part.is_live.any()):
                 packed = pack_sessions(part, [self._key(sessions.scenes[int(b)]) for b in scene_ids])
                 ref = self.actors[actor].step.remote(packed, _wire(actions[rows]))
             calls[actor] = (rows, part, scene_ids, ref)
@@ -433,8 +433,10 @@ class RayWorldModel(SessionWorldModel):
         is_valid = torch.zeros(S, dtype=torch.bool)
         parts = []
         for actor, (rows, part, scene_ids, ref) in calls.items():
-            problem = None if ref is not None else "its Ray actor is past its restarts"
-            if ref is not None:
+            problem = None
+            if ref is None and bool(part.is_live.any()):
+                problem = "its Ray actor is past its restarts"
+            elif ref is not None:
                 try:
                     out = ray.get(ref, timeout=0)
                 except ray.exceptions.GetTimeoutError:
@@ -446,7 +448,7 @@ class RayWorldModel(SessionWorldModel):
                     problem = f"its Ray actor was restarted after the reset ({err.cause})"
                 except ray.exceptions.RayError as err:
                     problem = f"its Ray actor died during the step ({_first_line(err)})"
-            if problem is None:
+            if ref is not None and problem is None:
                 frames[rows] = _tensor(out["frames"], frames.device)
                 executed[rows] = _tensor(out["executed"], executed.device)
                 is_valid[rows] = _tensor(out["is_valid"], is_valid.device)
@@ -459,14 +461,16 @@ class RayWorldModel(SessionWorldModel):
                           sessions=merge_sessions(parts, sessions.scenes, sessions.group_size,
                                                   sessions.scene_index))
 
-    def _lost(self, part: Sessions, problem: str, actor: int) -> Sessions:
-        """``part`` after a step its actor did not serve: as ``SessionWorldModel.step`` leaves sessions that did
-        not advance (the executed chunk NaN, the front video's chunk zeros), its live sessions failed."""
+    def _lost(self, part: Sessions, problem: str | None, actor: int) -> Sessions:
+        """``part`` after a step its actor did not serve: as ``SessionWorldModel.step`` leaves sessions that do
+        not advance (the executed chunk NaN, the front video's chunk zeros); with a ``problem``, its live sessions
+        failed for it (an actor with no live session is not called: ``problem`` None)."""
         live = part.is_live
         reasons = [problem if bool(is_live) else reason for is_live, reason in zip(live, part.failure_reason,
                                                                                     strict=True)]
-        log.warning("Ray world-model actor %d (rank %d): %s; %d live sessions of scenes %s failed", actor, self.rank,
-                    problem, int(live.sum()), sorted({s.scene_id for s in part.scenes}))
+        if problem is not None:
+            log.warning("Ray world-model actor %d (rank %d): %s; %d live sessions of scenes %s failed", actor,
+                        self.rank, problem, int(live.sum()), sorted({s.scene_id for s in part.scenes}))
         n, chunk = len(part), self.chunk_frames
         video = part.front_video
         if self.observed_history is None:
