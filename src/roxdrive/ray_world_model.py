@@ -492,12 +492,13 @@ def _first_line(err: BaseException) -> str:
 
 # ------------------------------------------------------------------------------------ stand-in model
 class FixedLatencyWorldModel(SessionWorldModel):
-    """A world model of known cost for measuring a pool: every ``generate`` sleeps ``latency_s`` (a generator
-    call, whatever the number of sessions, as a batched video model's chunk) and returns constant frames
-    (``fill``); ``observe`` returns them too. Not a driving world model: the frames show nothing.
+    """A world model of known cost for measuring a pool: ``generate`` sleeps ``latency_s`` per scene among its
+    sessions (a video model whose forward pass generates one scene's session group, so B scenes cost B passes
+    in one process and B / N on N actors) and returns constant frames (``fill``); ``observe`` returns them too.
+    Not a driving world model: the frames show nothing.
 
     Args:
-        latency_s: seconds each ``generate`` call sleeps (0: the pool's own cost alone).
+        latency_s: seconds per scene and chunk (0: the pool's own cost alone).
         height, width: frame size (pixels); fill: the frames' value in [0, 1].
         chunk_frames, context_frames, observed_history: see ``SessionWorldModel``.
     """
@@ -515,5 +516,5 @@ class FixedLatencyWorldModel(SessionWorldModel):
 
     def generate(self, sessions: Sessions, index: Tensor, commanded: Tensor, frames: Tensor) -> Tensor:
         if self.latency_s:
-            time.sleep(self.latency_s)
+            time.sleep(self.latency_s * len(torch.unique(sessions.scene_index[index])))
         return torch.full((len(index), self.chunk_frames, 1, 3, self.height, self.width), self.fill)

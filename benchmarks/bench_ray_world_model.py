@@ -1,0 +1,138 @@
+"""The Ray actor pool's own cost and scaling (``roxdrive.ray_world_model.RayWorldModel``), in one run.
+
+1. Scaling: ``FixedLatencyWorldModel`` (``--latency`` s of sleep per scene and chunk: a video model that generates
+   one scene's session group per forward pass) in-process and on pools of 1, 2, 4 and 8 actors, each rollout of
+   ``--scenes`` x ``--group`` sessions and ``--steps`` chunks; throughput in session-chunks/s and as a ratio to
+   in-process (target: >= 0.8 N at N = 2, 4, 8).
+2. Dispatch overhead: the same stand-in at zero latency, 64 x 128 frames, on 1 actor against in-process: the extra
+   wall time of a step per session-chunk (target: <= 2 ms), and whether the frames a step returns lie in Ray's
+   object store (a read-only numpy array there: no pickled copy).
+3. The embedded world model (synthetic scenes, the expert's actions) in-process and on 1 and 2 actors.
+
+Wall clock, best of ``--repeats`` rollouts after a warm-up; starts a local Ray (127.0.0.1, no dashboard).
+Usage: ``python benchmarks/bench_ray_world_model.py [--latency 0.1] [--scenes 8] [--group 4] [--steps 3]
+[--repeats 3] [--actors 1 2 4 8]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+
+import numpy as np
+import torch
+
+from roxdrive.ray_world_model import (
+    ACTOR,
+    FixedLatencyWorldModel,
+    RayWorldModel,
+    _tensor,
+    import_ray,
+    pack_sessions,
+    start_local_ray,
+)
+from roxdrive.render import CameraConfig
+from roxdrive.reports import expert_actions
+from roxdrive.scenes.synthetic import generate_scene
+from roxdrive.world_model import EmbeddedWorldModel
+
+STAND_IN = "roxdrive.ray_world_model.FixedLatencyWorldModel"
+
+
+def rollout_seconds(wm, scenes, starts, group: int, actions: list[torch.Tensor], repeats: int) -> float:
+    """Best wall time of ``reset`` + ``len(actions)`` steps, after one warm-up rollout."""
+    best = float("inf")
+    for repeat in range(repeats + 1):
+        start = time.perf_counter()
+        sessions = wm.reset(scenes, starts, group)
+        for action in actions:
+            sessions = wm.step(sessions, action).sessions
+        if repeat:
+            best = min(best, time.perf_counter() - start)
+    return best
+
+
+def step_seconds(wm, scenes, starts, group: int, action: torch.Tensor, repeats: int) -> float:
+    """Best wall time of one ``step`` from a fresh ``reset`` (the reset untimed)."""
+    best = float("inf")
+    for repeat in range(repeats + 1):
+        sessions = wm.reset(scenes, starts, group)
+        start = time.perf_counter()
+        wm.step(sessions, action)
+        if repeat:
+            best = min(best, time.perf_counter() - start)
+    return best
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--latency", type=float, default=0.1, help="stand-in seconds per scene and chunk")
+    parser.add_argument("--scenes", type=int, default=8, help="B scenes")
+    parser.add_argument("--group", type=int, default=4, help="G sessions per scene")
+    parser.add_argument("--steps", type=int, default=3, help="chunks per rollout")
+    parser.add_argument("--chunk", type=int, default=12, help="frames per chunk")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--actors", type=int, nargs="+", default=[1, 2, 4, 8])
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    start_local_ray(num_cpus=max(args.actors) + 2)
+    ray = import_ray()
+    scenes = [generate_scene(0, i, "test") for i in range(args.scenes)]
+    starts = torch.full((args.scenes,), 24, dtype=torch.long)
+    S, G, chunk = args.scenes * args.group, args.group, args.chunk
+    scene_of = torch.arange(args.scenes).repeat_interleave(G)
+    actions = [torch.stack([expert_actions(scenes[int(b)], 24 + k * chunk, chunk) for b in scene_of])
+               for k in range(args.steps)]  # (S, chunk, 3) per step
+    work = S * args.steps  # session-chunks per rollout
+    print(f"{args.scenes} scenes x {G} sessions = {S} sessions, {args.steps} steps x {chunk} frames, 64x128 frames; "
+          f"wall clock, best of {args.repeats}")
+
+    # 1. scaling with the fixed-latency stand-in
+    stand_in = dict(latency_s=args.latency, chunk_frames=chunk)
+    base = rollout_seconds(FixedLatencyWorldModel(**stand_in), scenes, starts, G, actions, args.repeats)
+    print(f"\n1. stand-in, {args.latency * 1e3:.0f} ms per scene and chunk")
+    print(f"   in-process      {base:7.3f} s  {work / base:7.1f} session-chunks/s  1.00x")
+    for n in args.actors:
+        pool = RayWorldModel(STAND_IN, stand_in, num_actors=n, num_cpus=0.5)
+        seconds = rollout_seconds(pool, scenes, starts, G, actions, args.repeats)
+        print(f"   {n} actor(s)      {seconds:7.3f} s  {work / seconds:7.1f} session-chunks/s  {base / seconds:.2f}x "
+              f"(target >= {0.8 * n:.1f}x)")
+        pool.shutdown()
+
+    # 2. dispatch overhead, zero-cost stand-in
+    zero = dict(latency_s=0.0, chunk_frames=chunk)
+    local = step_seconds(FixedLatencyWorldModel(**zero), scenes, starts, G, actions[0], args.repeats * 3)
+    pool = RayWorldModel(STAND_IN, zero, num_actors=1, num_cpus=0.5)
+    remote = step_seconds(pool, scenes, starts, G, actions[0], args.repeats * 3)
+    sessions = pool.reset(scenes, starts, G)
+    packed = pack_sessions(sessions, list(range(args.scenes)))
+    packed["state"].pop(ACTOR)
+    out = ray.get(pool.actors[0].step.remote(packed, actions[0].numpy()))
+    frames = out["frames"]
+    in_store = not frames.flags.writeable and not frames.flags.owndata
+    moved = sum(a.nbytes for a in packed.values() if isinstance(a, np.ndarray)) + sum(
+        a.nbytes for a in out["sessions"].values() if isinstance(a, np.ndarray)) + frames.nbytes
+    print(f"\n2. dispatch overhead, zero-cost stand-in, 1 actor: a step of {S} sessions {local * 1e3:.1f} ms in-process, "
+          f"{remote * 1e3:.1f} ms on the pool: {(remote - local) / S * 1e3:.2f} ms per session-chunk (target <= 2 ms); "
+          f"{moved / 2**20:.1f} MiB moved per step; returned frames {frames.shape} {frames.dtype} read-only in the "
+          f"object store (no pickled copy): {in_store}; as a tensor without a copy: "
+          f"{_tensor(frames, torch.device('cpu')).data_ptr() == frames.ctypes.data}")
+    pool.shutdown()
+
+    # 3. the embedded world model
+    embedded = dict(camera=dataclasses.asdict(CameraConfig()), chunk_frames=chunk, renderer_cache=args.scenes)
+    base = rollout_seconds(EmbeddedWorldModel(CameraConfig(), chunk_frames=chunk, renderer_cache=args.scenes),
+                           scenes, starts, G, actions, args.repeats)
+    print("\n3. embedded world model, 1 torch thread per process (renderers cached after the warm-up)")
+    print(f"   in-process      {base:7.3f} s  {work / base:7.1f} session-chunks/s  1.00x")
+    for n in (1, 2):
+        pool = RayWorldModel(init_args=embedded, num_actors=n, num_cpus=1.0)
+        seconds = rollout_seconds(pool, scenes, starts, G, actions, args.repeats)
+        print(f"   {n} actor(s)      {seconds:7.3f} s  {work / seconds:7.1f} session-chunks/s  {base / seconds:.2f}x")
+        pool.shutdown()
+    ray.shutdown()
+
+
+if __name__ == "__main__":
+    main()
