@@ -23,13 +23,14 @@ import time
 import numpy as np
 import torch
 
+from roxdrive.geometry import ego_to_global_xyyaw
 from roxdrive.ray_world_model import (
-    ACTOR,
     FixedLatencyWorldModel,
     RayWorldModel,
     _tensor,
     import_ray,
     pack_sessions,
+    session_rows,
     start_local_ray,
 )
 from roxdrive.render import CameraConfig
@@ -105,17 +106,19 @@ def main() -> None:
     local = step_seconds(FixedLatencyWorldModel(**zero), scenes, starts, G, actions[0], args.repeats * 3)
     pool = RayWorldModel(STAND_IN, zero, num_actors=1, num_cpus=0.5)
     remote = step_seconds(pool, scenes, starts, G, actions[0], args.repeats * 3)
-    sessions = pool.reset(scenes, starts, G)
-    packed = pack_sessions(sessions, list(range(args.scenes)))
-    packed["state"].pop(ACTOR)
-    out = ray.get(pool.actors[0].step.remote(packed, actions[0].numpy()))
+    sessions = pool.reset(scenes, starts, G)  # one step's call, by hand: what moves, and how
+    part, _ = session_rows(sessions, torch.arange(S), video=False)
+    packed = pack_sessions(part, [pool._key(scene) for scene in scenes])
+    commanded = ego_to_global_xyyaw(actions[0], sessions.ego_xyyaw)
+    frame_of = sessions.frame[:, None] + 1 + torch.arange(chunk)
+    out = ray.get(pool.actors[0].generate.remote(packed, commanded.numpy(), frame_of.numpy()))
     frames = out["frames"]
     in_store = not frames.flags.writeable and not frames.flags.owndata
-    moved = sum(a.nbytes for a in packed.values() if isinstance(a, np.ndarray)) + sum(
-        a.nbytes for a in out["sessions"].values() if isinstance(a, np.ndarray)) + frames.nbytes
+    arrays = [a for a in packed.values() if isinstance(a, np.ndarray)] + list(packed["state"].values())
+    moved = sum(a.nbytes for a in arrays) + frames.nbytes
     print(f"\n2. dispatch overhead, zero-cost stand-in, 1 actor: a step of {S} sessions {local * 1e3:.1f} ms in-process, "
           f"{remote * 1e3:.1f} ms on the pool: {(remote - local) / S * 1e3:.2f} ms per session-chunk (target <= 2 ms); "
-          f"{moved / 2**20:.1f} MiB moved per step; returned frames {frames.shape} {frames.dtype} read-only in the "
+          f"{moved / 2**20:.1f} MiB moved per step (sessions without their video, commanded chunks, frames); returned frames {frames.shape} {frames.dtype} read-only in the "
           f"object store (no pickled copy): {in_store}; as a tensor without a copy: "
           f"{_tensor(frames, torch.device('cpu')).data_ptr() == frames.ctypes.data}")
     pool.shutdown()

@@ -4,9 +4,10 @@ Paper Sec. 3 and App. B: the same frozen, chunk-wise world model and its G sessi
 actors instead of in the training process.
 
 * ``RayWorldModel`` satisfies the ``WorldModel`` protocol for any ``SessionWorldModel`` given by ``class_path`` /
-  ``init_args``: ``reset`` places the scenes across the actors (a scene's whole session group on one actor, so
-  forks of it stay there), ``step`` sends every actor its sessions and actions at once and gathers the frames and
-  the context in session order.
+  ``init_args``: the sessions' bookkeeping stays in the trainer's process (the same code as in-process), the
+  model's hooks run on the actors. ``reset`` places the scenes across the actors (a scene's whole session group
+  on one actor, so forks of it stay there); ``step`` sends every actor the live sessions of its scenes and their
+  commanded chunks at once, and gathers the frames in session order.
 * Faults: an actor that dies or does not answer within ``step_timeout_s`` fails only its sessions, with a reason,
   through the sessions' own failure accounting (``is_session_failed``, ``failure_reason``); Ray restarts it (up to
   ``max_restarts``) and the next ``reset`` uses it again.
@@ -33,7 +34,7 @@ import torch
 from torch import Tensor
 
 from roxdrive.scenes import Scene
-from roxdrive.world_model import EmbeddedWorldModel, Sessions, SessionWorldModel, StepResult
+from roxdrive.world_model import EmbeddedWorldModel, Sessions, SessionWorldModel
 
 log = logging.getLogger(__name__)
 
@@ -85,9 +86,9 @@ def _wire(tensor: Tensor) -> np.ndarray:
     return tensor.detach().cpu().contiguous().numpy()
 
 
-def _tensor(array: np.ndarray, device: torch.device) -> Tensor:
+def _tensor(array: np.ndarray, device: torch.device | str = "cpu") -> Tensor:
     """``array`` (read-only where it lies in the object store) as a tensor on ``device``, without a copy on CPU;
-    nothing writes into tensors of received sessions (a step appends to a copy)."""
+    nothing writes into the received tensors."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)  # "the given NumPy array is not writable"
         return torch.from_numpy(array).to(device)
@@ -105,66 +106,45 @@ def pack_sessions(sessions: Sessions, scene_keys: Sequence[int]) -> dict[str, An
 
 def unpack_sessions(packed: dict[str, Any], scenes: list[Scene], device: torch.device | str = "cpu") -> Sessions:
     """The ``Sessions`` of ``pack_sessions``, with ``scenes`` for its scene keys."""
-    device = torch.device(device)
     values = {f.name: _tensor(packed[f.name], device) for f in fields(Sessions) if f.name not in _NOT_TENSORS}
     return Sessions(scenes=scenes, group_size=packed["group_size"], failure_reason=list(packed["failure_reason"]),
                     state={name: _tensor(value, device) for name, value in packed["state"].items()}, **values)
 
 
-def merge_sessions(parts: Sequence[tuple[Tensor, Sessions]], scenes: list[Scene], group_size: int,
-                   scene_index: Tensor) -> Sessions:
-    """The sessions over ``scenes`` (``scene_index [S]`` into them) whose rows ``rows [n]`` come from each
-    ``(rows, part)``: every per-session tensor, list and state entry is scattered back to its rows (parts index
-    their own scenes; the state entries all parts have are kept)."""
-    S = len(scene_index)
-
-    def gather(values: list[Tensor]) -> Tensor:
-        out = values[0].new_empty(S, *values[0].shape[1:])
-        for (rows, _), value in zip(parts, values, strict=True):
-            out[rows.to(out.device)] = value
-        return out
-
-    tensors = {f.name: gather([getattr(part, f.name) for _, part in parts]) for f in fields(Sessions)
-               if f.name not in (*_NOT_TENSORS, "scene_index")}
-    reasons: list[str | None] = [None] * S
-    for rows, part in parts:
-        for row, reason in zip(rows.tolist(), part.failure_reason, strict=True):
-            reasons[row] = reason
-    names = [name for name in parts[0][1].state if all(name in part.state for _, part in parts)]
-    return Sessions(scenes=scenes, group_size=group_size, scene_index=scene_index, failure_reason=reasons, state={name: gather([part.state[name] for _, part in parts])
-                                                   for name in names}, **tensors)
-
-
-def session_rows(sessions: Sessions, rows: Tensor) -> tuple[Sessions, Tensor]:
+def session_rows(sessions: Sessions, rows: Tensor, video: bool = True) -> tuple[Sessions, Tensor]:
     """The sessions ``rows [n]`` as their own ``Sessions`` over only their scenes, and those scenes' indices
-    ``[b]`` into ``sessions.scenes`` (the part's ``scene_index`` indexes them)."""
+    ``[b]`` into ``sessions.scenes`` (the part's ``scene_index`` indexes them); ``video=False`` leaves the front
+    video out (``[n, 0, 3, H, W]``)."""
     scene_ids = torch.unique(sessions.scene_index[rows])  # sorted
-    local = torch.searchsorted(scene_ids.to(sessions.scene_index.device), sessions.scene_index[rows])
+    local = torch.searchsorted(scene_ids, sessions.scene_index[rows])
     values = {f.name: getattr(sessions, f.name)[rows] for f in fields(Sessions)
-              if f.name not in (*_NOT_TENSORS, "scene_index")}
+              if f.name not in (*_NOT_TENSORS, "scene_index", "front_video")}
+    front = sessions.front_video[rows] if video else sessions.front_video[rows, :0]
     part = Sessions(scenes=[sessions.scenes[int(b)] for b in scene_ids], group_size=sessions.group_size,
                     scene_index=local, failure_reason=[sessions.failure_reason[int(r)] for r in rows],
-                    state={name: value[rows] for name, value in sessions.state.items()}, **values)
+                    state={name: value[rows] for name, value in sessions.state.items()}, front_video=front,
+                    **values)
     return part, scene_ids
 
 
 def place_scenes(num_scenes: int, num_actors: int) -> list[np.ndarray]:
     """Contiguous, balanced runs of scene indices, one per actor (the first ``num_scenes % num_actors`` one
-    longer; none for actors beyond ``num_scenes``): scene-major sessions stay in order actor after actor."""
+    longer; none for actors beyond ``num_scenes``)."""
     return [run for run in np.array_split(np.arange(num_scenes), num_actors) if len(run)]
 
 
 # ------------------------------------------------------------------------------------------- actor
 class SessionsLost(RuntimeError):
-    """A step named scenes its actor does not hold: the actor was restarted since its sessions' reset."""
+    """A call named scenes its actor does not hold: the actor was restarted since its sessions' reset."""
 
 
 class WorldModelServer:
     """One Ray actor of a pool: a wrapped world model and the scenes of the sessions it serves.
 
-    The sessions themselves travel with every call (the driver keeps them, so they keep their value semantics:
-    any older ``Sessions`` can be stepped again, forks are plain copies); the actor keeps the model, with its
-    caches (the embedded model's renderers) and its scenes, kept by key between calls (``scene_cache`` of them).
+    It runs the wrapped model's hooks (``observe``, ``init_state``, and ``generate`` under the model's own failure
+    isolation) on the sessions each call carries; the scenes are sent once, at reset, and named by key after that
+    (``scene_cache`` of them are kept, least recently used first out), so the model's caches (the embedded model's
+    renderers) serve every step.
     """
 
     def __init__(self, class_path: str, init_args: dict[str, Any], rank: int, index: int, num_threads: int,
@@ -183,7 +163,7 @@ class WorldModelServer:
                     camera=getattr(model, "camera", None), rank=self.rank, index=self.index, pid=os.getpid())
 
     def _scenes(self, keys: Sequence[int]) -> list[Scene]:
-        missing = [key for key in keys if key not in self.scenes]
+        missing = sorted({key for key in keys if key not in self.scenes})
         if missing:
             raise SessionsLost(f"actor {self.index} of rank {self.rank} holds no scene {missing}: it was restarted "
                                "after its sessions' reset")
@@ -191,46 +171,56 @@ class WorldModelServer:
             self.scenes.move_to_end(key)
         return [self.scenes[key] for key in keys]
 
-    def reset(self, scenes: dict[int, Scene], keys: list[int], start_frames: np.ndarray, group_size: int
-              ) -> dict[str, Any]:
-        """Open ``group_size`` sessions per scene of ``keys``; ``scenes`` are the ones this actor may not hold."""
+    def observe(self, scenes: dict[int, Scene], keys: list[int], frames: list[np.ndarray]) -> list[np.ndarray]:
+        """The observed log frames of each scene of ``keys`` at its ``frames``; ``scenes`` are kept (a scene
+        already held keeps its object, and so its cached renderer)."""
         for key, scene in scenes.items():
-            self.scenes.setdefault(key, scene)  # a scene already held keeps its object (and its cached renderer)
+            self.scenes.setdefault(key, scene)
         chosen = self._scenes(keys)
-        sessions = self.model.reset(chosen, _tensor(start_frames, torch.device("cpu")), group_size)
-        while len(self.scenes) > max(self.scene_cache, len(keys)):
+        while len(self.scenes) > max(self.scene_cache, len(set(keys))):
             self.scenes.popitem(last=False)
-        return pack_sessions(sessions, keys)
+        return [_wire(self.model.observe(scene, _tensor(t))) for scene, t in zip(chosen, frames, strict=True)]
 
-    def step(self, packed: dict[str, Any], actions: np.ndarray) -> dict[str, Any]:
-        """One ``step`` of the packed sessions along ``actions``, packed back."""
+    def init_state(self, packed: dict[str, Any]) -> dict[str, np.ndarray]:
+        """The wrapped model's ``init_state`` of the packed sessions."""
         sessions = unpack_sessions(packed, self._scenes(packed["scene_keys"]), self.device)
-        result = self.model.step(sessions, _tensor(actions, self.device))
-        return dict(frames=_wire(result.frames), executed=_wire(result.executed), is_valid=_wire(result.is_valid),
-                    sessions=pack_sessions(result.sessions, packed["scene_keys"]))
+        return {name: _wire(value) for name, value in self.model.init_state(sessions).items()}
+
+    def generate(self, packed: dict[str, Any], commanded: np.ndarray, frames: np.ndarray) -> dict[str, Any]:
+        """The next chunk of every packed session, under the wrapped model's failure isolation: the drawn frames
+        (``draw_mask``) ``[n, drawn, C, 3, H, W]`` and the ``(row, reason)`` failures."""
+        sessions = unpack_sessions(packed, self._scenes(packed["scene_keys"]), self.device)
+        out, failures = self.model._generate_isolated(sessions, torch.arange(len(sessions), device=self.device),
+                                                      _tensor(commanded, self.device), _tensor(frames, self.device))
+        drawn = out if bool(self.model.draw_mask.all()) else out[:, self.model.draw_mask.to(out.device)]
+        return dict(frames=_wire(drawn), failures=failures)
 
 
 # ----------------------------------------------------------------------------------------- the pool
 class RayWorldModel(SessionWorldModel):
     """Any ``SessionWorldModel``, served by ``num_actors`` Ray actors (the ``WorldModel`` protocol; paper Sec. 3).
 
-    ``reset`` places the B scenes in contiguous runs across the actors that are up (``place_scenes``), each
-    scene's G sessions on one actor, so that ``fork_sessions`` copies stay with their scene
-    (``Sessions.state[ACTOR]``). ``step`` sends every actor its sessions and actions at once and gathers frames,
-    executed poses and context in session order. Frames and history move as numpy arrays through Ray's object
-    store (no pickled copy). Each DDP rank builds its own pool: the actors are owned by the rank's process and
-    end with it (docs/world_model.md, "Scaling out").
+    The sessions' bookkeeping (``SessionWorldModel.reset`` / ``step``: context, history, front video, failure
+    accounting) runs here, in the trainer's process, on the same code as in-process; the model's hooks run on the
+    actors. ``reset`` places the B scenes in contiguous runs across the actors that are up (``place_scenes``), each
+    scene's G sessions on one actor, which observes its logged frames (``Sessions.state[ACTOR]``; ``fork_sessions``
+    copies it, so a scene's forks are generated where it lives). ``step`` sends every actor the live sessions of
+    its scenes (without the front video) and their commanded chunks at once, and gathers the drawn frames in
+    session order. Frames and history move as numpy arrays through Ray's object store (no pickled copy). Each DDP
+    rank builds its own pool: its actors are owned by the rank's process and end with it (docs/world_model.md,
+    "Scaling out").
 
-    Faults: an actor that dies, or does not answer within ``step_timeout_s`` (then it is killed), fails its live
-    sessions with a reason (``is_session_failed``, ``failure_reason``, a ``logging`` warning with the count);
-    the others go on. Ray restarts the actor, up to ``max_restarts`` times, and the next ``reset`` uses it again
-    (after waiting up to ``restart_timeout_s`` for it; an actor past its restarts is left out, and no actor left
-    is an error). An actor that dies during ``reset`` has its scenes opened again on another actor.
+    Faults: an actor that dies, or does not answer a step within ``step_timeout_s`` (it is then killed), fails its
+    live sessions with a reason through the sessions' failure accounting (``is_session_failed``,
+    ``failure_reason``, the per-session warning, and one per actor with the count); the others go on. Ray restarts
+    the actor, up to ``max_restarts`` times, and the next ``reset`` uses it again (waiting up to
+    ``restart_timeout_s`` for it); an actor past its restarts is left out, and no actor left is an error. An actor
+    that dies during ``reset`` has its scenes observed on another actor.
 
-    Draws: a model whose ``reset`` draws random numbers from one stream (the embedded model's unfaithful
-    sessions) would draw per actor, so that placement changed them. With ``driver_state`` the driver keeps one
-    instance of the wrapped model, never asked for a frame, whose ``init_state`` draws every reset's state for all
-    sessions at once, exactly as the in-process model does; the pool then gives the in-process rollouts.
+    Draws: a model whose ``init_state`` draws from one stream across resets (the embedded model's unfaithful
+    sessions) would draw per actor, so that placement changed the draws. With ``driver_state`` one instance of
+    the wrapped model in this process, never asked for a frame, draws every reset's state for all sessions at
+    once, as the in-process model does; the pool then gives the in-process rollouts.
 
     Args:
         class_path: the wrapped world model's class (a ``SessionWorldModel``), e.g.
@@ -239,23 +229,22 @@ class RayWorldModel(SessionWorldModel):
         num_actors: actors in the pool.
         num_cpus: CPUs Ray reserves for each actor (also its torch threads, at least 1).
         num_gpus: GPUs Ray reserves for each actor (a GPU world model: 1, and ``device: cuda`` in ``init_args``).
-        step_timeout_s: seconds a ``step`` is waited for (a slower actor is treated as dead).
-        restart_timeout_s: seconds a ``reset`` waits for a restarting actor (it is left out of that reset after).
+        step_timeout_s: seconds a step's actors are waited for (a slower actor is treated as dead).
+        restart_timeout_s: seconds a ``reset`` waits for a restarting actor (then it is left out of that reset).
         max_restarts: restarts Ray gives each actor (-1: without limit).
         address: the Ray cluster to join (``"auto"``, ``"ray://host:10001"``, ...); None starts a local Ray bound
             to 127.0.0.1 when none is running in this process (``start_local_ray``).
-        driver_state: draw ``init_state`` in the driver (see above); None: for embedded world models (cheap to
+        driver_state: draw ``init_state`` in this process (see above); None: for embedded world models (cheap to
             build: no renderer until a frame is drawn), not for others, whose actors then draw their own.
         rank: the DDP rank owning the pool (in the actors' names); None reads ``RANK`` / ``LOCAL_RANK``, else 0.
-        scene_cache: scenes each actor keeps between calls (a step names its scenes; reset sends them).
+        scene_cache: scenes each actor keeps between calls.
     """
 
     def __init__(self, class_path: str = "roxdrive.world_model.EmbeddedWorldModel",
                  init_args: dict[str, Any] | None = None, num_actors: int = 2, num_cpus: float = 1.0,
-                 num_gpus: float = 0.0, step_timeout_s: float = 600.0,
-                 restart_timeout_s: float = 120.0, max_restarts: int = 3,
-                 address: str | None = None, driver_state: bool | None = None, rank: int | None = None,
-                 scene_cache: int = 256):
+                 num_gpus: float = 0.0, step_timeout_s: float = 600.0, restart_timeout_s: float = 120.0,
+                 max_restarts: int = 3, address: str | None = None, driver_state: bool | None = None,
+                 rank: int | None = None, scene_cache: int = 256):
         problems = []
         if num_actors < 1:
             problems.append(f"num_actors={num_actors}: must be >= 1")
@@ -301,10 +290,13 @@ class RayWorldModel(SessionWorldModel):
         self._scene_keys: OrderedDict[int, tuple[int, Scene]] = OrderedDict()  # id(scene) -> (key, scene)
         self._next_key = 0
         self._scene_cache = scene_cache
+        self._batch: tuple[list[Scene], Tensor] | None = None  # the reset in progress: its scenes and starts
+        self._observed: list[tuple[Scene, Tensor]] = []  # its observed frames, scene by scene
+        self._placement = torch.zeros(0, dtype=torch.long)  # [B] its actor of each scene
 
     @property
     def generator(self) -> torch.Generator:
-        """The driver's generator of the reset draws (with ``driver_state``; the GRPO checkpoint saves it)."""
+        """The generator of the reset draws in this process (``driver_state``; the GRPO checkpoint saves it)."""
         if self.drawer is None or not hasattr(self.drawer, "generator"):
             raise AttributeError("this RayWorldModel draws no state in the driver")
         return self.drawer.generator
@@ -329,7 +321,8 @@ class RayWorldModel(SessionWorldModel):
         return entry[0]
 
     def _usable(self) -> list[int]:
-        """The actors that answer (a restarting one is waited for up to ``restart_timeout_s``); retires the others."""
+        """The actors that answer (a restarting one is waited for up to ``restart_timeout_s``); retires those
+        past their restarts."""
         ray = import_ray()
         deadline = time.monotonic() + self.restart_timeout_s
         pending = [i for i in range(len(self.actors)) if i not in self.retired]
@@ -359,86 +352,115 @@ class RayWorldModel(SessionWorldModel):
                                f"(retired: {sorted(self.retired)}); raise max_restarts or check the actors' logs")
         return sorted(up)
 
-    # ------------------------------------------------------------------ protocol
-    def reset(self, scenes: list[Scene], start_frames: Tensor, group_size: int) -> Sessions:
-        """Open ``group_size`` sessions per scene on the actors (each scene's group on one actor)."""
+    def _rows_by_actor(self, sessions: Sessions, index: Tensor) -> dict[int, Tensor]:
+        """Positions into ``index [n]`` of each actor's sessions."""
+        if ACTOR not in sessions.state:
+            raise ValueError("these sessions were not opened by a RayWorldModel (no state entry 'ray_actor')")
+        placed = sessions.state[ACTOR][index]
+        return {int(a): torch.nonzero(placed == a).flatten() for a in torch.unique(placed)}
+
+    def _observe_all(self, scenes: list[Scene], start_frames: Tensor) -> list[tuple[Scene, Tensor]]:
+        """The observed log frames of every scene of a reset, each run of scenes on its actor, all at once; sets
+        ``_placement``. An actor that fails has its scenes observed on another."""
         ray = import_ray()
-        start_frames = torch.as_tensor(start_frames, dtype=torch.long).reshape(-1)
-        if len(scenes) == 0 or start_frames.shape != (len(scenes),):
-            raise ValueError(f"start_frames must have shape [B={len(scenes)}] (one per scene, B >= 1), "
-                             f"got {list(start_frames.shape)}")
-        if group_size < 1:
-            raise ValueError(f"group_size={group_size}: must be >= 1")
         keys = [self._key(scene) for scene in scenes]
+        frames = [self.observed_log_frames(int(t)).numpy() for t in start_frames]
         usable = self._usable()
-        todo = place_scenes(len(scenes), len(usable))
-        parts: list[tuple[Tensor, Sessions]] = []
-        G = group_size
+        todo = list(zip(usable, place_scenes(len(scenes), len(usable)), strict=False))
+        observed: dict[int, Tensor] = {}
+        placement = torch.zeros(len(scenes), dtype=torch.long)
         for _attempt in range(2):
-            refs = {}
-            for actor, run in zip(usable, todo, strict=False):
-                chosen = [keys[b] for b in run]
-                refs[actor] = (run, self.actors[actor].reset.remote({keys[b]: scenes[b] for b in run}, chosen,
-                                                                    start_frames[torch.as_tensor(run)].numpy(), G))
+            refs = [(actor, run, self.actors[actor].observe.remote({keys[b]: scenes[b] for b in run},
+                                                                   [keys[b] for b in run], [frames[b] for b in run]))
+                    for actor, run in todo]
             failed = []
-            for actor, (run, ref) in refs.items():
+            for actor, run, ref in refs:
                 try:
-                    packed = ray.get(ref)
+                    arrays = ray.get(ref)
                 except ray.exceptions.RayTaskError as err:
                     raise err.as_instanceof_cause() from None
                 except ray.exceptions.RayError as err:
-                    log.warning("Ray world-model actor %d (rank %d) failed at reset (%s); its %d scenes are opened "
-                                "on another actor", actor, self.rank, _first_line(err), len(run))
+                    log.warning("Ray world-model actor %d (rank %d) failed at reset (%s); its %d scenes go to another "
+                                "actor", actor, self.rank, _first_line(err), len(run))
                     failed.append(run)
                     continue
-                part = unpack_sessions(packed, [scenes[b] for b in run])
-                part.state[ACTOR] = torch.full((len(part),), actor, dtype=torch.long)
-                parts.append(((torch.as_tensor(run)[:, None] * G + torch.arange(G)).flatten(), part))
+                for b, array in zip(run.tolist(), arrays, strict=True):
+                    observed[b] = _tensor(array)
+                    placement[b] = actor
             if not failed:
                 break
-            usable = self._usable()
-            todo = [np.concatenate(failed)]
+            todo = list(zip(self._usable(), [np.concatenate(failed)], strict=False))
         else:
-            raise RuntimeError(f"RayWorldModel: scenes {[scenes[int(b)].scene_id for run in todo for b in run]} "
-                               "could not be opened on any actor")
-        sessions = merge_sessions(parts, list(scenes), G, torch.arange(len(scenes)).repeat_interleave(G))
-        if self.drawer is not None:
-            sessions.state.update(self.drawer.init_state(sessions))
-        return sessions
+            raise RuntimeError(f"RayWorldModel: scenes {[scenes[int(b)].scene_id for _, run in todo for b in run]} "
+                               "could not be observed on any actor")
+        self._placement = placement
+        return [(scene, observed[b]) for b, scene in enumerate(scenes)]
 
-    def step(self, sessions: Sessions, actions: Tensor) -> StepResult:
-        """Advance every live session by one chunk on its actor; a lost actor fails its live sessions."""
+    # ------------------------------------------------------------------ hooks, served by the actors
+    def reset(self, scenes: list[Scene], start_frames: Tensor, group_size: int) -> Sessions:
+        """``SessionWorldModel.reset``, the scenes' logged frames observed on their actors (all at once)."""
+        self._batch = (list(scenes), torch.as_tensor(start_frames, dtype=torch.long).reshape(-1))
+        self._observed = []
+        try:
+            return super().reset(scenes, start_frames, group_size)
+        finally:
+            self._batch, self._observed = None, []
+
+    def observe(self, scene: Scene, frames: Tensor) -> Tensor:
+        if self._batch is None:
+            raise RuntimeError("RayWorldModel.observe is called by its reset only")
+        if not self._observed:  # the reset's first scene: observe them all (its arguments are checked by now)
+            self._observed = self._observe_all(*self._batch)
+        expected, observed = self._observed.pop(0)
+        if expected is not scene:
+            raise RuntimeError("RayWorldModel.observe: the reset asked for the scenes in another order")
+        return observed
+
+    def init_state(self, sessions: Sessions) -> dict[str, Tensor]:
+        """Where each session lives (``ACTOR``) and the wrapped model's state: drawn here (``driver_state``) or on
+        each session's actor."""
+        state = {ACTOR: self._placement[sessions.scene_index]}
+        if self.drawer is not None:
+            return {**self.drawer.init_state(sessions), **state}
         ray = import_ray()
-        S, chunk = len(sessions), self.chunk_frames
-        if actions.dim() != 3 or actions.shape[0] != S or actions.shape[-1] != 3 or actions.shape[1] < chunk:
-            raise ValueError(f"actions must have shape [S={S}, n >= chunk_frames={chunk}, 3], "
-                             f"got {tuple(actions.shape)}")
-        if ACTOR not in sessions.state:
-            raise ValueError("these sessions were not opened by a RayWorldModel (no state entry 'ray_actor')")
-        actions = actions.detach().cpu().double()
-        placed = sessions.state[ACTOR]
-        calls: dict[int, tuple[Tensor, Sessions, Tensor, Any]] = {}
-        for actor in torch.unique(placed).tolist():
-            rows = torch.nonzero(placed == actor).flatten()
-            part, scene_ids = session_rows(sessions, rows)
-            ref = None  # no call for an actor with no live session: it would not advance them
-            if actor not in self.retired and bool(part.is_live.any()):
-                packed = pack_sessions(part, [self._key(sessions.scenes[int(b)]) for b in scene_ids])
-                ref = self.actors[actor].step.remote(packed, _wire(actions[rows]))
-            calls[actor] = (rows, part, scene_ids, ref)
-        refs = [ref for *_, ref in calls.values() if ref is not None]
+        calls = []
+        for rows in self._rows_by_actor(replace(sessions, state=state), torch.arange(len(sessions))).values():
+            part, scene_ids = session_rows(sessions, rows, video=False)
+            keys = [self._key(sessions.scenes[int(b)]) for b in scene_ids]
+            calls.append((rows, self.actors[int(state[ACTOR][rows[0]])].init_state.remote(pack_sessions(part, keys))))
+        for rows, ref in calls:
+            for name, array in ray.get(ref).items():
+                value = _tensor(array)
+                if name not in state:
+                    state[name] = value.new_zeros(len(sessions), *value.shape[1:])
+                state[name][rows] = value
+        return state
+
+    def _generate_isolated(self, sessions: Sessions, index: Tensor, commanded: Tensor, frames: Tensor
+                           ) -> tuple[Tensor, list[tuple[int, str]]]:
+        """The frames of ``index``'s sessions, each actor generating its own under the wrapped model's failure
+        isolation, all at once; an actor lost (dead, restarted since the reset, past ``step_timeout_s``) fails
+        its sessions."""
+        ray = import_ray()
+        calls = {}
+        for actor, pos in self._rows_by_actor(sessions, index).items():
+            if actor in self.retired:
+                calls[actor] = (pos, None)
+                continue
+            part, scene_ids = session_rows(sessions, index[pos], video=False)
+            packed = pack_sessions(part, [self._key(sessions.scenes[int(b)]) for b in scene_ids])
+            calls[actor] = (pos, self.actors[actor].generate.remote(packed, _wire(commanded[pos]), _wire(frames[pos])))
+        refs = [ref for _, ref in calls.values() if ref is not None]
         ray.wait(refs, num_returns=len(refs), timeout=self.step_timeout_s)
-        frames = torch.zeros(S, chunk, *sessions.history.shape[2:])
-        executed = torch.full((S, chunk, 3), torch.nan, dtype=torch.float64)
-        is_valid = torch.zeros(S, dtype=torch.bool)
-        parts = []
-        for actor, (rows, part, scene_ids, ref) in calls.items():
-            problem = None
-            if ref is None and bool(part.is_live.any()):
-                problem = "its Ray actor is past its restarts"
-            elif ref is not None:
+        like = sessions.history
+        out = torch.zeros(len(index), self.chunk_frames, *like.shape[2:], device=like.device)
+        drawn = self.draw_mask.nonzero().flatten().to(like.device)
+        failures: list[tuple[int, str]] = []
+        for actor, (pos, ref) in calls.items():
+            problem = "its Ray actor is past its restarts" if ref is None else None
+            if ref is not None:
                 try:
-                    out = ray.get(ref, timeout=0)
+                    result = ray.get(ref, timeout=0)
                 except ray.exceptions.GetTimeoutError:
                     ray.kill(self.actors[actor], no_restart=False)
                     problem = f"its Ray actor did not answer within step_timeout_s={self.step_timeout_s:g} s (killed)"
@@ -448,36 +470,15 @@ class RayWorldModel(SessionWorldModel):
                     problem = f"its Ray actor was restarted after the reset ({err.cause})"
                 except ray.exceptions.RayError as err:
                     problem = f"its Ray actor died during the step ({_first_line(err)})"
-            if ref is not None and problem is None:
-                frames[rows] = _tensor(out["frames"], frames.device)
-                executed[rows] = _tensor(out["executed"], executed.device)
-                is_valid[rows] = _tensor(out["is_valid"], is_valid.device)
-                stepped = unpack_sessions(out["sessions"], part.scenes)
+            rows = index[pos]
+            if problem is None:
+                out[pos[:, None], drawn[None, :]] = _tensor(result["frames"], like.device)
+                failures += [(int(rows[j]), reason) for j, reason in result["failures"]]
             else:
-                stepped = self._lost(part, problem, actor)
-            stepped.scene_index = scene_ids[stepped.scene_index]
-            parts.append((rows, stepped))
-        return StepResult(frames=frames, executed=executed, is_valid=is_valid,
-                          sessions=merge_sessions(parts, sessions.scenes, sessions.group_size,
-                                                  sessions.scene_index))
-
-    def _lost(self, part: Sessions, problem: str | None, actor: int) -> Sessions:
-        """``part`` after a step its actor did not serve: as ``SessionWorldModel.step`` leaves sessions that do
-        not advance (the executed chunk NaN, the front video's chunk zeros); with a ``problem``, its live sessions
-        failed for it (an actor with no live session is not called: ``problem`` None)."""
-        live = part.is_live
-        reasons = [problem if bool(is_live) else reason for is_live, reason in zip(live, part.failure_reason,
-                                                                                    strict=True)]
-        if problem is not None:
-            log.warning("Ray world-model actor %d (rank %d): %s; %d live sessions of scenes %s failed", actor,
-                        self.rank, problem, int(live.sum()), sorted({s.scene_id for s in part.scenes}))
-        n, chunk = len(part), self.chunk_frames
-        video = part.front_video
-        if self.observed_history is None:
-            video = torch.cat([video, video.new_zeros(n, chunk, *video.shape[2:])], dim=1)
-        nan = torch.full((n, chunk, 3), torch.nan, dtype=part.executed.dtype)
-        return replace(part, executed=torch.cat([part.executed, nan], dim=1), front_video=video,
-                       is_session_failed=part.is_session_failed | live, failure_reason=reasons)
+                log.warning("Ray world-model actor %d (rank %d): %s; %d live sessions of scenes %s failed", actor,
+                            self.rank, problem, len(rows), sorted({sessions.scene_id[int(s)] for s in rows}))
+                failures += [(int(s), problem) for s in rows]
+        return out, failures
 
 
 def _class(class_path: str) -> type:

@@ -439,6 +439,12 @@ class SessionWorldModel:
         raise NotImplementedError
 
     # ------------------------------------------------------------------ protocol
+    def observed_log_frames(self, start_frame: int) -> Tensor:
+        """``[T]`` long, the scene frames ``reset`` observes for a rollout from ``start_frame``: the last
+        ``context_frames`` (clamped at 0), only those in ``context_mask``."""
+        ctx = torch.as_tensor(np.clip(np.arange(start_frame - self.context_frames + 1, start_frame + 1), 0, None))
+        return ctx if self.observed_history is None else ctx[self.context_mask]
+
     def reset(self, scenes: list[Scene], start_frames: Tensor, group_size: int) -> Sessions:
         """Open ``group_size`` sessions per scene from the scene's logged state at ``start_frames [B]``."""
         start_frames = torch.as_tensor(start_frames, dtype=torch.long).reshape(-1)
@@ -457,11 +463,10 @@ class SessionWorldModel:
         history, recent, speed, accel = [], [], [], []
         for scene, t in zip(scenes, start_frames.tolist(), strict=True):
             xyyaw = scene.ego_xyyaw()
-            ctx = torch.as_tensor(np.clip(np.arange(t - self.context_frames + 1, t + 1), 0, None))
             if self.observed_history is None:
-                history.append(self.observe(scene, ctx))
+                history.append(self.observe(scene, self.observed_log_frames(t)))
             else:  # only the frames observations read; the others stay zero (HISTORY_DRAWN)
-                seen = self.observe(scene, ctx[self.context_mask])
+                seen = self.observe(scene, self.observed_log_frames(t))
                 history.append(seen.new_zeros(self.context_frames, *seen.shape[1:]))
                 history[-1][self.context_mask.to(seen.device)] = seen
             recent.append(torch.as_tensor(xyyaw[np.clip([t - 2, t - 1, t], 0, None)]))
