@@ -75,6 +75,8 @@ def main() -> None:
     parser.add_argument("--chunk", type=int, default=12, help="frames per chunk")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--actors", type=int, nargs="+", default=[1, 2, 4, 8])
+    parser.add_argument("--observed-history", action="store_true",
+                        help="the stand-ins draw only the planner's frames (3 of 12, configs/grpo.yaml's setting)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     start_local_ray(num_cpus=max(args.actors) + 2)
@@ -86,11 +88,13 @@ def main() -> None:
     actions = [torch.stack([expert_actions(scenes[int(b)], 24 + k * chunk, chunk) for b in scene_of])
                for k in range(args.steps)]  # (S, chunk, 3) per step
     work = S * args.steps  # session-chunks per rollout
-    print(f"{args.scenes} scenes x {G} sessions = {S} sessions, {args.steps} steps x {chunk} frames, 64x128 frames; "
-          f"wall clock, best of {args.repeats}")
+    print(f"{args.scenes} scenes x {G} sessions = {S} sessions, {args.steps} steps x {chunk} frames, 64x128 frames "
+          f"({'the planner' + chr(39) + 's 3 of 12 drawn' if args.observed_history else 'all drawn'}); wall clock, best "
+          f"of {args.repeats}")
 
     # 1. scaling with the fixed-latency stand-in
-    stand_in = dict(latency_s=args.latency, chunk_frames=chunk)
+    drawn = dict(observed_history=[3, 4]) if args.observed_history else {}
+    stand_in = dict(latency_s=args.latency, chunk_frames=chunk, **drawn)
     base = rollout_seconds(FixedLatencyWorldModel(**stand_in), scenes, starts, G, actions, args.repeats)
     print(f"\n1. stand-in, {args.latency * 1e3:.0f} ms per scene and chunk")
     print(f"   in-process      {base:7.3f} s  {work / base:7.1f} session-chunks/s  1.00x")
@@ -102,7 +106,7 @@ def main() -> None:
         pool.shutdown()
 
     # 2. dispatch overhead, zero-cost stand-in
-    zero = dict(latency_s=0.0, chunk_frames=chunk)
+    zero = dict(latency_s=0.0, chunk_frames=chunk, **drawn)
     local = step_seconds(FixedLatencyWorldModel(**zero), scenes, starts, G, actions[0], args.repeats * 3)
     pool = RayWorldModel(STAND_IN, zero, num_actors=1, num_cpus=0.5)
     remote = step_seconds(pool, scenes, starts, G, actions[0], args.repeats * 3)

@@ -111,19 +111,23 @@ def unpack_sessions(packed: dict[str, Any], scenes: list[Scene], device: torch.d
                     state={name: _tensor(value, device) for name, value in packed["state"].items()}, **values)
 
 
-def session_rows(sessions: Sessions, rows: Tensor, video: bool = True) -> tuple[Sessions, Tensor]:
+def session_rows(sessions: Sessions, rows: Tensor, video: bool = True, history: bool = True
+                 ) -> tuple[Sessions, Tensor]:
     """The sessions ``rows [n]`` as their own ``Sessions`` over only their scenes, and those scenes' indices
-    ``[b]`` into ``sessions.scenes`` (the part's ``scene_index`` indexes them); ``video=False`` leaves the front
-    video out (``[n, 0, 3, H, W]``)."""
-    scene_ids = torch.unique(sessions.scene_index[rows])  # sorted
-    local = torch.searchsorted(scene_ids, sessions.scene_index[rows])
-    values = {f.name: getattr(sessions, f.name)[rows] for f in fields(Sessions)
-              if f.name not in (*_NOT_TENSORS, "scene_index", "front_video")}
-    front = sessions.front_video[rows] if video else sessions.front_video[rows, :0]
+    ``[b]`` into ``sessions.scenes`` (the part's ``scene_index`` indexes them). ``video=False`` leaves the front
+    video out (``[n, 0, 3, H, W]``), ``history=False`` the history (``[n, 0, C, 3, H, W]``). Consecutive rows
+    (a run of scenes) are views, not copies."""
+    run = len(rows) > 0 and bool((rows == rows[0] + torch.arange(len(rows), device=rows.device)).all())
+    pick = slice(int(rows[0]), int(rows[0]) + len(rows)) if run else rows
+    scene_ids = torch.unique(sessions.scene_index[pick])  # sorted
+    local = torch.searchsorted(scene_ids, sessions.scene_index[pick])
+    values = {f.name: getattr(sessions, f.name)[pick] for f in fields(Sessions)
+              if f.name not in (*_NOT_TENSORS, "scene_index", "front_video", "history")}
     part = Sessions(scenes=[sessions.scenes[int(b)] for b in scene_ids], group_size=sessions.group_size,
                     scene_index=local, failure_reason=[sessions.failure_reason[int(r)] for r in rows],
-                    state={name: value[rows] for name, value in sessions.state.items()}, front_video=front,
-                    **values)
+                    state={name: value[pick] for name, value in sessions.state.items()},
+                    front_video=sessions.front_video[pick] if video else sessions.front_video[pick, :0],
+                    history=sessions.history[pick] if history else sessions.history[pick, :0], **values)
     return part, scene_ids
 
 
@@ -160,7 +164,8 @@ class WorldModelServer:
         model = self.model
         return dict(frame_rate=model.frame_rate, chunk_frames=model.chunk_frames, cameras=list(model.cameras),
                     context_frames=model.context_frames, observed_history=model.observed_history,
-                    camera=getattr(model, "camera", None), rank=self.rank, index=self.index, pid=os.getpid())
+                    camera=getattr(model, "camera", None), reads_history=model.reads_history, rank=self.rank,
+                    index=self.index, pid=os.getpid())
 
     def _scenes(self, keys: Sequence[int]) -> list[Scene]:
         missing = sorted({key for key in keys if key not in self.scenes})
@@ -205,8 +210,8 @@ class RayWorldModel(SessionWorldModel):
     actors. ``reset`` places the B scenes in contiguous runs across the actors that are up (``place_scenes``), each
     scene's G sessions on one actor, which observes its logged frames (``Sessions.state[ACTOR]``; ``fork_sessions``
     copies it, so a scene's forks are generated where it lives). ``step`` sends every actor the live sessions of
-    its scenes (without the front video) and their commanded chunks at once, and gathers the drawn frames in
-    session order. Frames and history move as numpy arrays through Ray's object store (no pickled copy). Each DDP
+    its scenes (without the front video, and without the history if the model does not read it:
+    ``reads_history``) and their commanded chunks at once, and gathers the drawn frames in session order. Frames and history move as numpy arrays through Ray's object store (no pickled copy). Each DDP
     rank builds its own pool: its actors are owned by the rank's process and end with it (docs/world_model.md,
     "Scaling out").
 
@@ -282,6 +287,7 @@ class RayWorldModel(SessionWorldModel):
                          first["observed_history"])
         if first["camera"] is not None:
             self.camera = first["camera"]
+        self.reads_history = first["reads_history"]
         #: the process id of each actor when it was last seen (a restart changes it)
         self.actor_pids = [d["pid"] for d in described]
         if driver_state is None:
@@ -447,14 +453,14 @@ class RayWorldModel(SessionWorldModel):
             if actor in self.retired:
                 calls[actor] = (pos, None)
                 continue
-            part, scene_ids = session_rows(sessions, index[pos], video=False)
+            part, scene_ids = session_rows(sessions, index[pos], video=False, history=self.reads_history)
             packed = pack_sessions(part, [self._key(sessions.scenes[int(b)]) for b in scene_ids])
             calls[actor] = (pos, self.actors[actor].generate.remote(packed, _wire(commanded[pos]), _wire(frames[pos])))
         refs = [ref for _, ref in calls.values() if ref is not None]
         ray.wait(refs, num_returns=len(refs), timeout=self.step_timeout_s)
         like = sessions.history
         out = torch.zeros(len(index), self.chunk_frames, *like.shape[2:], device=like.device)
-        drawn = self.draw_mask.nonzero().flatten().to(like.device)
+        every = bool(self.draw_mask.all())
         failures: list[tuple[int, str]] = []
         for actor, (pos, ref) in calls.items():
             problem = "its Ray actor is past its restarts" if ref is None else None
@@ -472,7 +478,11 @@ class RayWorldModel(SessionWorldModel):
                     problem = f"its Ray actor died during the step ({_first_line(err)})"
             rows = index[pos]
             if problem is None:
-                out[pos[:, None], drawn[None, :]] = _tensor(result["frames"], like.device)
+                got = _tensor(result["frames"], like.device)
+                if not every:  # the undrawn frames stay zero
+                    got = got.new_zeros(len(pos), *out.shape[1:]).index_copy_(1, self.draw_mask.nonzero().flatten()
+                                                                              .to(got.device), got)
+                out.index_copy_(0, pos.to(out.device), got)
                 failures += [(int(rows[j]), reason) for j, reason in result["failures"]]
             else:
                 log.warning("Ray world-model actor %d (rank %d): %s; %d live sessions of scenes %s failed", actor,
@@ -503,6 +513,8 @@ class FixedLatencyWorldModel(SessionWorldModel):
         height, width: frame size (pixels); fill: the frames' value in [0, 1].
         chunk_frames, context_frames, observed_history: see ``SessionWorldModel``.
     """
+
+    reads_history = False
 
     def __init__(self, latency_s: float = 0.1, height: int = 64, width: int = 128, fill: float = 0.5,
                  chunk_frames: int = 12, context_frames: int = 9, observed_history: tuple[int, int] | None = None):

@@ -387,6 +387,10 @@ class SessionWorldModel:
             ``front_video`` stays empty ``[S, 0, 3, H, W]``.
     """
 
+    #: ``generate`` reads ``Sessions.history`` (a video model conditions on it); a model that does not says so, and
+    #: ``roxdrive.ray_world_model.RayWorldModel`` then sends its actors the sessions without their history.
+    reads_history = True
+
     def __init__(self, frame_rate: float = 12.0, chunk_frames: int = 12, cameras: Sequence[str] = ("front",),
                  context_frames: int = 9, observed_history: tuple[int, int] | None = None):
         problems = []
@@ -642,6 +646,8 @@ class EmbeddedWorldModel(SessionWorldModel):
         device: where the renderers, the sessions and every tensor of ``reset`` / ``step`` live (default "cpu";
             "cuda" renders on the GPU). Actions are moved there; nothing is copied back.
     """
+
+    reads_history = False  # it renders the scene at the shown poses
 
     def __init__(self, camera: CameraConfig | None = None, chunk_frames: int = 12, unfaithful_prob: float = 0.0,
                  error_kinds: Sequence[str] = ERROR_KINDS, heading_drift_deg_per_s: tuple[float, float] = (8.0, 15.0),
