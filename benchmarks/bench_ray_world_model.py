@@ -111,7 +111,7 @@ def main() -> None:
     pool = RayWorldModel(STAND_IN, zero, num_actors=1, num_cpus=0.5)
     remote = step_seconds(pool, scenes, starts, G, actions[0], args.repeats * 3)
     sessions = pool.reset(scenes, starts, G)  # one step's call, by hand: what moves, and how
-    part, _ = session_rows(sessions, torch.arange(S), video=False)
+    part, _ = session_rows(sessions, torch.arange(S), video=False, history=pool.reads_history)
     packed = pack_sessions(part, [pool._key(scene) for scene in scenes])
     commanded = ego_to_global_xyyaw(actions[0], sessions.ego_xyyaw)
     frame_of = sessions.frame[:, None] + 1 + torch.arange(chunk)
@@ -122,7 +122,7 @@ def main() -> None:
     moved = sum(a.nbytes for a in arrays) + frames.nbytes
     print(f"\n2. dispatch overhead, zero-cost stand-in, 1 actor: a step of {S} sessions {local * 1e3:.1f} ms in-process, "
           f"{remote * 1e3:.1f} ms on the pool: {(remote - local) / S * 1e3:.2f} ms per session-chunk (target <= 2 ms); "
-          f"{moved / 2**20:.1f} MiB moved per step (sessions without their video, commanded chunks, frames); returned frames {frames.shape} {frames.dtype} read-only in the "
+          f"{moved / 2**20:.1f} MiB moved per step (sessions without their video{'' if pool.reads_history else ' or history'}, commanded chunks, frames); returned frames {frames.shape} {frames.dtype} read-only in the "
           f"object store (no pickled copy): {in_store}; as a tensor without a copy: "
           f"{_tensor(frames, torch.device('cpu')).data_ptr() == frames.ctypes.data}")
     pool.shutdown()

@@ -459,8 +459,8 @@ class RayWorldModel(SessionWorldModel):
         refs = [ref for _, ref in calls.values() if ref is not None]
         ray.wait(refs, num_returns=len(refs), timeout=self.step_timeout_s)
         like = sessions.history
-        out = torch.zeros(len(index), self.chunk_frames, *like.shape[2:], device=like.device)
-        every = bool(self.draw_mask.all())
+        out = torch.empty(len(index), self.chunk_frames, *like.shape[2:], device=like.device)  # undrawn: unset
+        drawn = self._drawn_frames
         failures: list[tuple[int, str]] = []
         for actor, (pos, ref) in calls.items():
             problem = "its Ray actor is past its restarts" if ref is None else None
@@ -477,16 +477,16 @@ class RayWorldModel(SessionWorldModel):
                 except ray.exceptions.RayError as err:
                     problem = f"its Ray actor died during the step ({_first_line(err)})"
             rows = index[pos]
+            pos = pos.to(out.device)
             if problem is None:
-                got = _tensor(result["frames"], like.device)
-                if not every:  # the undrawn frames stay zero
-                    got = got.new_zeros(len(pos), *out.shape[1:]).index_copy_(1, self.draw_mask.nonzero().flatten()
-                                                                              .to(got.device), got)
-                out.index_copy_(0, pos.to(out.device), got)
+                got = _tensor(result["frames"], like.device)  # [n, drawn, C, 3, H, W]: one copy, of drawn frames
+                for j, p in enumerate(drawn):
+                    out[:, p].index_copy_(0, pos, got[:, j])
                 failures += [(int(rows[j]), reason) for j, reason in result["failures"]]
             else:
                 log.warning("Ray world-model actor %d (rank %d): %s; %d live sessions of scenes %s failed", actor,
                             self.rank, problem, len(rows), sorted({sessions.scene_id[int(s)] for s in rows}))
+                out.index_fill_(0, pos, 0.0)  # as SessionWorldModel leaves a failed session's frames
                 failures += [(int(s), problem) for s in rows]
         return out, failures
 
@@ -530,4 +530,6 @@ class FixedLatencyWorldModel(SessionWorldModel):
     def generate(self, sessions: Sessions, index: Tensor, commanded: Tensor, frames: Tensor) -> Tensor:
         if self.latency_s:
             time.sleep(self.latency_s * len(torch.unique(sessions.scene_index[index])))
-        return torch.full((len(index), self.chunk_frames, 1, 3, self.height, self.width), self.fill)
+        out = torch.empty(len(index), self.chunk_frames, 1, 3, self.height, self.width)
+        out[:, self.draw_mask] = self.fill  # the frames it must draw (all of them without observed_history)
+        return out
