@@ -177,8 +177,8 @@ class WorldModelServer:
         return [self.scenes[key] for key in keys]
 
     def observe(self, scenes: dict[int, Scene], keys: list[int], frames: list[np.ndarray]) -> list[np.ndarray]:
-        """The observed log frames of each scene of ``keys`` at its ``frames``; ``scenes`` are kept (a scene
-        already held keeps its object, and so its cached renderer)."""
+        """The observed log frames of each scene of ``keys`` at its ``frames``; ``scenes``, the ones it was not sent
+        before, are kept (a scene already held keeps its object, and so its cached renderer)."""
         for key, scene in scenes.items():
             self.scenes.setdefault(key, scene)
         chosen = self._scenes(keys)
@@ -294,6 +294,7 @@ class RayWorldModel(SessionWorldModel):
             driver_state = issubclass(_class(class_path), EmbeddedWorldModel)
         self.drawer = build_world_model(class_path, self.init_args) if driver_state else None
         self._scene_keys: OrderedDict[int, tuple[int, Scene]] = OrderedDict()  # id(scene) -> (key, scene)
+        self._held: list[set[int]] = [set() for _ in self.actors]  # the scene keys each actor was sent
         self._next_key = 0
         self._scene_cache = scene_cache
         self._batch: tuple[list[Scene], Tensor] | None = None  # the reset in progress: its scenes and starts
@@ -367,7 +368,8 @@ class RayWorldModel(SessionWorldModel):
 
     def _observe_all(self, scenes: list[Scene], start_frames: Tensor) -> list[tuple[Scene, Tensor]]:
         """The observed log frames of every scene of a reset, each run of scenes on its actor, all at once; sets
-        ``_placement``. An actor that fails has its scenes observed on another."""
+        ``_placement``. A scene goes to an actor only once (``_held``); an actor that fails has its scenes
+        observed on another, one restarted since it was sent them gets them again."""
         ray = import_ray()
         keys = [self._key(scene) for scene in scenes]
         frames = [self.observed_log_frames(int(t)).numpy() for t in start_frames]
@@ -375,27 +377,37 @@ class RayWorldModel(SessionWorldModel):
         todo = list(zip(usable, place_scenes(len(scenes), len(usable)), strict=False))
         observed: dict[int, Tensor] = {}
         placement = torch.zeros(len(scenes), dtype=torch.long)
-        for _attempt in range(2):
-            refs = [(actor, run, self.actors[actor].observe.remote({keys[b]: scenes[b] for b in run},
-                                                                   [keys[b] for b in run], [frames[b] for b in run]))
-                    for actor, run in todo]
-            failed = []
+        for _attempt in range(3):
+            refs = []
+            for actor, run in todo:
+                new = {keys[b]: scenes[b] for b in run if keys[b] not in self._held[actor]}
+                refs.append((actor, run, self.actors[actor].observe.remote(new, [keys[b] for b in run],
+                                                                           [frames[b] for b in run])))
+            again, failed = [], []
             for actor, run, ref in refs:
                 try:
                     arrays = ray.get(ref)
                 except ray.exceptions.RayTaskError as err:
-                    raise err.as_instanceof_cause() from None
+                    if not isinstance(err.cause, SessionsLost):
+                        raise err.as_instanceof_cause() from None
+                    self._held[actor].clear()  # restarted since: send it the scenes again
+                    again.append((actor, run))
+                    continue
                 except ray.exceptions.RayError as err:
                     log.warning("Ray world-model actor %d (rank %d) failed at reset (%s); its %d scenes go to another "
                                 "actor", actor, self.rank, _first_line(err), len(run))
+                    self._held[actor].clear()
                     failed.append(run)
                     continue
+                if len(self._held[actor]) > 2 * self._scene_cache:  # keys of scenes it has let go of
+                    self._held[actor].clear()
+                self._held[actor].update(keys[b] for b in run)
                 for b, array in zip(run.tolist(), arrays, strict=True):
                     observed[b] = _tensor(array)
                     placement[b] = actor
-            if not failed:
+            if not again and not failed:
                 break
-            todo = list(zip(self._usable(), [np.concatenate(failed)], strict=False))
+            todo = again + (list(zip(self._usable(), [np.concatenate(failed)], strict=False)) if failed else [])
         else:
             raise RuntimeError(f"RayWorldModel: scenes {[scenes[int(b)].scene_id for _, run in todo for b in run]} "
                                "could not be observed on any actor")
