@@ -4,14 +4,14 @@
    one scene's session group per forward pass) in-process and on pools of 1, 2, 4 and 8 actors, each rollout of
    ``--scenes`` x ``--group`` sessions and ``--steps`` chunks; throughput in session-chunks/s and as a ratio to
    in-process (target: >= 0.8 N at N = 2, 4, 8).
-2. Dispatch overhead: the same stand-in at zero latency, 64 x 128 frames, on 1 actor against in-process: the extra
+2. Dispatch overhead: the same stand-in at zero latency (64 x 128 frames) on 1 actor against in-process: the extra
    wall time of a step per session-chunk (target: <= 2 ms), and whether the frames a step returns lie in Ray's
    object store (a read-only numpy array there: no pickled copy).
 3. The embedded world model (synthetic scenes, the expert's actions) in-process and on 1 and 2 actors.
 
 Wall clock, best of ``--repeats`` rollouts after a warm-up; starts a local Ray (127.0.0.1, no dashboard).
 Usage: ``python benchmarks/bench_ray_world_model.py [--latency 0.1] [--scenes 8] [--group 4] [--steps 3]
-[--repeats 3] [--actors 1 2 4 8]``
+[--repeats 3] [--actors 1 2 4 8] [--height 64] [--width 128] [--observed-history]``
 """
 
 from __future__ import annotations
@@ -75,6 +75,8 @@ def main() -> None:
     parser.add_argument("--chunk", type=int, default=12, help="frames per chunk")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--actors", type=int, nargs="+", default=[1, 2, 4, 8])
+    parser.add_argument("--height", type=int, default=64, help="frame height (pixels)")
+    parser.add_argument("--width", type=int, default=128, help="frame width (pixels)")
     parser.add_argument("--observed-history", action="store_true",
                         help="the stand-ins draw only the planner's frames (3 of 12, configs/grpo.yaml's setting)")
     args = parser.parse_args()
@@ -88,13 +90,14 @@ def main() -> None:
     actions = [torch.stack([expert_actions(scenes[int(b)], 24 + k * chunk, chunk) for b in scene_of])
                for k in range(args.steps)]  # (S, chunk, 3) per step
     work = S * args.steps  # session-chunks per rollout
-    print(f"{args.scenes} scenes x {G} sessions = {S} sessions, {args.steps} steps x {chunk} frames, 64x128 frames "
+    print(f"{args.scenes} scenes x {G} sessions = {S} sessions, {args.steps} steps x {chunk} frames, {args.height}x{args.width} frames "
           f"({'the planner' + chr(39) + 's 3 of 12 drawn' if args.observed_history else 'all drawn'}); wall clock, best "
           f"of {args.repeats}")
 
     # 1. scaling with the fixed-latency stand-in
     drawn = dict(observed_history=[3, 4]) if args.observed_history else {}
-    stand_in = dict(latency_s=args.latency, chunk_frames=chunk, **drawn)
+    size = dict(height=args.height, width=args.width)
+    stand_in = dict(latency_s=args.latency, chunk_frames=chunk, **size, **drawn)
     base = rollout_seconds(FixedLatencyWorldModel(**stand_in), scenes, starts, G, actions, args.repeats)
     print(f"\n1. stand-in, {args.latency * 1e3:.0f} ms per scene and chunk")
     print(f"   in-process      {base:7.3f} s  {work / base:7.1f} session-chunks/s  1.00x")
@@ -106,7 +109,7 @@ def main() -> None:
         pool.shutdown()
 
     # 2. dispatch overhead, zero-cost stand-in
-    zero = dict(latency_s=0.0, chunk_frames=chunk, **drawn)
+    zero = dict(latency_s=0.0, chunk_frames=chunk, **size, **drawn)
     local = step_seconds(FixedLatencyWorldModel(**zero), scenes, starts, G, actions[0], args.repeats * 3)
     pool = RayWorldModel(STAND_IN, zero, num_actors=1, num_cpus=0.5)
     remote = step_seconds(pool, scenes, starts, G, actions[0], args.repeats * 3)
@@ -128,8 +131,9 @@ def main() -> None:
     pool.shutdown()
 
     # 3. the embedded world model
-    embedded = dict(camera=dataclasses.asdict(CameraConfig()), chunk_frames=chunk, renderer_cache=args.scenes)
-    base = rollout_seconds(EmbeddedWorldModel(CameraConfig(), chunk_frames=chunk, renderer_cache=args.scenes),
+    camera = CameraConfig(height=args.height, width=args.width)
+    embedded = dict(camera=dataclasses.asdict(camera), chunk_frames=chunk, renderer_cache=args.scenes)
+    base = rollout_seconds(EmbeddedWorldModel(camera, chunk_frames=chunk, renderer_cache=args.scenes),
                            scenes, starts, G, actions, args.repeats)
     print("\n3. embedded world model, 1 torch thread per process (renderers cached after the warm-up)")
     print(f"   in-process      {base:7.3f} s  {work / base:7.1f} session-chunks/s  1.00x")

@@ -281,6 +281,7 @@ class RayWorldModel(SessionWorldModel):
                        .remote(class_path, self.init_args, self.rank, i, max(1, round(num_cpus)), scene_cache)
                        for i in range(num_actors)]
         self.retired: set[int] = set()  # actors past their restarts
+        self._lost_actor = True  # an actor may be restarting: the next reset asks every actor first
         described = ray.get([actor.describe.remote() for actor in self.actors])
         first = described[0]
         super().__init__(first["frame_rate"], first["chunk_frames"], first["cameras"], first["context_frames"],
@@ -368,12 +369,14 @@ class RayWorldModel(SessionWorldModel):
 
     def _observe_all(self, scenes: list[Scene], start_frames: Tensor) -> list[tuple[Scene, Tensor]]:
         """The observed log frames of every scene of a reset, each run of scenes on its actor, all at once; sets
-        ``_placement``. A scene goes to an actor only once (``_held``); an actor that fails has its scenes
-        observed on another, one restarted since it was sent them gets them again."""
+        ``_placement``. After an actor was lost, every actor is asked first (``_usable``: a restarting one is
+        waited for). A scene goes to an actor only once (``_held``); an actor that fails has its scenes observed on
+        another, one restarted since it was sent them gets them again."""
         ray = import_ray()
         keys = [self._key(scene) for scene in scenes]
         frames = [self.observed_log_frames(int(t)).numpy() for t in start_frames]
-        usable = self._usable()
+        usable = self._usable() if self._lost_actor else [i for i in range(len(self.actors)) if i not in self.retired]
+        self._lost_actor = False
         todo = list(zip(usable, place_scenes(len(scenes), len(usable)), strict=False))
         observed: dict[int, Tensor] = {}
         placement = torch.zeros(len(scenes), dtype=torch.long)
@@ -397,6 +400,7 @@ class RayWorldModel(SessionWorldModel):
                     log.warning("Ray world-model actor %d (rank %d) failed at reset (%s); its %d scenes go to another "
                                 "actor", actor, self.rank, _first_line(err), len(run))
                     self._held[actor].clear()
+                    self._lost_actor = True
                     failed.append(run)
                     continue
                 if len(self._held[actor]) > 2 * self._scene_cache:  # keys of scenes it has let go of
@@ -496,6 +500,7 @@ class RayWorldModel(SessionWorldModel):
                     out[:, p].index_copy_(0, pos, got[:, j])
                 failures += [(int(rows[j]), reason) for j, reason in result["failures"]]
             else:
+                self._lost_actor = True
                 log.warning("Ray world-model actor %d (rank %d): %s; %d live sessions of scenes %s failed", actor,
                             self.rank, problem, len(rows), sorted({sessions.scene_id[int(s)] for s in rows}))
                 out.index_fill_(0, pos, 0.0)  # as SessionWorldModel leaves a failed session's frames
