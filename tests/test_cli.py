@@ -74,7 +74,7 @@ def stage_fixtures(root: Path) -> dict[str, str]:
 
 
 @pytest.mark.parametrize("config", STAGE_CONFIGS, ids=lambda p: str(p.relative_to(REPO / "configs")))
-def test_every_stage_config_builds_model_data_and_trainer(config, tmp_path, monkeypatch):
+def test_every_stage_config_builds_model_data_and_trainer(config, tmp_path, monkeypatch, request):
     """Every stage config is instantiated as ``train.py`` would (no fit), so its construction-time checks run.
     Run outputs the config reads (planner checkpoints, vocabularies) point at tiny fixtures, a VLA planner's
     downloaded model directory at a tiny random-weight model of its family (tests/vla_models.py), and the trainer
@@ -98,6 +98,9 @@ def test_every_stage_config_builds_model_data_and_trainer(config, tmp_path, monk
 
         overrides += ["--model.init_args.planner.init_args.model_name_or_path",
                       str(build("qwen3_vl", tmp_path / "vla_model"))]
+    if "roxdrive.ray_world_model.RayWorldModel" in text:  # the session's local Ray, small actors
+        request.getfixturevalue("ray_session")
+        overrides += ["--model.init_args.world_model.init_args.num_cpus", "0.1"]
     for key in ("planner_checkpoint", "planner"):
         if isinstance(model.get(key), str):  # a checkpoint path (the pretrain stage's planner is a class)
             overrides += [f"--model.init_args.{key}", fixtures["planner"]]
@@ -106,3 +109,6 @@ def test_every_stage_config_builds_model_data_and_trainer(config, tmp_path, monk
     cli = train.main(["--config", str(config), *overrides], run=False)
     assert isinstance(cli.model, LightningModule) and isinstance(cli.datamodule, LightningDataModule)
     assert any(type(c).__name__ == "StageTimer" for c in cli.trainer.callbacks)
+    shutdown = getattr(getattr(cli.model, "world_model", None), "shutdown", None)
+    if shutdown is not None:  # a RayWorldModel's actors
+        shutdown()

@@ -1,34 +1,33 @@
 """World-model sessions served by a Ray actor pool (``roxdrive.ray_world_model``): the protocol suite run against
 the embedded world model and against ``RayWorldModel`` alike, the pool's results against the in-process model's,
 actor faults, and the DDP layout. The Ray tests use one local Ray instance (bound to 127.0.0.1, no dashboard, no
-usage statistics) for the whole test session; they skip only where ray is not installed."""
+usage statistics) for the whole test session (``ray_session`` in conftest.py); they skip only where ray is not
+installed."""
 
 import logging
 import math
-import os
 import sys
 from dataclasses import asdict, fields
 from pathlib import Path
 
 import lightning.pytorch as pl
-import psutil
 import pytest
 import torch
 from closed_loop_scenes import SPEED, TINY_CAMERA, straight_scene
 from grpo_world import STEPS, datamodule, make_world
 from lightning.pytorch.callbacks import Callback
+from ray_models import FailOnMarker
 from torch import nn
 
 from callbacks import AVFEFilter
 from roxdrive.evaluation import ClosedLoopEvaluator
 from roxdrive.geometry import ego_to_global_xyyaw
 from roxdrive.planner import PlannerOutput
-from roxdrive.ray_world_model import ACTOR, RayWorldModel, import_ray, place_scenes, start_local_ray
+from roxdrive.ray_world_model import ACTOR, RayWorldModel, import_ray, place_scenes
 from roxdrive.rollout import RolloutRecord, fork_sessions, rollout
 from roxdrive.stages.grpo import GRPOModule
 from roxdrive.world_model import VIDEO_CLAIMED, EmbeddedWorldModel, Sessions, WorldModel
 
-TESTS = Path(__file__).resolve().parent
 CHUNK = 6
 EMBEDDED = dict(chunk_frames=CHUNK, unfaithful_prob=0.5, seed=0)  # the GRPO regression run's world model
 #: state entries that say where a session lives, not what it is (the pool's actor, the video buffer's address)
@@ -43,30 +42,7 @@ def pool_args(**kwargs) -> dict:
     return {**EMBEDDED, "camera": asdict(TINY_CAMERA), **kwargs}
 
 
-# ---------------------------------------------------------------------------------------- local Ray
-@pytest.fixture(scope="session")
-def ray_session():
-    """One local Ray for the test session, 2 CPUs, the pool's actors able to import tests/ (ray_models); shut down
-    at the end, and no Ray process may be left."""
-    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
-    os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")  # 127.0.0.1 stays the node's address
-    ray = pytest.importorskip("ray")
-    path = os.environ.get("PYTHONPATH")
-    os.environ["PYTHONPATH"] = os.pathsep.join([str(TESTS), *filter(None, [path])])
-    start_local_ray(num_cpus=2, object_store_memory=200 * 1024**2)
-    assert [node["NodeManagerAddress"] for node in ray.nodes()] == ["127.0.0.1"]
-    yield ray
-    started = psutil.Process().children(recursive=True)
-    ray.shutdown()
-    if path is None:
-        del os.environ["PYTHONPATH"]
-    else:
-        os.environ["PYTHONPATH"] = path
-    _, alive = psutil.wait_procs(started, timeout=30)
-    left = [p for p in alive if p.is_running() and p.status() != psutil.STATUS_ZOMBIE]
-    assert not left, f"Ray processes left after shutdown: {[(p.pid, p.name()) for p in left]}"
-
-
+# ---------------------------------------------------------------------------------------- pools
 @pytest.fixture(scope="session")
 def pool(ray_session):
     """A 2-actor pool of the embedded world model."""
@@ -307,6 +283,20 @@ def test_grpo_three_updates_on_two_actors_match_in_process(tmp_path, pool):
     pooled = grpo_run(tmp_path / "pool", pool, there)
     assert len(here.updates) == 3 and here.updates == there.updates
     assert torch.equal(weights, pooled)
+
+
+def test_state_a_model_writes_in_generate_reaches_the_sessions(fault_pool, scenes):
+    """``FailOnMarker`` writes ``state["generated"]`` in ``generate`` (in place, as the docs' adapters do): the
+    pool's sessions carry it as the in-process ones do."""
+    local = FailOnMarker(marker="/nonexistent", camera=TINY_CAMERA, chunk_frames=CHUNK)
+    outcomes = []
+    for wm in (local, fault_pool):
+        s = wm.reset(scenes, torch.tensor([10, 12, 14]), group_size=2)
+        s.is_active[1] = False  # not live: not generated
+        for _ in range(2):
+            s = wm.step(s, curve(6)).sessions
+        outcomes.append(s.state["generated"].tolist())
+    assert outcomes[0] == outcomes[1] == [2, 0, 2, 2, 2, 2]
 
 
 # ---------------------------------------------------------------------------------------- faults

@@ -34,13 +34,15 @@ import torch
 from torch import Tensor
 
 from roxdrive.scenes import Scene
-from roxdrive.world_model import EmbeddedWorldModel, Sessions, SessionWorldModel
+from roxdrive.world_model import HISTORY_DRAWN, VIDEO_CLAIMED, EmbeddedWorldModel, Sessions, SessionWorldModel
 
 log = logging.getLogger(__name__)
 
 #: ``Sessions.state`` entry ``[S]`` long of a ``RayWorldModel``'s sessions: the pool actor serving the session's
 #: scene (copied with the session by ``fork_sessions``, so forks are stepped where their scene lives).
 ACTOR = "ray_actor"
+#: ``Sessions.state`` entries of the bookkeeping (not the model's): a step does not send them back.
+BOOKKEEPING = (ACTOR, VIDEO_CLAIMED, HISTORY_DRAWN)
 #: Sessions fields that are not per-session tensors.
 _NOT_TENSORS = ("scenes", "group_size", "failure_reason", "state")
 
@@ -193,12 +195,15 @@ class WorldModelServer:
 
     def generate(self, packed: dict[str, Any], commanded: np.ndarray, frames: np.ndarray) -> dict[str, Any]:
         """The next chunk of every packed session, under the wrapped model's failure isolation: the drawn frames
-        (``draw_mask``) ``[n, drawn, C, 3, H, W]`` and the ``(row, reason)`` failures."""
+        (``draw_mask``) ``[n, drawn, C, 3, H, W]``, the ``(row, reason)`` failures and the model's state entries
+        after the call (a model may write its sessions' state in ``generate``)."""
         sessions = unpack_sessions(packed, self._scenes(packed["scene_keys"]), self.device)
+        sessions.state = {name: value.clone() for name, value in sessions.state.items()}  # writable
         out, failures = self.model._generate_isolated(sessions, torch.arange(len(sessions), device=self.device),
                                                       _tensor(commanded, self.device), _tensor(frames, self.device))
         drawn = out if bool(self.model.draw_mask.all()) else out[:, self.model.draw_mask.to(out.device)]
-        return dict(frames=_wire(drawn), failures=failures)
+        return dict(frames=_wire(drawn), failures=failures,
+                    state={name: _wire(value) for name, value in sessions.state.items() if name not in BOOKKEEPING})
 
 
 # ----------------------------------------------------------------------------------------- the pool
@@ -498,6 +503,8 @@ class RayWorldModel(SessionWorldModel):
                 got = _tensor(result["frames"], like.device)  # [n, drawn, C, 3, H, W]: one copy, of drawn frames
                 for j, p in enumerate(drawn):
                     out[:, p].index_copy_(0, pos, got[:, j])
+                for name, value in result["state"].items():  # what the model wrote, as it would in-process
+                    sessions.state[name].index_copy_(0, rows.to(sessions.state[name].device), _tensor(value))
                 failures += [(int(rows[j]), reason) for j, reason in result["failures"]]
             else:
                 self._lost_actor = True
