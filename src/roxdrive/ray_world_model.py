@@ -478,7 +478,8 @@ class RayWorldModel(SessionWorldModel):
             packed = pack_sessions(part, [self._key(sessions.scenes[int(b)]) for b in scene_ids])
             calls[actor] = (pos, self.actors[actor].generate.remote(packed, _wire(commanded[pos]), _wire(frames[pos])))
         refs = [ref for _, ref in calls.values() if ref is not None]
-        ray.wait(refs, num_returns=len(refs), timeout=self.step_timeout_s)
+        if refs:
+            ray.wait(refs, num_returns=len(refs), timeout=self.step_timeout_s)
         like = sessions.history
         out = torch.empty(len(index), self.chunk_frames, *like.shape[2:], device=like.device)  # undrawn: unset
         drawn = self._drawn_frames
