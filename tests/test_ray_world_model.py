@@ -361,7 +361,8 @@ def test_hung_actor_times_out_and_is_restarted(fault_pool, fault_marker, scenes,
 # ---------------------------------------------------------------------------------------- DDP layout
 def test_each_rank_owns_its_own_actors(pool, scenes, monkeypatch):
     """The documented layout: each DDP rank builds its own pool (here rank 1, from the RANK variable Lightning's
-    launcher sets, beside the rank-0 pool); the two share no actor and one ending leaves the other serving."""
+    launcher sets, beside the rank-0 pool); the two share no actor and one ending leaves the other serving. An actor
+    past its restarts is left out of its pool."""
     monkeypatch.setenv("RANK", "1")
     other = RayWorldModel(init_args=pool_args(), num_actors=2, num_cpus=0.25)
     try:
@@ -376,6 +377,12 @@ def test_each_rank_owns_its_own_actors(pool, scenes, monkeypatch):
         a = pool.reset(scenes, torch.tensor([10, 12, 14]), 2)
         b = other.reset(scenes, torch.tensor([10, 12, 14]), 2)  # each rank draws as its in-process model would
         assert_same_sessions(a, b)
+        ray.kill(other.actors[1], no_restart=True)  # an actor past its restarts is left out of the pool
+        with pytest.raises(ray.exceptions.RayActorError):
+            ray.get(other.actors[1].describe.remote())
+        left = other.reset(scenes, torch.tensor([10, 12, 14]), 2)
+        assert left.state[ACTOR].tolist() == [0] * 6 and other.retired == {1}
+        assert other.step(left, curve(6)).is_valid.all()
         other.shutdown()
         assert pool.step(a, curve(6)).is_valid.all()  # rank 0's pool is untouched by rank 1's end
     finally:
