@@ -373,3 +373,37 @@ def test_compare_planners_pairs_each_planner_with_the_first(scenes):
     assert (rows["still"]["closed_loop/fewer_failures"], rows["still"]["closed_loop/more_failures"]) == (1, 0)
     assert rows["still"]["closed_loop/sign_test_p"] == 1.0  # one flip proves nothing
     assert (rows["cv again"]["closed_loop/fewer_failures"], rows["cv again"]["closed_loop/more_failures"]) == (0, 0)
+
+
+class DrawLog(EmbeddedWorldModel):
+    """The embedded world model, remembering each reset's error draw."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.draws = []
+
+    def reset(self, scenes, start_frames, group_size):
+        sessions = super().reset(scenes, start_frames, group_size)
+        self.draws.append(sessions.state["error_kind"].clone())
+        return sessions
+
+
+def test_the_reference_drives_the_same_world_model_draws(tmp_path, scenes):
+    """Planner and reference against an unfaithful world model: each batch's reference sessions are rewound to the
+    planner's error draws (without the rewind the second reset of the same episodes draws other errors)."""
+    for scene in scenes:
+        write_scene(scene, tmp_path / "data" / f"{scene.scene_id}.npz")
+    write_index(tmp_path / "data")
+    _, paths = planner_checkpoints(tmp_path)
+    dm = DrivingDataModule(source="scenes", root=str(tmp_path / "data"), task="closed_loop", batch_size=1,
+                           num_workers=0, image_height=16, image_width=32, rollout_frames=48)
+    wm = DrawLog(TINY_CAMERA, chunk_frames=CHUNK, unfaithful_prob=0.5, seed=3)
+    module = ClosedLoopEvalModule(planner=str(paths["pretrain"]), reference="constant_velocity", world_model=wm,
+                                  steps=2, group_size=8, bev_images=0)
+    trainer = pl.Trainer(accelerator="cpu", logger=False, enable_progress_bar=False, enable_checkpointing=False,
+                         enable_model_summary=False)
+    trainer.test(module, datamodule=dm)
+    assert len(wm.draws) == 4  # two batches, each driven by the planner, then by the reference
+    assert torch.equal(wm.draws[0], wm.draws[1]) and torch.equal(wm.draws[2], wm.draws[3])
+    assert not torch.equal(wm.draws[0], wm.draws[2])  # the stream goes on from batch to batch
+    assert (wm.draws[0] >= 0).any()  # some sessions are unfaithful
