@@ -1,6 +1,5 @@
 # Closed-loop evaluation (configs/eval.yaml: the development set's 600 episodes, greedy, paired with the pretrained
-# planner) with the world model served by a local
-# pool of 2 Ray actors (docs/world_model.md, "Scaling out"); the same table as configs/eval.yaml. Needs the ray
+# planner) with the world model served by a local pool of 2 Ray actors (docs/world_model.md, "Scaling out"); the same table as configs/eval.yaml. Needs the ray
 # extra (pip install -e ".[ray]"):
 #   python train.py test --config configs/eval_ray.yaml
 # An existing Ray cluster: --model.init_args.world_model.init_args.address auto (or ray://head:10001). The
