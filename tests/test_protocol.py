@@ -2,6 +2,7 @@
 config's, no training path that draws a held-out generator seed, and a default chain that is deterministic for a
 given thread count."""
 
+import importlib.util
 from pathlib import Path
 
 import pytest
@@ -103,3 +104,35 @@ def test_the_pretraining_chain_is_deterministic_for_a_thread_count(tmp_path):
     assert pretrain_weights(tmp_path, 0) == first  # the same seed and thread count: bit-identical weights
     assert torch.get_num_threads() == threads
     assert pretrain_weights(tmp_path, 1) != first  # and the comparison can tell two runs apart
+
+
+def load_benchmark(name: str):
+    spec = importlib.util.spec_from_file_location(name, REPO / "benchmarks" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_grpo_gain_sets_every_seed_and_finds_the_checkpoints_along_training(tmp_path):
+    grpo_gain = load_benchmark("grpo_gain")
+    base = yaml.safe_load((REPO / "configs/grpo.yaml").read_text())
+    config = grpo_gain.seed_config(base, tmp_path / "seed2", 2)
+    model = config["model"]["init_args"]
+    assert config["seed_everything"] == 2 and model["seed"] == 2 and model["world_model"]["init_args"]["seed"] == 2
+    assert config["trainer"]["callbacks"][0]["init_args"]["dirpath"] == str(tmp_path / "seed2" / "checkpoints")
+    assert config["trainer"]["logger"]["init_args"]["save_dir"] == str(tmp_path / "seed2")
+    assert "seed" not in base["model"]["init_args"]  # the shipped config is untouched
+    folder = tmp_path / "checkpoints"
+    folder.mkdir()
+    for name in ("epoch=0-step=40.ckpt", "epoch=0-step=20.ckpt", "last.ckpt", "epoch=0-step=60.ckpt"):
+        (folder / name).write_bytes(b"")
+    assert [u for u, _ in grpo_gain.checkpoints_along(folder)] == [20, 40, 60]
+
+
+def test_baseline_spread_runs_write_into_their_own_folders(tmp_path):
+    spread = load_benchmark("baseline_spread")
+    override = spread.run_override(tmp_path / "pretrain_s1_t2", "runs/pretrain/vocabulary.npz")
+    assert override["model"]["init_args"]["vocabulary"] == "runs/pretrain/vocabulary.npz"
+    (checkpoint,) = override["trainer"]["callbacks"]
+    assert checkpoint["init_args"]["dirpath"] == str(tmp_path / "pretrain_s1_t2" / "checkpoints")
+    assert override["trainer"]["logger"]["init_args"]["save_dir"] == str(tmp_path / "pretrain_s1_t2")
