@@ -194,12 +194,17 @@ def test_action_following_errors_by_hand():
     assert row["auroc"] == 1.0 and row["kept_faithful"] == 1.0 and row["rejected_unfaithful"] == 1.0
 
 
-def test_eval_stage_runs_end_to_end(tmp_path, scenes, capsys):
+def stored_datamodule(root, scenes, batch_size: int = 2) -> DrivingDataModule:
+    """A closed-loop DataModule over ``scenes`` written to ``root / "data"`` (every one a test scene)."""
     for scene in scenes:
-        write_scene(scene, tmp_path / "data" / f"{scene.scene_id}.npz")
-    write_index(tmp_path / "data")
-    dm = DrivingDataModule(source="scenes", root=str(tmp_path / "data"), task="closed_loop", batch_size=2,
-                           num_workers=0, image_height=16, image_width=32, rollout_frames=48)
+        write_scene(scene, root / "data" / f"{scene.scene_id}.npz")
+    write_index(root / "data")
+    return DrivingDataModule(source="scenes", root=str(root / "data"), task="closed_loop", batch_size=batch_size,
+                             num_workers=0, image_height=16, image_width=32, rollout_frames=48)
+
+
+def test_eval_stage_runs_end_to_end(tmp_path, scenes, capsys):
+    dm = stored_datamodule(tmp_path, scenes)
     module = ClosedLoopEvalModule(planner="constant_velocity", bev_images=2)
     trainer = pl.Trainer(accelerator="cpu", logger=CSVLogger(tmp_path / "runs"), enable_progress_bar=False,
                          enable_checkpointing=False, enable_model_summary=False)
@@ -216,12 +221,8 @@ def test_eval_stage_runs_end_to_end(tmp_path, scenes, capsys):
 
 
 def test_eval_stage_prints_the_paired_table_with_its_reference(tmp_path, scenes, capsys):
-    for scene in scenes:
-        write_scene(scene, tmp_path / "data" / f"{scene.scene_id}.npz")
-    write_index(tmp_path / "data")
     planner, paths = planner_checkpoints(tmp_path)
-    dm = DrivingDataModule(source="scenes", root=str(tmp_path / "data"), task="closed_loop", batch_size=2,
-                           num_workers=0, image_height=16, image_width=32, rollout_frames=48)
+    dm = stored_datamodule(tmp_path, scenes)
     module = ClosedLoopEvalModule(planner=str(paths["pretrain"]), reference="constant_velocity", steps=2,
                                   chunk_frames=CHUNK, episodes_per_scene=3, episode_stride=6, bev_images=0)
     trainer = pl.Trainer(accelerator="cpu", logger=CSVLogger(tmp_path / "runs"), enable_progress_bar=False,
@@ -391,12 +392,8 @@ class DrawLog(EmbeddedWorldModel):
 def test_the_reference_drives_the_same_world_model_draws(tmp_path, scenes):
     """Planner and reference against an unfaithful world model: each batch's reference sessions are rewound to the
     planner's error draws (without the rewind the second reset of the same episodes draws other errors)."""
-    for scene in scenes:
-        write_scene(scene, tmp_path / "data" / f"{scene.scene_id}.npz")
-    write_index(tmp_path / "data")
     _, paths = planner_checkpoints(tmp_path)
-    dm = DrivingDataModule(source="scenes", root=str(tmp_path / "data"), task="closed_loop", batch_size=1,
-                           num_workers=0, image_height=16, image_width=32, rollout_frames=48)
+    dm = stored_datamodule(tmp_path, scenes, batch_size=1)
     wm = DrawLog(TINY_CAMERA, chunk_frames=CHUNK, unfaithful_prob=0.5, seed=3)
     module = ClosedLoopEvalModule(planner=str(paths["pretrain"]), reference="constant_velocity", world_model=wm,
                                   steps=2, group_size=8, bev_images=0)
