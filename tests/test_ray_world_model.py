@@ -24,7 +24,7 @@ from roxdrive.evaluation import ClosedLoopEvaluator
 from roxdrive.geometry import ego_to_global_xyyaw
 from roxdrive.planner import PlannerOutput
 from roxdrive.ray_world_model import ACTOR, RayWorldModel, import_ray, place_scenes
-from roxdrive.rollout import RolloutRecord, fork_sessions, rollout
+from roxdrive.rollout import fork_sessions, rollout
 from roxdrive.stages.grpo import GRPOModule
 from roxdrive.world_model import VIDEO_CLAIMED, EmbeddedWorldModel, Sessions, WorldModel
 
@@ -90,28 +90,19 @@ def curve(S: int, yaw_rate: float = 0.3, n: int = 8) -> torch.Tensor:
     return torch.stack([r * torch.sin(yaw), r * (1 - torch.cos(yaw)), yaw], -1)
 
 
-def assert_same_sessions(a: Sessions, b: Sessions) -> None:
-    """Every field, list and state entry equal (NaN equal to NaN), placement entries aside."""
-    for f in fields(Sessions):
+def assert_same_fields(a, b) -> None:
+    """Every dataclass field of two ``Sessions`` or two ``RolloutRecord`` equal (tensors: shape, dtype and values,
+    NaN equal to NaN; a sessions' ``state``: every entry, placement entries aside)."""
+    for f in fields(a):
         x, y = getattr(a, f.name), getattr(b, f.name)
         if isinstance(x, torch.Tensor):
             assert x.shape == y.shape and x.dtype == y.dtype, f.name
             assert torch.equal(x.nan_to_num(), y.nan_to_num()), f.name
-        elif f.name == "state":
+        elif isinstance(a, Sessions) and f.name == "state":
             assert {k for k in x if k not in PLACEMENT} == {k for k in y if k not in PLACEMENT}
             for k in x:
                 if k not in PLACEMENT:
                     assert torch.equal(x[k], y[k]), k
-        else:
-            assert x == y, f.name
-
-
-def assert_same_records(a: RolloutRecord, b: RolloutRecord) -> None:
-    for f in fields(RolloutRecord):
-        x, y = getattr(a, f.name), getattr(b, f.name)
-        if isinstance(x, torch.Tensor):
-            assert x.shape == y.shape and x.dtype == y.dtype, f.name
-            assert torch.equal(x.nan_to_num(), y.nan_to_num()), f.name
         else:
             assert x == y, f.name
 
@@ -135,7 +126,7 @@ def test_reset_shapes_dtypes_grouping_and_draws(world_model, scenes):
     for b in range(3):  # a scene's sessions share its initial state
         assert all(torch.equal(s.history[4 * b + g], s.history[4 * b]) for g in range(4))
     # the draws of the in-process model: 12 sessions from one stream, whatever the placement
-    assert_same_sessions(s, in_process().reset(scenes, torch.tensor([10, 12, 14]), 4))
+    assert_same_fields(s, in_process().reset(scenes, torch.tensor([10, 12, 14]), 4))
     assert not s.state["is_faithful"].all() and s.state["is_faithful"].any()
 
 
@@ -153,8 +144,8 @@ def test_step_shapes_dtypes_and_executed_poses(world_model, scenes):
     wm = in_process()
     expected = wm.step(wm.reset(scenes, torch.tensor([10, 12, 14]), 2), actions)
     assert torch.equal(result.frames, expected.frames) and torch.equal(result.executed, expected.executed)
-    assert_same_sessions(result.sessions, expected.sessions)
-    assert_same_sessions(world_model.step(result.sessions, actions).sessions, wm.step(expected.sessions, actions).sessions)
+    assert_same_fields(result.sessions, expected.sessions)
+    assert_same_fields(world_model.step(result.sessions, actions).sessions, wm.step(expected.sessions, actions).sessions)
 
 
 def test_failure_isolation_of_a_nan_action(world_model, scenes, caplog):
@@ -186,7 +177,7 @@ def test_fork_and_older_sessions(world_model, scenes):
     reference = wm.step(fork_sessions(wm.step(wm.reset(scenes, torch.tensor([10, 12, 14]), 1), curve(3)).sessions, 3),
                         curve(9))
     assert torch.equal(result.frames, reference.frames)
-    assert_same_sessions(result.sessions, reference.sessions)
+    assert_same_fields(result.sessions, reference.sessions)
     if isinstance(world_model, RayWorldModel):  # a scene's forks are stepped on the actor of the scene
         assert forked.state[ACTOR].tolist() == first.sessions.state[ACTOR].repeat_interleave(3).tolist()
 
@@ -244,7 +235,7 @@ def test_evaluation_table_and_records_match_in_process(pool, scenes):
         records.append(evaluator(Speeds(), episodes, starts))
         tables.append({k: float(v) for k, v in evaluator.metrics.compute().items()})
     assert tables[0] == tables[1] and tables[0]["closed_loop/episodes"] == 8
-    assert_same_records(*records)
+    assert_same_fields(*records)
 
 
 class LossRecorder(Callback):
@@ -376,7 +367,7 @@ def test_each_rank_owns_its_own_actors(pool, scenes, monkeypatch):
         pool.generator.manual_seed(0)
         a = pool.reset(scenes, torch.tensor([10, 12, 14]), 2)
         b = other.reset(scenes, torch.tensor([10, 12, 14]), 2)  # each rank draws as its in-process model would
-        assert_same_sessions(a, b)
+        assert_same_fields(a, b)
         ray.kill(other.actors[1], no_restart=True)  # an actor past its restarts is left out of the pool
         with pytest.raises(ray.exceptions.RayActorError):
             ray.get(other.actors[1].describe.remote())
