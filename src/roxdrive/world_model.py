@@ -387,6 +387,10 @@ class SessionWorldModel:
             ``front_video`` stays empty ``[S, 0, 3, H, W]``.
     """
 
+    #: ``generate`` reads ``Sessions.history`` (a video model conditions on it); a model that does not says so, and
+    #: ``roxdrive.ray_world_model.RayWorldModel`` then sends its actors the sessions without their history.
+    reads_history = True
+
     def __init__(self, frame_rate: float = 12.0, chunk_frames: int = 12, cameras: Sequence[str] = ("front",),
                  context_frames: int = 9, observed_history: tuple[int, int] | None = None):
         problems = []
@@ -439,6 +443,12 @@ class SessionWorldModel:
         raise NotImplementedError
 
     # ------------------------------------------------------------------ protocol
+    def observed_log_frames(self, start_frame: int) -> Tensor:
+        """``[T]`` long, the scene frames ``reset`` observes for a rollout from ``start_frame``: the last
+        ``context_frames`` (clamped at 0), only those in ``context_mask``."""
+        ctx = torch.as_tensor(np.clip(np.arange(start_frame - self.context_frames + 1, start_frame + 1), 0, None))
+        return ctx if self.observed_history is None else ctx[self.context_mask]
+
     def reset(self, scenes: list[Scene], start_frames: Tensor, group_size: int) -> Sessions:
         """Open ``group_size`` sessions per scene from the scene's logged state at ``start_frames [B]``."""
         start_frames = torch.as_tensor(start_frames, dtype=torch.long).reshape(-1)
@@ -457,11 +467,10 @@ class SessionWorldModel:
         history, recent, speed, accel = [], [], [], []
         for scene, t in zip(scenes, start_frames.tolist(), strict=True):
             xyyaw = scene.ego_xyyaw()
-            ctx = torch.as_tensor(np.clip(np.arange(t - self.context_frames + 1, t + 1), 0, None))
             if self.observed_history is None:
-                history.append(self.observe(scene, ctx))
+                history.append(self.observe(scene, self.observed_log_frames(t)))
             else:  # only the frames observations read; the others stay zero (HISTORY_DRAWN)
-                seen = self.observe(scene, ctx[self.context_mask])
+                seen = self.observe(scene, self.observed_log_frames(t))
                 history.append(seen.new_zeros(self.context_frames, *seen.shape[1:]))
                 history[-1][self.context_mask.to(seen.device)] = seen
             recent.append(torch.as_tensor(xyyaw[np.clip([t - 2, t - 1, t], 0, None)]))
@@ -637,6 +646,8 @@ class EmbeddedWorldModel(SessionWorldModel):
         device: where the renderers, the sessions and every tensor of ``reset`` / ``step`` live (default "cpu";
             "cuda" renders on the GPU). Actions are moved there; nothing is copied back.
     """
+
+    reads_history = False  # it renders the scene at the shown poses
 
     def __init__(self, camera: CameraConfig | None = None, chunk_frames: int = 12, unfaithful_prob: float = 0.0,
                  error_kinds: Sequence[str] = ERROR_KINDS, heading_drift_deg_per_s: tuple[float, float] = (8.0, 15.0),

@@ -11,7 +11,6 @@ there, and to wandb).
 
 from __future__ import annotations
 
-import copy
 from dataclasses import fields
 from pathlib import Path
 from typing import Any, Literal
@@ -45,8 +44,9 @@ class ClosedLoopEvalModule(pl.LightningModule):
         planner: a ``pretrain`` or ``grpo`` stage checkpoint (rebuilt with ``roxdrive.checkpoints.load_planner``)
             or ``constant_velocity`` for the ``ConstantVelocityPlanner`` baseline.
         reference: the paired table's reference row, in the same forms as ``planner`` (``configs/eval.yaml`` and
-            ``eval_test.yaml``: the pretrained planner); it drives the same episodes against a copy of the world model made before either planner
-            drove (the same sessions are unfaithful for both). None, or the same value as ``planner``: one row.
+            ``eval_test.yaml``: the pretrained planner); it drives each batch's episodes after the planner, against
+            the same world model with its ``generator`` (the error draws) rewound to where the planner's began, so
+            the same sessions are unfaithful for both. None, or the same value as ``planner``: one row.
         preset: ``embedded`` (4 steps x 12 frames = 4 s, the default), ``nuscenes`` (2 x 24) or ``inhouse``
             (10 x 8); sets ``steps`` and ``chunk_frames`` unless those are given.
         steps: decision steps L (overrides the preset).
@@ -140,18 +140,22 @@ class ClosedLoopEvalModule(pl.LightningModule):
                                              self.seed)
         self.metrics = self.evaluator.metrics
         if self.reference is not None:
-            self.reference_evaluator = ClosedLoopEvaluator(copy.deepcopy(self.world_model), self.steps,
-                                                           self.scorer_config, self.group_size, self.select,
-                                                           self.temperature, history_frames, history_stride, self.seed)
+            self.reference_evaluator = ClosedLoopEvaluator(self.world_model, self.steps, self.scorer_config,
+                                                           self.group_size, self.select, self.temperature,
+                                                           history_frames, history_stride, self.seed)
             self.reference_metrics = self.reference_evaluator.metrics
 
     def test_step(self, batch: ClosedLoopBatch, batch_idx: int) -> None:
         scenes, starts = episode_starts(batch.scenes, batch.start_frame.cpu(), self.episodes_per_scene,
                                         self.episode_stride, self.steps * self.chunk_frames)
+        draws = getattr(self.world_model, "generator", None)  # the world model's error draws, if it has any
+        state = draws.get_state() if isinstance(draws, torch.Generator) else None
         record = self.evaluator(self.planner, scenes, starts)
         self._episodes["scene"] += [scene.scene_id for scene in scenes for _ in range(self.group_size)]
         self._episodes["planner"].append(episode_summary(record))
         if self.reference is not None:
+            if state is not None:  # the reference's sessions draw what the planner's drew
+                draws.set_state(state)
             self._episodes["reference"].append(episode_summary(self.reference_evaluator(self.reference, scenes,
                                                                                         starts)))
         if len(self._pictures) < self.bev_images:
