@@ -398,7 +398,7 @@ def test_the_reference_drives_the_same_world_model_draws(tmp_path, scenes):
     module = ClosedLoopEvalModule(planner=str(paths["pretrain"]), reference="constant_velocity", world_model=wm,
                                   steps=2, group_size=8, bev_images=0)
     trainer = pl.Trainer(accelerator="cpu", logger=False, enable_progress_bar=False, enable_checkpointing=False,
-                         enable_model_summary=False)
+                         enable_model_summary=False, default_root_dir=tmp_path)
     trainer.test(module, datamodule=dm)
     assert len(wm.draws) == 4  # two batches, each driven by the planner, then by the reference
     assert torch.equal(wm.draws[0], wm.draws[1]) and torch.equal(wm.draws[2], wm.draws[3])
