@@ -7,7 +7,7 @@ Trains ``configs/pretrain.yaml`` once per (seed, thread count) with ``OMP_NUM_TH
 --config configs/pretrain.yaml --seed_everything <seed>`` into ``runs/spread/pretrain_s<seed>_t<threads>/`` (one run
 after the other, each alone; a run whose ``last.ckpt`` exists is not trained again), every run on the default
 chain's vocabulary (``runs/pretrain/vocabulary.npz``: the spread is the training's, not the k-means'). Then drives
-each checkpoint greedily on the held-out set (``reports.HeldOutSet``) and prints one line per run: its weights hash,
+each checkpoint greedily on the held-out set (``evaluation.HeldOutSet``) and prints one line per run: its weights hash,
 failures, progress and DS, and its paired statistics against ``--reference`` (the default chain's checkpoint):
 episode and scene flips with their sign tests, the scene-bootstrap interval of the failure-rate difference.
 The table is written to ``benchmarks/results/baseline_spread.md``.
