@@ -164,15 +164,15 @@ class ClosedLoopEvalModule(pl.LightningModule):
 
     def on_test_epoch_end(self) -> None:
         values = {k: v.float() for k, v in self.metrics.compute().items()}
-        rows = {f"{self.row_name} [{weights_hash(self.planner)}]": {k: float(v) for k, v in values.items()}}
+        name, row = f"{self.row_name} [{weights_hash(self.planner)}]", {k: float(v) for k, v in values.items()}
+        rows = {name: row}
         if self.reference is not None:
             reference_values = {k: float(v) for k, v in self.reference_metrics.compute().items()}
-            planner, reference = self._gathered_outcomes("planner"), self._gathered_outcomes("reference")
-            paired = paired_flips(reference, planner)
+            paired = paired_flips(self._gathered_outcomes("reference"), self._gathered_outcomes("planner"))
             values |= {k: torch.tensor(v) for k, v in paired.items()}
             values |= {k.replace("closed_loop/", "reference/"): torch.tensor(v) for k, v in reference_values.items()}
             rows = {f"{self.reference_source} [{weights_hash(self.reference)}] (reference)": reference_values,
-                    next(iter(rows)): next(iter(rows.values())) | paired}
+                    name: row | paired}
             self.reference_metrics.reset()
         self.log_dict({k: v.float() for k, v in values.items()})
         self._report(rows)
