@@ -116,3 +116,9 @@ def test_evaluation_cli(tmp_path):
                "--root", str(tmp_path)], tmp_path)
     assert res.returncode == 2 and res.stderr.startswith("error: "), res.stderr[-3000:]
     assert "Traceback" not in res.stderr
+    # a held-out set's config that is not there (headroom and closed-loop read one)
+    for command in ("headroom", "closed-loop"):
+        res = run(["-m", "roxdrive.evaluation", command, "--config", str(tmp_path / "nope.yaml")], tmp_path)
+        lines = res.stderr.splitlines()
+        assert res.returncode == 2 and lines[0].startswith("error: ") and "no such test config" in lines[0], res.stderr
+        assert "Traceback" not in res.stderr and lines[1].startswith("  argument: --config")

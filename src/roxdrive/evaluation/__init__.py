@@ -306,6 +306,9 @@ def config_episodes(path: str | Path) -> tuple[object, list[Scene], Tensor, int,
     the frames per step."""
     import yaml
 
+    if not Path(path).is_file():
+        raise ValueError(f"{path}: no such test config (the held-out sets are configs/eval.yaml and "
+                         "configs/eval_test.yaml)")
     config = yaml.safe_load(open(path))
     model, data = config["model"]["init_args"], config["data"]
     steps, chunk = PRESETS[model.get("preset", "embedded")]
