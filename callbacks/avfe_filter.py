@@ -22,7 +22,8 @@ import torch
 from torch import Tensor
 
 from roxdrive.avfe import AVFE
-from roxdrive.faithfulness import Estimator, FilterResult, faithful_mask, judged_frames
+from roxdrive.faithfulness import Estimator, FilterResult, faithful_mask
+from roxdrive.filter_quality import judge_record
 from roxdrive.rollout import RolloutRecord
 
 
@@ -95,30 +96,26 @@ class AVFEFilter(pl.Callback):
         if self.avfe is not None:
             self.avfe.to(pl_module.device)
 
+    def _check_estimator(self) -> None:
+        if self.estimator is None:
+            raise RuntimeError("AVFEFilter has no estimator: it is loaded in setup(); outside a Trainer build it "
+                               "with AVFEFilter.from_estimator(...)")
+
     def _device(self) -> torch.device:
         return next(self.avfe.parameters()).device if self.avfe is not None else torch.device("cpu")
 
     def filter(self, record: RolloutRecord) -> FilterResult:
-        """Faithful mask ``[B, G]`` of a rollout record (``roxdrive.rollout``, either group mode).
-
-        A rollout is judged on its frames up to its first terminal point (``judged_frames``): the rest of a
-        terminal chunk shows the ego driving through what it hit, which no world model renders faithfully.
-        """
-        if record.video.shape[2] != record.video_valid.shape[2]:
-            raise ValueError(f"the rollout's front video has {record.video.shape[2]} frames, its rollout "
-                             f"{record.video_valid.shape[2]}: the world model kept no front video (observed_history), "
-                             "and the AVFE filter reads it")
-        frames = judged_frames(record.video_valid.sum(-1) - 1, record.is_terminal & record.is_valid,
-                               record.terminal_index, record.chunk_frames)
-        return self.faithful_mask(record.video, record.commanded_from_start(), frames, record.consumed_generated,
-                                  record.is_session_failed)
+        """Faithful mask ``[B, G]`` of a rollout record (``roxdrive.rollout``, any group mode): Algorithm 2 with this
+        filter's estimator, thresholds and noise stream (``roxdrive.filter_quality.judge_record``: each rollout is
+        judged on its frames up to its first terminal point)."""
+        self._check_estimator()
+        return judge_record(self.estimator, record, self.eta, self.min_speed, self.frame_rate, self.sampler_steps,
+                            self.generator, self._device())
 
     def faithful_mask(self, video: Tensor, commanded: Tensor, frames_executed: Tensor, consumed_generated: Tensor,
                       is_session_failed: Tensor) -> FilterResult:
         """``roxdrive.faithfulness.faithful_mask`` with this filter's estimator, thresholds and noise stream."""
-        if self.estimator is None:
-            raise RuntimeError("AVFEFilter has no estimator: it is loaded in setup(); outside a Trainer build it "
-                               "with AVFEFilter.from_estimator(...)")
+        self._check_estimator()
         return faithful_mask(self.estimator, video, commanded, frames_executed, consumed_generated, is_session_failed,
                              self.eta, self.min_speed, self.frame_rate, self.sampler_steps, self.generator,
                              self._device())

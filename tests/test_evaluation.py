@@ -129,7 +129,8 @@ def hand_record(B, G, Lh, **fields) -> RolloutRecord:
         obs_acceleration=zeros.float(), obs_command=torch.ones(B, G, Lh, dtype=torch.long),
         video=torch.zeros(B, G, 1, 3, 1, 1), video_valid=torch.ones(B, G, 1, dtype=torch.bool),
         is_session_failed=torch.zeros(B, G, dtype=torch.bool), failure_reason=[[None] * G] * B,
-        consumed_generated=torch.zeros(B, G, dtype=torch.bool), is_faithful=torch.ones(B, G, dtype=torch.bool))
+        consumed_generated=torch.zeros(B, G, dtype=torch.bool), is_faithful=torch.ones(B, G, dtype=torch.bool),
+        error_kind=torch.full((B, G), -1))
 
 
 def test_sampling_log_probs_and_stored_observations(scenes):

@@ -36,7 +36,7 @@ from roxdrive.geometry import global_to_ego_xyyaw
 from roxdrive.scenes import Scene
 from roxdrive.scoring import REWARD_TERMS, SceneScorer, ScorerConfig
 from roxdrive.timing import Timer, section
-from roxdrive.world_model import Sessions, WorldModel, observation, observes_generated
+from roxdrive.world_model import FAITHFUL, Sessions, WorldModel, observation, observes_generated
 
 #: choose(logits [S, K]) -> (index [S], log-probability [S]) of the candidate each session executes
 Chooser = Callable[[Tensor], tuple[Tensor, Tensor]]
@@ -67,7 +67,8 @@ class RolloutRecord:
     is_session_failed  [B, G] bool, failure_reason list[list[str | None]] (B x G)
     consumed_generated [B, G] bool, a generated frame was fed to the policy
     is_faithful        [B, G] bool ground truth of the world model's own error draw (all True when the
-                       model reports none)
+                       model reports none); error_kind [B, G] long, the drawn error's index into the world model's
+                       ``error_kinds`` (``world_model.FAITHFUL`` = -1 for a faithful session or none reported)
     scene_id list[str] (B); group_size G; chunk_frames chunk
     """
 
@@ -94,6 +95,7 @@ class RolloutRecord:
     failure_reason: list[list[str | None]]
     consumed_generated: Tensor
     is_faithful: Tensor
+    error_kind: Tensor
 
     def __getattr__(self, name: str) -> Tensor:
         terms = self.__dict__.get("terms")
@@ -303,11 +305,13 @@ def drive(planner: nn.Module, world_model: WorldModel, scenes: list[Scene], sess
     video = sessions.front_video.reshape(B, G, *sessions.front_video.shape[1:])  # (B, G, 1 + L chunk, 3, H, W)
     video_valid = torch.cat([torch.ones(B, G, 1, dtype=torch.bool), grid["is_valid"].repeat_interleave(chunk, -1)], -1)
     faithful = sessions.state.get("is_faithful", torch.ones(S, dtype=torch.bool))
+    kind = sessions.state.get("error_kind", torch.full((S,), FAITHFUL, dtype=torch.long))
     record = RolloutRecord(
         scene_id=[s.scene_id for s in scenes], group_size=G, chunk_frames=chunk, **step_fields(grid), video=video,
         video_valid=video_valid, is_session_failed=sessions.is_session_failed.reshape(B, G),
         failure_reason=[sessions.failure_reason[b * G:(b + 1) * G] for b in range(B)],
-        consumed_generated=sessions.consumed_generated.reshape(B, G), is_faithful=faithful.reshape(B, G))
+        consumed_generated=sessions.consumed_generated.reshape(B, G), is_faithful=faithful.reshape(B, G),
+        error_kind=kind.reshape(B, G))
     return record, sessions
 
 
@@ -377,7 +381,7 @@ def tree_rollout(planner: nn.Module, world_model: WorldModel, scenes: list[Scene
     record = RolloutRecord(scene_id=final.scene_id, group_size=G, chunk_frames=chunk, **step_fields(grids),
                            video=final.video, video_valid=video_valid, is_session_failed=final.is_session_failed,
                            failure_reason=final.failure_reason, consumed_generated=final.consumed_generated,
-                           is_faithful=final.is_faithful)
+                           is_faithful=final.is_faithful, error_kind=final.error_kind)
     child = torch.stack([(leaf // b ** (Lh - 1 - stage)) % b for stage in range(Lh)], -1)  # (G, L) branch per stage
     is_absent = (~record.is_valid & (child != 0)).any(-1)  # (B, G) a copy of a branch that had already ended
     node = torch.stack([leaf // b ** (Lh - stage) for stage in range(Lh)], -1)  # (G, L) the deciding state's node

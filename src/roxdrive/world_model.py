@@ -775,9 +775,11 @@ class EmbeddedWorldModel(SessionWorldModel):
         return out
 
 
-def embedded_world_model(dm, chunk: int, unfaithful_prob: float = 0.0, seed: int = 0) -> EmbeddedWorldModel:
+def embedded_world_model(dm, chunk: int, unfaithful_prob: float = 0.0, seed: int = 0,
+                         every_frame: bool = False) -> EmbeddedWorldModel:
     """The embedded world model of a closed-loop evaluation on ``dm``'s camera, rate and history window, drawing only
-    the frames the planner observes (``observed_history``: closed-loop metrics read no video)."""
+    the frames the planner observes (``observed_history``: closed-loop metrics read no video), or with
+    ``every_frame`` every frame and the front video (what the AVFE filter reads)."""
     return EmbeddedWorldModel(dm.camera_config(), chunk_frames=chunk, unfaithful_prob=unfaithful_prob,
                               frame_rate=dm.frame_rate, context_frames=(dm.history_frames - 1) * dm.history_stride + 1,
-                              seed=seed, observed_history=(dm.history_frames, dm.history_stride))
+                              seed=seed, observed_history=None if every_frame else (dm.history_frames, dm.history_stride))

@@ -1,11 +1,14 @@
-"""The command line ``python -m roxdrive.evaluation {action-following, closed-loop, headroom} [options]``:
+"""The command line ``python -m roxdrive.evaluation {action-following, closed-loop, headroom, filter-quality}``:
 
 - ``action-following --avfe runs/avfe/checkpoints/last.ckpt`` (paper Table 2, ``roxdrive.action_following``);
 - ``closed-loop --planner runs/pretrain/checkpoints/last.ckpt constant_velocity``: the closed-loop table of
   several planners on the same episodes, each paired with the first (``roxdrive.evaluation.compare_planners``:
   the episodes it turns from failed to safe and back, and the exact sign test of those flips);
 - ``headroom --config configs/eval.yaml``: for each greedy failure, is any sampled rollout or first-step candidate
-  safe (``roxdrive.headroom``, docs/grpo.md).
+  safe (``roxdrive.headroom``, docs/grpo.md);
+- ``filter-quality --avfe runs/avfe/checkpoints/last.ckpt --config configs/eval.yaml``: how well the AVFE filter
+  keeps faithful and rejects unfaithful policy-driven sessions, per error kind (``roxdrive.filter_quality``,
+  docs/avfe.md).
 
 The data come from the DataModule named by ``--datamodule`` (a class path, default ``DATAMODULE``), built from
 the data options (``roxdrive.batches.build_datamodule``). Nothing imports this module but ``python -m``: it sits
@@ -33,6 +36,7 @@ from roxdrive.evaluation import (
     episode_starts,
     load_eval_planner,
 )
+from roxdrive.filter_quality import filter_quality
 from roxdrive.headroom import headroom
 from roxdrive.scenes import Scene
 from roxdrive.scoring import ScorerConfig
@@ -104,6 +108,26 @@ def _closed_loop_main(args: argparse.Namespace) -> None:
             print(f"wrote {path}")
 
 
+def _filter_quality_main(args: argparse.Namespace) -> None:
+    from roxdrive.avfe import AVFE
+
+    dm, scenes, starts, steps, chunk = config_episodes(args.config)
+    scenes, starts = scenes[:args.episodes], starts[:args.episodes]
+    planner = load_eval_planner(args.planner, max(36, chunk))
+    avfe = AVFE.from_checkpoint(args.avfe).eval()
+    world_model = embedded_world_model(dm, chunk, args.unfaithful_prob, args.seed, every_frame=True)
+    rows = filter_quality(planner, avfe.estimate_trajectory, world_model, scenes, starts, steps, args.group_size,
+                          args.eta, args.temperature, args.batch_size, args.seed, dm.history_frames, dm.history_stride,
+                          sampler_steps=args.sampler_steps)
+    print(f"AVFE filter quality ({args.avfe}, eta {args.eta:g}, {args.sampler_steps} Euler steps) on {len(scenes)} "
+          f"episodes of {args.config} x {args.group_size} sessions sampled at T = {args.temperature:g} by "
+          f"{args.planner}, embedded world model unfaithful_prob {args.unfaithful_prob:g}; eligible sessions only")
+    print(format_table(rows, "sessions"))
+    if args.out:
+        for path in write_table(rows, args.out, "filter_quality", "sessions"):
+            print(f"wrote {path}")
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     """``python -m roxdrive.evaluation {action-following, closed-loop, headroom} [options]`` (paper Tables 2 and
     3-4, and the headroom of docs/grpo.md)."""
@@ -150,9 +174,24 @@ def main(argv: Sequence[str] | None = None) -> None:
     hr.add_argument("--batch-size", type=int, default=8, help="episodes per greedy rollout batch")
     hr.add_argument("--seed", type=int, default=0, help="seed of the sampling generator")
     hr.add_argument("--out", default=None, help="folder for the table as .csv / .md")
+    fq = sub.add_parser("filter-quality", help="the AVFE filter's verdicts on policy-driven sessions against the world "
+                        "model's own error draw, per error kind (docs/avfe.md)")
+    fq.add_argument("--avfe", default="runs/avfe/checkpoints/last.ckpt", help="AVFE stage checkpoint")
+    fq.add_argument("--planner", default="runs/pretrain/checkpoints/last.ckpt", help="pretrain / grpo checkpoint")
+    fq.add_argument("--config", default="configs/eval.yaml", help="the held-out set whose episodes to drive")
+    fq.add_argument("--episodes", type=int, default=None, help="the first N episodes (default: all)")
+    fq.add_argument("--group-size", type=int, default=4, help="sessions per episode, sampled")
+    fq.add_argument("--temperature", type=float, default=1.0, help="sampling temperature")
+    fq.add_argument("--unfaithful-prob", type=float, default=0.5, help="share of unfaithful sessions (every kind)")
+    fq.add_argument("--eta", type=float, default=0.75, help="the filter's threshold on S_g (Eq. 22)")
+    fq.add_argument("--sampler-steps", type=int, default=10, help="Euler steps of the AVFE sampler")
+    fq.add_argument("--batch-size", type=int, default=8, help="episodes per rollout batch")
+    fq.add_argument("--seed", type=int, default=0, help="seed of the sampling, the error draws and the AVFE noise")
+    fq.add_argument("--out", default=None, help="folder for the table as .csv / .md")
     debug, argv = debug_requested(list(sys.argv[1:] if argv is None else argv))
     args = parser.parse_args(argv)
-    mains = {"action-following": _action_following_main, "closed-loop": _closed_loop_main, "headroom": _headroom_main}
+    mains = {"action-following": _action_following_main, "closed-loop": _closed_loop_main, "headroom": _headroom_main,
+             "filter-quality": _filter_quality_main}
     with readable_errors(debug, argparse_options(args)):
         mains[args.command](args)
 
