@@ -28,6 +28,8 @@ COUNT_COLUMNS = ("obj_collisions", "lane_violations", "failures", "at_fault_coll
                  "fewer_failures", "more_failures", "episodes", "failed_sessions", "videos", "unfaithful",
                  # the paired statistics (roxdrive.metrics.paired.PairedStatistics)
                  "paired_episodes", "paired_scenes", "scenes_fewer_failures", "scenes_more_failures",
+                 # the filter-quality table (roxdrive.filter_quality)
+                 "sessions",
                  # the headroom table (roxdrive.headroom.Headroom.summary)
                  "at_fault", "not_at_fault", "safe_sample", "safe_candidate", "avoidable", "unavoidable",
                  "unavoidable_at_fault")

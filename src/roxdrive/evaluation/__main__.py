@@ -122,9 +122,9 @@ def _filter_quality_main(args: argparse.Namespace) -> None:
     print(f"AVFE filter quality ({args.avfe}, eta {args.eta:g}, {args.sampler_steps} Euler steps) on {len(scenes)} "
           f"episodes of {args.config} x {args.group_size} sessions sampled at T = {args.temperature:g} by "
           f"{args.planner}, embedded world model unfaithful_prob {args.unfaithful_prob:g}; eligible sessions only")
-    print(format_table(rows, "sessions"))
+    print(format_table(rows, "drawn"))
     if args.out:
-        for path in write_table(rows, args.out, "filter_quality", "sessions"):
+        for path in write_table(rows, args.out, "filter_quality", "drawn"):
             print(f"wrote {path}")
 
 
