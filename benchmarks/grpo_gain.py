@@ -182,14 +182,14 @@ def main() -> None:
     t0 = time.perf_counter()
     for seed in args.seeds:
         run_dir = args.runs / f"seed{seed}"
-        text = yaml.safe_dump(seed_config(config, run_dir, seed) | {"fit_overrides": args.fit_overrides},
-                              sort_keys=False)
+        run_config = seed_config(config, run_dir, seed)
+        text = yaml.safe_dump(run_config | {"fit_overrides": args.fit_overrides}, sort_keys=False)
         done = (run_dir / "checkpoints" / "last.ckpt").exists() and (run_dir / "run.yaml").exists() and (
             (run_dir / "run.yaml").read_text() == text)
         if args.skip_train or done:  # a finished run of the same config is not trained again
             continue
         run_dir.mkdir(parents=True, exist_ok=True)
-        (run_dir / "config.yaml").write_text(yaml.safe_dump(seed_config(config, run_dir, seed), sort_keys=False))
+        (run_dir / "config.yaml").write_text(yaml.safe_dump(run_config, sort_keys=False))
         t = time.perf_counter()
         with open(run_dir / "fit.log", "w") as log:
             subprocess.run([sys.executable, str(REPO / "train.py"), "fit", "--config", str(run_dir / "config.yaml"),

@@ -1,7 +1,10 @@
 """Hand-placed straight-road scenes for the world-model and closed-loop tests."""
 
 import numpy as np
+import torch
+from torch import nn
 
+from roxdrive.planner import PlannerOutput
 from roxdrive.render import CameraConfig
 from roxdrive.scenes import Polylines, Scene
 
@@ -33,3 +36,22 @@ def straight_scene(scene_id: str, T: int = 80, car_x: float | None = None, split
              "lane_centerline": Polylines(), "lane_left": Polylines(), "lane_right": Polylines(),
              "drivable": Polylines.from_list([np.array([[-20, -5], [80, -5], [80, 5], [-20, 5], [-20, -5.0]])])},
     )
+
+
+class ThreeSpeedPlanner(nn.Module):
+    """K = 3 straight candidates of 12 points at 0, 6 and 9 m/s; candidate 0's logit grows by ``scale`` (a
+    parameter, so the policy can be trained) times the mean pixel of the observation, so logits depend on what the
+    planner saw."""
+
+    def __init__(self, scale: float = 1.0):
+        super().__init__()
+        self.scale = nn.Parameter(torch.tensor(scale))
+
+    def forward(self, obs):
+        S = len(obs.speed)
+        t = torch.arange(1, 13, dtype=torch.float32) / 12.0
+        traj = torch.zeros(S, 3, 12, 3)
+        traj[..., 0] = torch.tensor([0.0, 6.0, 9.0])[:, None] * t
+        logits = torch.tensor([0.0, 1.0, 0.5]).repeat(S, 1)
+        logits[:, 0] += self.scale * obs.frames.mean(dim=(1, 2, 3, 4, 5))
+        return PlannerOutput(traj, logits)

@@ -7,7 +7,7 @@ import lightning.pytorch as pl
 import numpy as np
 import pytest
 import torch
-from closed_loop_scenes import TINY_CAMERA, straight_scene
+from closed_loop_scenes import TINY_CAMERA, ThreeSpeedPlanner, straight_scene
 from lightning.pytorch.loggers import CSVLogger
 from torch import nn
 
@@ -34,20 +34,6 @@ from roxdrive.vocabulary import Vocabulary
 from roxdrive.world_model import EmbeddedWorldModel
 
 CHUNK = 12
-
-
-class ThreeSpeedPlanner(nn.Module):
-    """K = 3 straight candidates at 0, 6 and 9 m/s; candidate 0's logit grows with the mean pixel of the
-    observation, so logits depend on what the planner saw."""
-
-    def forward(self, obs):
-        S = len(obs.speed)
-        t = torch.arange(1, 13, dtype=torch.float32) / 12.0
-        traj = torch.zeros(S, 3, 12, 3)
-        traj[..., 0] = torch.tensor([0.0, 6.0, 9.0])[:, None] * t
-        logits = torch.tensor([0.0, 1.0, 0.5]).repeat(S, 1)
-        logits[:, 0] += obs.frames.mean(dim=(1, 2, 3, 4, 5))
-        return PlannerOutput(traj, logits)
 
 
 @pytest.fixture(scope="module")

@@ -13,7 +13,7 @@ from pathlib import Path
 import lightning.pytorch as pl
 import pytest
 import torch
-from closed_loop_scenes import SPEED, TINY_CAMERA, straight_scene
+from closed_loop_scenes import SPEED, TINY_CAMERA, ThreeSpeedPlanner, straight_scene
 from grpo_world import STEPS, datamodule, make_world
 from lightning.pytorch.callbacks import Callback
 from ray_models import FailOnMarker
@@ -23,7 +23,6 @@ from callbacks import AVFEFilter
 from roxdrive.evaluation import ClosedLoopEvaluator
 from roxdrive.geometry import ego_to_global_xyyaw
 from roxdrive.grpo_update import GroupConfig
-from roxdrive.planner import PlannerOutput
 from roxdrive.ray_world_model import ACTOR, RayWorldModel, import_ray, place_scenes
 from roxdrive.rollout import fork_sessions, rollout
 from roxdrive.stages.grpo import GRPOModule
@@ -213,23 +212,6 @@ def test_pool_places_each_scene_group_on_one_actor(pool, scenes):
 
 
 # ---------------------------------------------------------------------------------------- identical results
-class Speeds(nn.Module):
-    """K = 3 straight candidates at 0, 6 and 9 m/s whose logits depend on the observed pixels."""
-
-    def __init__(self):
-        super().__init__()
-        self.scale = nn.Parameter(torch.tensor(4.0))
-
-    def forward(self, obs):
-        S = len(obs.speed)
-        t = torch.arange(1, 13, dtype=torch.float32) / 12.0
-        traj = torch.zeros(S, 3, 12, 3)
-        traj[..., 0] = torch.tensor([0.0, 6.0, 9.0])[:, None] * t
-        logits = torch.tensor([0.0, 1.0, 0.5]).repeat(S, 1)
-        logits[:, 0] += self.scale * obs.frames.mean(dim=(1, 2, 3, 4, 5))
-        return PlannerOutput(traj, logits)
-
-
 def test_evaluation_table_and_records_match_in_process(pool, scenes):
     starts = torch.tensor([10, 12, 14, 16])
     episodes = [*scenes, scenes[0]]
@@ -238,7 +220,7 @@ def test_evaluation_table_and_records_match_in_process(pool, scenes):
         if wm is pool:
             pool.generator.manual_seed(EMBEDDED["seed"])
         evaluator = ClosedLoopEvaluator(wm, steps=3, group_size=2, select="sample", seed=3)
-        records.append(evaluator(Speeds(), episodes, starts))
+        records.append(evaluator(ThreeSpeedPlanner(scale=4.0), episodes, starts))
         tables.append({k: float(v) for k, v in evaluator.metrics.compute().items()})
     assert tables[0] == tables[1] and tables[0]["closed_loop/episodes"] == 8
     assert_same_fields(*records)
@@ -315,7 +297,7 @@ class KillsAnActor(nn.Module):
 
     def __init__(self, pool: RayWorldModel, actor: int):
         super().__init__()
-        self.planner, self.pool, self.actor, self.calls = Speeds(), pool, actor, 0
+        self.planner, self.pool, self.actor, self.calls = ThreeSpeedPlanner(scale=4.0), pool, actor, 0
 
     def forward(self, obs):
         self.calls += 1
@@ -332,10 +314,10 @@ def test_actor_killed_during_an_evaluation_costs_its_episodes(fault_pool, scenes
     out = evaluator.metrics.compute()
     assert out["closed_loop/failed_sessions"].item() == 2 and out["closed_loop/episodes"].item() == 2
     # the healthy actor's episodes are the in-process ones; the next evaluation uses the restarted actor again
-    healthy = rollout(Speeds(), in_process(unfaithful_prob=0.0), scenes[:2], torch.tensor([10, 12]), 1, 3)
+    healthy = rollout(ThreeSpeedPlanner(scale=4.0), in_process(unfaithful_prob=0.0), scenes[:2], torch.tensor([10, 12]), 1, 3)
     assert torch.equal(record.reward[:2].nan_to_num(), healthy.reward.nan_to_num())
     again = ClosedLoopEvaluator(fault_pool, steps=3, group_size=1)
-    assert not again(Speeds(), [*scenes, scenes[1]], torch.tensor([10, 12, 14, 16])).is_session_failed.any()
+    assert not again(ThreeSpeedPlanner(scale=4.0), [*scenes, scenes[1]], torch.tensor([10, 12, 14, 16])).is_session_failed.any()
 
 
 def test_hung_actor_times_out_and_is_restarted(fault_pool, fault_marker, scenes, caplog):
