@@ -110,6 +110,28 @@ def test_regularization_averages_steps_then_rollouts_then_scenes():
     assert grpo.regularization(per_step, valid, keep).item() == pytest.approx((3.5 + 5.0) / 2)
 
 
+def test_budget_normaliser_divides_by_the_group_budget_not_the_kept_count():
+    """Dr. GRPO's constant normaliser: kept values of the non-skipped scenes summed, over sum_b slots_b."""
+    values = torch.tensor([[1.0, 2.0, 100.0], [3.0, 100.0, 100.0], [4.0, 5.0, 6.0]])
+    keep = torch.tensor([[True, True, False], [True, False, False], [True, True, True]])
+    slots = torch.tensor([3, 3, 3])
+    assert grpo.group_mean(values, keep).item() == pytest.approx((1.5 + 5.0) / 2)  # Eq. 11's 1/|G*|
+    assert grpo.group_mean(values, keep, slots).item() == pytest.approx((1 + 2 + 4 + 5 + 6) / 9)  # scene 1 skipped
+    fewer = keep.clone()
+    fewer[2, 2] = False  # a filter drops one rollout: the kept mean's divisor shrinks, the budget's does not
+    assert grpo.group_mean(values, fewer, slots).item() == pytest.approx((1 + 2 + 4 + 5) / 9)
+    assert grpo.group_mean(values, fewer).item() == pytest.approx((1.5 + 4.5) / 2)
+    theta = torch.zeros(2, dtype=torch.float64, requires_grad=True)  # the loss's gradient scales the same way
+    mean_logp = torch.log_softmax(theta, 0)[torch.tensor([[0, 1, 0], [0, 0, 0], [1, 1, 0]])]
+    adv = torch.tensor([[1.0, -1.0, 0.0], [0.0, 0.0, 0.0], [2.0, -2.0, 0.0]], dtype=torch.float64)
+    (grad,) = torch.autograd.grad(grpo.cl_grpo_loss(adv, mean_logp, fewer, slots), theta)
+    d = torch.tensor([[0.5, -0.5], [-0.5, 0.5]], dtype=torch.float64)  # d log pi(k) / d theta at theta = 0
+    expected = -(1.0 * d[0] - 1.0 * d[1] + 2.0 * d[1] - 2.0 * d[1]) / 9  # the kept rows of scenes 0 and 2
+    torch.testing.assert_close(grad, expected)
+    with pytest.raises(ValueError, match="slots"):
+        grpo.group_mean(values, keep, torch.tensor([1, 3, 3]))
+
+
 def test_total_loss_and_bad_arguments():
     assert grpo.total_loss(torch.tensor(1.0), torch.tensor(2.0), torch.tensor(3.0), beta=0.4, lam=0.1).item() \
         == pytest.approx(1.0 + 0.8 - 0.3)

@@ -365,6 +365,39 @@ def test_fit_in_first_decision_mode_reads_only_the_first_step(world, tmp_path):
     assert len(recorder.updates) == 2 and all(stats["train/logprob_gap_max"] < 1e-5 for stats in recorder.updates)
 
 
+def test_fit_in_induced_mode_with_filter_queue_and_budget_normaliser(world, tmp_path):
+    """The induced mode in the full system: the AVFE filter and the queue on, an unfaithful world model, the loss
+    normalised by the group budget. Only each group's branch decision is read, every update logs its branch."""
+    module = grpo_module(world, group=GroupConfig(mode="induced", size=4, steps=STEPS, branch_steps=[1]),
+                         advantage=AdvantageConfig(normaliser="budget"))
+    policy_before, read, groups = policy_vector(module), [], []
+
+    class Spy(Callback):
+        def on_train_start(self, trainer, pl_module):
+            rule = pl_module.rule
+            policy_logits, losses = rule.policy_logits, rule.losses
+
+            def spy_logits(record, state_of, rows):
+                read.append(rows.clone())
+                return policy_logits(record, state_of, rows)
+
+            def spy_losses(group, advantage, keep):
+                groups.append(group)
+                return losses(group, advantage, keep)
+
+            rule.policy_logits, rule.losses = spy_logits, spy_losses
+
+    recorder = Recorder()
+    callbacks = [AVFEFilter(checkpoint=world["avfe"]), HardSceneQueue(every_n_updates=2, max_steps_per_scene=2),
+                 Spy(), recorder]
+    trainer(tmp_path, 2, callbacks).fit(module, datamodule(world))
+    assert module.updates == 2 and not torch.equal(policy_vector(module), policy_before)
+    assert len(groups) == 2 and all(g.branch_step is not None and g.record.steps == STEPS for g in groups)
+    assert all(len(rows) and (rows % STEPS == 0).all() for rows in read)  # branch decisions only
+    assert len(recorder.updates) == 2
+    assert all(0.0 <= stats["train/branch_step_mean"] <= 1.0 for stats in recorder.updates)
+
+
 def test_stream_renderers_need_a_world_model_that_adopts_them(world, tmp_path):
     class OwnFrames(EmbeddedWorldModel):  # stands for a world model that draws without SceneRenderers
         adopt_renderers = None

@@ -144,35 +144,47 @@ def rollout_logprob(logp_steps: Tensor, valid: Tensor) -> Tensor:
     return masked_step_mean(logp_steps, valid)
 
 
-def group_mean(values: Tensor, keep: Tensor) -> Tensor:
+def group_mean(values: Tensor, keep: Tensor, slots: Tensor | None = None) -> Tensor:
     """``E_xi[(1/|G*|) sum_{g in G*} v_g]`` (the average of Eqs. 11 and 13): mean over each scene's kept
     rollouts, then over the scenes with
     ``|G*| >= 2`` (the skipped ones contribute nothing). ``values [B, G]``, ``keep [B, G]`` -> scalar; an exact
     (differentiable) zero when every scene is skipped.
+
+    With ``slots [B]`` (each scene's group budget, e.g. its G present members) the sum over the kept rollouts of
+    the non-skipped scenes is divided by the constant ``sum_b slots_b`` instead (Dr. GRPO's constant normaliser):
+    a filter that keeps fewer rollouts then takes no larger steps on them.
     """
     check_tensor(values, "values", min_dims=2)
     check_mask(keep, "keep", values.shape)
     count = keep.sum(-1)  # (B,)
     is_used = count >= 2  # (B,)
-    per_scene = torch.where(keep, values, torch.zeros_like(values)).sum(-1) / count.clamp(min=1)  # (B,)
+    kept_sum = torch.where(keep, values, torch.zeros_like(values)).sum(-1)  # (B,)
+    if slots is not None:
+        if slots.shape != count.shape or bool((slots < count).any()):
+            raise ValueError(f"slots {list(slots.shape)} must give each of the {len(count)} scenes at least its "
+                             "kept rollouts")
+        return torch.where(is_used, kept_sum, torch.zeros_like(kept_sum)).sum() / slots.sum().clamp(min=1)
+    per_scene = kept_sum / count.clamp(min=1)  # (B,)
     if not is_used.any():
         return per_scene.sum() * 0.0
     return per_scene[is_used].mean()
 
 
-def cl_grpo_loss(advantage: Tensor, mean_logp: Tensor, keep: Tensor) -> Tensor:
+def cl_grpo_loss(advantage: Tensor, mean_logp: Tensor, keep: Tensor, slots: Tensor | None = None) -> Tensor:
     """Closed-loop GRPO loss ``L = -(1/|G*|) sum_{g in G*} A_g l_g(theta)`` per scene (Eq. 11),
-    averaged over the scenes that are not skipped (``|G*| >= 2``).
+    averaged over the scenes that are not skipped (``|G*| >= 2``); with ``slots`` the constant normaliser of
+    ``group_mean``.
 
     Args:
         advantage: ``[B, G]`` A_g (constants; detached here).
         mean_logp: ``[B, G]`` l_g(theta) from :func:`rollout_logprob`, carrying the policy's gradient.
         keep: ``[B, G]`` bool membership of G*.
+        slots: ``[B]`` each scene's group budget (None: Eq. 11's 1/|G*|).
     """
     check_tensor(advantage, "advantage", min_dims=2)
     if advantage.shape != mean_logp.shape:
         raise ValueError(f"advantage {list(advantage.shape)} and mean_logp {list(mean_logp.shape)} must match")
-    return -group_mean(advantage.detach() * mean_logp, keep)
+    return -group_mean(advantage.detach() * mean_logp, keep, slots)
 
 
 def categorical_kl(logits_p: Tensor, logits_q: Tensor) -> Tensor:
@@ -195,12 +207,13 @@ def categorical_entropy(logits: Tensor) -> Tensor:
     return -(log_p.exp() * log_p).sum(-1)
 
 
-def regularization(per_step: Tensor, valid: Tensor, keep: Tensor) -> Tensor:
+def regularization(per_step: Tensor, valid: Tensor, keep: Tensor, slots: Tensor | None = None) -> Tensor:
     """Step-then-rollout average of Eq. 13: ``(1/|G*|) sum_{g in G*} (1/|T_g|) sum_{l in T_g} v``
-    per scene, then the mean over non-skipped scenes. ``per_step [B, G, L]`` (KL or entropy of each state),
-    ``valid [B, G, L]``, ``keep [B, G]`` -> scalar. L_kl's ``E_{l,g}`` uses the same average as L_ae.
+    per scene, then the mean over non-skipped scenes (with ``slots``: ``group_mean``'s constant normaliser).
+    ``per_step [B, G, L]`` (KL or entropy of each state), ``valid [B, G, L]``, ``keep [B, G]`` -> scalar. L_kl's
+    ``E_{l,g}`` uses the same average as L_ae.
     """
-    return group_mean(masked_step_mean(per_step, valid), keep)
+    return group_mean(masked_step_mean(per_step, valid), keep, slots)
 
 
 def total_loss(cl_grpo: Tensor, kl: Tensor, entropy: Tensor, beta: float = 0.4, lam: float = 1e-3) -> Tensor:

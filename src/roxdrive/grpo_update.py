@@ -21,6 +21,7 @@ from roxdrive.faithfulness import FilterResult, RolloutFilter
 from roxdrive.rollout import (
     GROUP_MODES,
     Group,
+    GroupMode,
     GroupModeName,
     RolloutRecord,
     device_of,
@@ -39,22 +40,30 @@ class GroupConfig:
     """The group rollout of each scene (Sec. 4.3; ``roxdrive.rollout.GROUP_MODES``).
 
     Args:
-        mode: ``sample`` (G independent sampled sessions, in-house), ``tree`` (enumerate and expand, nuScenes) or
+        mode: ``sample`` (G independent sampled sessions, in-house), ``tree`` (enumerate and expand, nuScenes),
             ``first`` (ours: G distinct first decisions, then the greedy policy; the losses train the first
-            decision only).
+            decision only) or ``induced`` (ours: the greedy policy drives k steps, then G distinct decisions at
+            that policy-induced state, then the greedy policy; the losses train that decision only).
         size: what the mode's number means: G sessions (sample), the branching factor b (tree; logical group b^L)
-            or G first decisions (first). Paper: in-house 4 (sample), nuScenes 6 (tree, 6 x 6). Needs >= 2 (and
-            K >= size in tree and first modes).
+            or G distinct decisions (first, induced). Paper: in-house 4 (sample), nuScenes 6 (tree, 6 x 6). Needs
+            >= 2 (and K >= size in tree, first and induced modes).
         steps: decision steps L of a rollout; with the world model's ``chunk_frames`` the horizon is
             ``steps * chunk_frames`` frames (nuScenes 2 x 24, in-house 10 x 8, embedded 4 x 12), at most the
             DataModule's ``rollout_frames``.
         temperature: sampling temperature of softmax(z / temperature) (paper 1.0); the losses use the same.
+        branch_steps: ``induced`` only: the greedy steps k before the branch, drawn uniformly per window where the
+            greedy policy does not fail (each in [0, steps); 0 is the logged start).
+        failure_lead: ``induced`` only: where the greedy policy fails at step f, the window branches at
+            max(f - failure_lead, 0) (0: at the failing decision). The DataModule's ``rollout_frames`` should
+            hold (max k + steps) chunks: a window whose scene ends sooner branches earlier.
     """
 
     mode: GroupModeName = "sample"
     size: int = 4
     steps: int = 4
     temperature: float = 1.0
+    branch_steps: list[int] = field(default_factory=lambda: [0, 1, 2])
+    failure_lead: int = 0
 
     def problems(self) -> list[str]:
         problems = []
@@ -66,7 +75,15 @@ class GroupConfig:
             problems.append(f"group.steps={self.steps}: must be >= 1")
         if not self.temperature > 0:
             problems.append(f"group.temperature={self.temperature}: must be > 0")
+        if self.mode == "induced" and (not self.branch_steps or any(not 0 <= k < self.steps for k in self.branch_steps)):
+            problems.append(f"group.branch_steps={list(self.branch_steps)}: need values in [0, steps={self.steps})")
+        if self.failure_lead < 0:
+            problems.append(f"group.failure_lead={self.failure_lead}: must be >= 0")
         return problems
+
+    def mode_strategy(self) -> GroupMode:
+        """The ``roxdrive.rollout`` group mode these knobs name."""
+        return group_mode(self.mode, self.size, self.branch_steps, self.failure_lead)
 
 
 @dataclass(frozen=True)
@@ -83,6 +100,10 @@ class AdvantageConfig:
             returns, TRL's ``scale_rewards="batch"``) or ``none`` (centred only, Dr. GRPO). With ``group`` an
             all-safe group's centimetre progress differences get the same +-1 advantages as a crash-versus-safe
             group's (docs/grpo.md measures the difference).
+        normaliser: the average of Eqs. 11 and 13: ``kept`` (the paper's 1/|G*| per scene, then the mean over the
+            scenes) or ``budget`` (Dr. GRPO's constant: the sum over kept rollouts divided by the update's group
+            budget, every present member of every rolled-out scene), so that a filter which keeps fewer
+            rollouts does not also take larger steps on them.
     """
 
     gamma: float = 0.99
@@ -90,6 +111,7 @@ class AdvantageConfig:
     eps: float = 1e-12
     zero_std_tol: float = 1e-6
     scale: grpo.AdvantageScale = "group"
+    normaliser: Literal["kept", "budget"] = "kept"
 
     def problems(self) -> list[str]:
         problems = [f"advantage.{name}={value}: must be >= 0" for name, value in
@@ -100,6 +122,8 @@ class AdvantageConfig:
             problems.append(f"advantage.gamma={self.gamma}: must lie in (0, 1]")
         if self.scale not in grpo.ADVANTAGE_SCALES:
             problems.append(f"advantage.scale={self.scale!r}: choose one of {', '.join(grpo.ADVANTAGE_SCALES)}")
+        if self.normaliser not in ("kept", "budget"):
+            problems.append(f"advantage.normaliser={self.normaliser!r}: choose kept or budget")
         return problems
 
 
@@ -270,7 +294,7 @@ class GRPOUpdate:
         self.policy, self.reference, self.world_model = policy, reference, world_model
         self.scorer_config, self.group, self.advantage, self.regularisation = (scorer_config, group, advantage,
                                                                                regularisation)
-        self.mode, self.selection = group_mode(group.mode, group.size), selection.rule()
+        self.mode, self.selection = group.mode_strategy(), selection.rule()
         self.generator, self.timer = generator, timer
         self.history = dict(history_frames=history_frames, history_stride=history_stride)
 
@@ -361,9 +385,11 @@ class GRPOUpdate:
             entropy = entropy.index_put(at, grpo.categorical_entropy(logits))
         gap = (logp.detach()[rows.to(device)].cpu() - record.log_prob.flatten()[rows]).abs()  # (N,)
         is_step_used, keep, advantage = is_step_used.to(device), keep.to(device), advantage.to(device)
-        l_grpo = grpo.cl_grpo_loss(advantage.float(), grpo.rollout_logprob(logp.view(shape), is_step_used), keep)
-        l_kl = grpo.regularization(kl.view(shape), is_step_used, keep)
-        l_ae = grpo.regularization(entropy.view(shape), is_step_used, keep)
+        slots = (~group.is_absent).sum(-1).to(device) if self.advantage.normaliser == "budget" else None  # (B,)
+        l_grpo = grpo.cl_grpo_loss(advantage.float(), grpo.rollout_logprob(logp.view(shape), is_step_used), keep,
+                                   slots)
+        l_kl = grpo.regularization(kl.view(shape), is_step_used, keep, slots)
+        l_ae = grpo.regularization(entropy.view(shape), is_step_used, keep, slots)
         total = grpo.total_loss(l_grpo, l_kl, l_ae, r.beta, r.lam)
         if not torch.isfinite(total):
             raise FloatingPointError(f"GRPO update: the RL loss is not finite (L_cl-grpo {l_grpo.item()}, L_kl "

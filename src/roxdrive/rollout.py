@@ -9,7 +9,10 @@ the closed-loop evaluator (paper Algorithm 1, lines 5-12; Sec. 4.3).
   leaves (6 x 6 = 36). Branching forks world-model sessions (``fork_sessions``), so the world model's session
   state must live in ``Sessions`` (true of every ``SessionWorldModel``).
 * ``first_decision_rollout``: G distinct first decisions (tree mode's first stage), then the greedy policy (ours).
-* The group modes (``GroupMode``: ``SampledGroups``, ``TreeGroups``, ``FirstDecisionGroups``, by name in
+* ``induced_state_rollout``: the greedy policy drives k steps, the session forks G ways there, G distinct
+  decisions at that policy-induced state, then the greedy policy (ours).
+* The group modes (``GroupMode``: ``SampledGroups``, ``TreeGroups``, ``FirstDecisionGroups``,
+  ``InducedStateGroups``, by name in
   ``GROUP_MODES``) wrap them for the GRPO update: each returns a ``Group``, the ``RolloutRecord``, the duplicate
   leaves ``is_absent``, the id of the state each step was decided in and the steps the losses train.
 
@@ -22,7 +25,7 @@ here takes gradients; the planner's mode (train / eval) is the caller's.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, fields, replace
 from functools import partial
 from typing import Any, Literal
@@ -408,23 +411,130 @@ def first_decision_rollout(planner: nn.Module, world_model: WorldModel, scenes: 
     _check_horizon(scenes, start_frames, steps, world_model.chunk_frames)
     with section(timer, "world_model"):
         sessions = world_model.reset(scenes, start_frames, G)
-    scorers = scene_scorers(scenes, scorer_config, timer)
+    record = _decide_then_follow(planner, world_model, scenes, sessions, Lh, scene_scorers(scenes, scorer_config, timer),
+                                 temperature, generator, history_frames, history_stride, timer, then)
+    return record, torch.zeros(B, G, dtype=torch.bool), first_shared_states(B, G, Lh)
+
+
+def first_shared_states(B: int, G: int, L: int) -> Tensor:
+    """``state_of [B, G, L]`` of groups whose G siblings decide their first step in one state and every later
+    step in a state of their own."""
+    state_of = torch.arange(B * G * L).view(B, G, L)
+    state_of[:, :, 0] = state_of[:, :1, 0]
+    return state_of
+
+
+def _decide_then_follow(planner: nn.Module, world_model: WorldModel, scenes: list[Scene], sessions: Sessions,
+                        steps: int, scorers: list[SceneScorer], temperature: float,
+                        generator: torch.Generator | None, history_frames: int, history_stride: int,
+                        timer: Timer | None, then: Literal["argmax", "sample"] = "argmax") -> RolloutRecord:
+    """From open ``sessions`` (B scenes x G siblings in one state): G distinct decisions (Gumbel top-k), then
+    ``steps - 1`` steps of ``then``; the record of those ``steps`` steps (its video is the sessions' whole one)."""
+    B, G = len(scenes), sessions.group_size
     enumerate_first = partial(enumerate_candidates, branches=G, temperature=temperature, generator=generator)
     first, sessions = drive(EnumeratingPlanner(planner, G), world_model, scenes, sessions, 1, scorers,
                             enumerate_first, history_frames, history_stride, timer)
-    record = first
-    if Lh > 1:
-        later = partial(select_candidates, select=then, temperature=temperature, generator=generator)
-        rest, _ = drive(planner, world_model, scenes, sessions, Lh - 1, scorers, later, history_frames,
-                        history_stride, timer)
-        later = rest.step_tensors()
-        steps_of = {name: torch.cat([value, later[name]], dim=2) for name, value in first.step_tensors().items()}
-        video_valid = torch.cat([torch.ones(B, G, 1, dtype=torch.bool),
-                                 steps_of["is_valid"].repeat_interleave(rest.chunk_frames, -1)], -1)
-        record = replace(rest, **step_fields(steps_of), video_valid=video_valid)
-    state_of = torch.arange(B * G * Lh).view(B, G, Lh)
-    state_of[:, :, 0] = state_of[:, :1, 0]  # (B, G) siblings decide their first step in one state
-    return record, torch.zeros(B, G, dtype=torch.bool), state_of
+    if steps == 1:
+        return first
+    later = partial(select_candidates, select=then, temperature=temperature, generator=generator)
+    rest, _ = drive(planner, world_model, scenes, sessions, steps - 1, scorers, later, history_frames,
+                    history_stride, timer)
+    later_steps = rest.step_tensors()
+    steps_of = {name: torch.cat([value, later_steps[name]], dim=2) for name, value in first.step_tensors().items()}
+    video_valid = torch.cat([torch.ones(B, G, 1, dtype=torch.bool),
+                             steps_of["is_valid"].repeat_interleave(rest.chunk_frames, -1)], -1)
+    return replace(rest, **step_fields(steps_of), video_valid=video_valid)
+
+
+def select_scenes(sessions: Sessions, rows: list[int]) -> Sessions:
+    """The sessions of scenes ``rows`` (indices into ``sessions.scenes``, in that order), every per-session tensor,
+    list and state entry with them; ``scene_index`` is renumbered into the selected scenes."""
+    S, G = len(sessions), sessions.group_size
+    index = torch.tensor([b * G + g for b in rows for g in range(G)], dtype=torch.long)
+
+    def pick(value: Any) -> Any:
+        if isinstance(value, Tensor) and value.dim() > 0 and value.shape[0] == S:
+            return value[index.to(value.device)]
+        if isinstance(value, list) and len(value) == S and value is not sessions.scenes:
+            return [value[i] for i in index.tolist()]
+        return value
+
+    changes = {f.name: pick(getattr(sessions, f.name)) for f in fields(sessions)
+               if f.name not in ("scenes", "group_size", "state", "scene_index")}
+    scene_index = torch.arange(len(rows), device=sessions.scene_index.device).repeat_interleave(G)
+    return replace(sessions, **changes, scenes=[sessions.scenes[b] for b in rows], scene_index=scene_index,
+                   state={k: pick(v) for k, v in sessions.state.items()})
+
+
+def cat_records(records: list[RolloutRecord], order: Tensor) -> RolloutRecord:
+    """One record of the scenes of ``records`` (same G, L, chunk and video length), concatenated and then
+    reordered: scene ``i`` of the result is scene ``order[i]`` of the concatenation."""
+    first = records[0]
+    order_list = order.tolist()
+
+    def join(name: str) -> Any:
+        values = [getattr(r, name) for r in records]
+        if isinstance(values[0], Tensor):
+            return torch.cat(values, 0)[order]
+        joined = [v for value in values for v in value]
+        return [joined[i] for i in order_list]
+
+    changes = {f.name: join(f.name) for f in fields(first) if f.name not in ("group_size", "chunk_frames", "terms")}
+    terms = {name: torch.cat([r.terms[name] for r in records], 0)[order] for name in first.terms}
+    return replace(first, **changes, terms=terms)
+
+
+def induced_state_rollout(planner: nn.Module, world_model: WorldModel, scenes: list[Scene], start_frames: Tensor,
+                          branches: int, steps: int, scorer_config: ScorerConfig, temperature: float,
+                          generator: torch.Generator | None, history_frames: int, history_stride: int,
+                          branch_steps: Sequence[int] = (0, 1, 2), failure_lead: int = 0,
+                          timer: Timer | None = None) -> tuple[RolloutRecord, Tensor, Tensor, Tensor]:
+    """Groups at policy-induced states (ours; Sec. 4.1's premise, VinePPO's Monte-Carlo values from intermediate
+    states): the greedy policy drives each window ``steps`` steps once; the window branches at step ``k``, where
+    ``k`` = (its first greedy failure step - ``failure_lead``, at least 0) when greedy fails, else a draw from
+    ``branch_steps`` (``generator``), at most what the scene holds after ``k + steps`` steps. At that state (its
+    observation holds generated frames for ``k`` >= 1) the session is forked ``branches`` = G ways, the G
+    siblings take G distinct decisions (Gumbel top-k of softmax(z / T)) and then follow the greedy policy for
+    ``steps - 1`` steps. The greedy prefix is shared by the siblings, world-model error draw included.
+
+    Returns ``(record, is_absent [B, G], state_of [B, G, L], branch_step [B])``: the record of the ``steps`` steps
+    from the branch point (its video starts at the branch frame, ``start_xyyaw[:, :, 0]`` is the branch pose), no
+    member absent, the siblings sharing the branch state; ``branch_step`` is each window's ``k``.
+    """
+    B, G, Lh, chunk = len(scenes), branches, steps, world_model.chunk_frames
+    start_frames = torch.as_tensor(start_frames, dtype=torch.long).reshape(-1)
+    _check_horizon(scenes, start_frames, steps, chunk)
+    if not branch_steps or min(branch_steps) < 0 or max(branch_steps) >= steps or failure_lead < 0:
+        raise ValueError(f"branch_steps={list(branch_steps)} must be non-empty values in [0, steps={steps}) and "
+                         f"failure_lead={failure_lead} >= 0")
+    scorers = scene_scorers(scenes, scorer_config, timer)
+    with section(timer, "world_model"):
+        sessions = world_model.reset(scenes, start_frames, 1)
+    greedy = partial(select_candidates, select="argmax")
+    snapshots = [sessions]  # snapshots[t]: the sessions after t greedy steps
+    failed_at = torch.full((B,), -1, dtype=torch.long)  # (B,) the first greedy step that failed, -1 for none
+    for t in range(Lh):  # the last step only tells whether greedy fails at step L - 1
+        step, sessions = drive(planner, world_model, scenes, sessions, 1, scorers, greedy, history_frames,
+                               history_stride, timer)
+        failed_at[(failed_at < 0) & step.is_failed[:, 0]] = t
+        if t < Lh - 1:
+            snapshots.append(sessions)
+    choices = torch.as_tensor(list(branch_steps), dtype=torch.long)
+    drawn = choices[torch.randint(len(choices), (B,), generator=generator)]
+    branch = torch.where(failed_at >= 0, (failed_at - failure_lead).clamp(min=0), drawn)
+    room = torch.tensor([(s.num_frames - 1 - int(t)) // chunk - Lh for s, t in zip(scenes, start_frames, strict=True)])
+    branch = torch.minimum(branch, room)
+    records, rows_of = [], []
+    for k in torch.unique(branch).tolist():
+        rows = torch.nonzero(branch == k).flatten().tolist()
+        fork = fork_sessions(select_scenes(snapshots[k], rows), G)
+        sub = _decide_then_follow(planner, world_model, [scenes[b] for b in rows], fork, Lh,
+                                  [scorers[b] for b in rows], temperature, generator, history_frames,
+                                  history_stride, timer)
+        records.append(replace(sub, video=sub.video[:, :, k * chunk:]))
+        rows_of += rows
+    record = cat_records(records, torch.argsort(torch.tensor(rows_of)))
+    return record, torch.zeros(B, G, dtype=torch.bool), first_shared_states(B, G, Lh), branch
 
 
 @dataclass
@@ -435,6 +545,7 @@ class Group:
     is_absent: Tensor  #: [B, G] bool, a duplicate leaf of a tree branch that ended early (not a group member)
     state_of: Tensor  #: [B, G, L] long, the id of the state each step was decided in (siblings share it)
     is_step_trained: Tensor  #: [B, G, L] bool, the steps whose decisions the losses train (drawn from pi_theta)
+    branch_step: Tensor | None = None  #: [B] long, the greedy steps before the group branched (``induced``)
 
 
 class GroupMode:
@@ -446,6 +557,11 @@ class GroupMode:
 
     def __init__(self, size: int):
         self.size = int(size)
+
+    @classmethod
+    def from_knobs(cls, size: int, branch_steps: Sequence[int] = (0, 1, 2), failure_lead: int = 0) -> GroupMode:
+        """The mode from the group knobs (``grpo_update.GroupConfig``); a mode reads the ones it documents."""
+        return cls(size)
 
     def problems(self, num_anchors: int) -> list[str]:
         return []
@@ -510,14 +626,39 @@ class FirstDecisionGroups(_Enumerating):
         return Group(record, is_absent, state_of, record.is_valid & (torch.arange(record.steps) == 0))
 
 
+class InducedStateGroups(_Enumerating):
+    """``induced`` (ours; docs/grpo.md): ``size`` = G distinct decisions at a policy-induced state: the greedy
+    policy drives each window ``k`` steps (``k`` the step of its greedy failure less ``failure_lead``, or a draw
+    from ``branch_steps``), the session is forked G ways there and the siblings' decisions are followed greedily
+    (``induced_state_rollout``). Only that decision is trained, in a state the policy's own actions produced,
+    whose observation holds generated frames; the record covers the L steps from the branch point."""
+
+    name = "induced"
+
+    def __init__(self, size: int, branch_steps: Sequence[int] = (0, 1, 2), failure_lead: int = 0):
+        super().__init__(size)
+        self.branch_steps, self.failure_lead = tuple(int(k) for k in branch_steps), int(failure_lead)
+
+    @classmethod
+    def from_knobs(cls, size: int, branch_steps: Sequence[int] = (0, 1, 2), failure_lead: int = 0) -> GroupMode:
+        return cls(size, branch_steps, failure_lead)
+
+    def __call__(self, planner, world_model, scenes, start_frames, steps, scorer_config, temperature, generator,
+                 history_frames, history_stride, timer=None) -> Group:
+        record, is_absent, state_of, branch = induced_state_rollout(
+            planner, world_model, scenes, start_frames, self.size, steps, scorer_config, temperature, generator,
+            history_frames, history_stride, self.branch_steps, self.failure_lead, timer)
+        return Group(record, is_absent, state_of, record.is_valid & (torch.arange(record.steps) == 0), branch)
+
+
 #: the group modes by name (``GRPOModule``'s ``group.mode``)
 GROUP_MODES: dict[str, type[GroupMode]] = {mode.name: mode for mode in (SampledGroups, TreeGroups,
-                                                                          FirstDecisionGroups)}
-GroupModeName = Literal["sample", "tree", "first"]
+                                                                          FirstDecisionGroups, InducedStateGroups)}
+GroupModeName = Literal["sample", "tree", "first", "induced"]
 
 
-def group_mode(name: str, size: int) -> GroupMode:
-    """The group mode called ``name`` with its ``size`` (``GROUP_MODES``)."""
+def group_mode(name: str, size: int, branch_steps: Sequence[int] = (0, 1, 2), failure_lead: int = 0) -> GroupMode:
+    """The group mode called ``name`` from its knobs (``GROUP_MODES``; each mode reads the knobs it documents)."""
     if name not in GROUP_MODES:
         raise ValueError(f"group mode {name!r}: choose one of {', '.join(GROUP_MODES)}")
-    return GROUP_MODES[name](size)
+    return GROUP_MODES[name].from_knobs(size, branch_steps, failure_lead)

@@ -54,7 +54,7 @@ from roxdrive.grpo_update import (
 )
 from roxdrive.losses import imitation_loss
 from roxdrive.planner import Planner, parameter_groups
-from roxdrive.rollout import RolloutRecord, group_mode
+from roxdrive.rollout import RolloutRecord
 from roxdrive.scoring import ScorerConfig
 from roxdrive.stages.grpo_logging import timing_statistics, update_statistics
 from roxdrive.tables import rollout_pictures
@@ -227,7 +227,7 @@ class GRPOModule(pl.LightningModule):
                 model.eval().requires_grad_(False)
         problems = setup_problems(dm, self.policy, self.planner_meta["vocabulary"]["frame_rate"], self.world_model,
                                   self.val_world_model, g.steps, self.hard_queue is not None)
-        problems += group_mode(g.mode, g.size).problems(self.policy.num_anchors)
+        problems += g.mode_strategy().problems(self.policy.num_anchors)
         if problems:
             raise ValueError("GRPOModule: " + "; ".join(problems))
         self.generator = torch.Generator().manual_seed(hp.seed + self.trainer.global_rank)

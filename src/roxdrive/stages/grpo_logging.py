@@ -69,6 +69,9 @@ def update_statistics(result: UpdateResult, a_max: float, quality_term: str, que
               "train/mixed_advantage_share": grpo.advantage_share(adv.advantage, outcomes.is_mixed_group)}
     if result.is_greedy_failure is not None:
         stats["train/greedy_failure_fraction"] = result.is_greedy_failure.float().mean()
+    if result.group.branch_step is not None:  # induced mode: how far the policy drove before the group branched
+        stats["train/branch_step_mean"] = result.group.branch_step.float().mean()
+        stats["train/induced_fraction"] = (result.group.branch_step > 0).float().mean()
     if filtered is not None:
         eligible = judged & filtered.is_eligible
         truth = record.is_faithful  # the world model's own error draw (all True when it reports none)
