@@ -23,8 +23,9 @@ Decisions taken here, once:
   ``max_steps_per_scene`` decision steps, frames ``start + l * decision_frames`` (only those with a full
   history and a full expert future), each an imitation sample (observation + expert future) for L_hard.
 * The queue holds scene ids and start frames only; the samples are re-read through the DataModule when a revision
-  runs (``roxdrive.grpo.RevisionData``: the stored scenes by id, the revision samples of their logged states), so ``state_dict`` is small and a resumed run continues with the
-  same queue. Under DDP each rank keeps its own queue (its scenes stay on it); ``state_dict`` gathers every
+  runs (``roxdrive.grpo.RevisionData``: the training scenes by id, the revision samples of their logged states), so
+  ``state_dict`` is small and a resumed run continues with the same queue. A scene of the training stream
+  (``train_stream``) is not stored: the DataModule generates it again from its id (``streamed_scene``). Under DDP each rank keeps its own queue (its scenes stay on it); ``state_dict`` gathers every
   rank's queue into the checkpoint and ``load_state_dict`` deals the saved entries out again round-robin
   over the ranks of the resumed run (the same queues when the world size is unchanged).
 """

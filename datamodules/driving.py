@@ -24,6 +24,8 @@ from roxdrive.scenes import IndexEntry, Scene, SceneError, SceneIndex
 log = logging.getLogger(__name__)
 
 Task = Literal["imitation", "inverse_dynamics", "closed_loop"]
+#: streamed training scenes a DataModule keeps for hard-scene revision (``DrivingDataModule.streamed_scene``)
+STREAM_SCENES_KEPT = 16
 
 
 # --------------------------------------------------------------------------------------------- sources
@@ -236,10 +238,16 @@ class WindowDataset(Dataset):
 
 def imitation_item(store: SceneStore, entry: IndexEntry, t: int, dm: DrivingDataModule) -> dict:
     """One ``ImitationBatch`` row: history frames up to t, ego status at t, expert future and agents."""
-    scene = store.scene(entry)
+    return scene_imitation_item(store.scene(entry), lambda frames, camera: store.front_frames(entry, frames, camera),
+                                t, dm)
+
+
+def scene_imitation_item(scene: Scene, front_frames: Callable[[np.ndarray, str], torch.Tensor], t: int,
+                         dm: DrivingDataModule) -> dict:
+    """``imitation_item`` of a scene in memory, its frames from ``front_frames(frames, camera)``."""
     xyyaw = scene.ego_xyyaw()
     hist = t - dm.history_stride * np.arange(dm.history_frames - 1, -1, -1)
-    frames = torch.stack([store.front_frames(entry, hist, cam) for cam in dm.cameras], dim=1)
+    frames = torch.stack([front_frames(hist, cam) for cam in dm.cameras], dim=1)
     fut = np.arange(t + 1, t + dm.future_frames + 1)
     ego = torch.as_tensor(xyyaw[t], dtype=torch.float64)
     future = global_to_ego_xyyaw(torch.as_tensor(xyyaw[fut]), ego).float()
@@ -462,6 +470,8 @@ class DrivingDataModule(pl.LightningDataModule):
         self.source, self.root, self.task = source, root, task
         self.train_stream, self.stream_windows_per_scene = train_stream, stream_windows_per_scene
         self.stream_renderers = stream_renderers
+        self._stream_scenes: OrderedDict[str, Scene] = OrderedDict()
+        self._stream_renderers: dict[str, SceneRenderer] = {}
         self.batch_size, self.num_workers = batch_size, num_workers
         self.cameras = list(cameras) if cameras else ["front"]
         self.image_height, self.image_width, self.hfov_deg = image_height, image_width, hfov_deg
@@ -501,18 +511,58 @@ class DrivingDataModule(pl.LightningDataModule):
         return self.datasets["train"]
 
     def stored_scene_frames(self, scene_id: str) -> int | None:
-        """``roxdrive.grpo.RevisionData``: the number of frames of the stored training scene ``scene_id`` (None: the
-        training split has no such scene)."""
+        """``roxdrive.grpo.RevisionData``: the number of frames of the training scene ``scene_id``, stored or (with
+        ``train_stream``) streamed (None: no training scene of this dataset has that id)."""
         entry = self._training_entries().get(scene_id)
-        return None if entry is None else entry.num_frames
+        if entry is not None:
+            return entry.num_frames
+        scene = self.streamed_scene(scene_id)
+        return None if scene is None else scene.num_frames
 
     def revision_samples(self, states: list[tuple[str, int]]) -> ImitationBatch | None:
-        """``roxdrive.grpo.RevisionData``: one imitation batch of the logged states ``(scene_id, frame)`` of stored
-        training scenes (hard-scene revision, Eq. 12); None for no state."""
+        """``roxdrive.grpo.RevisionData``: one imitation batch of the logged states ``(scene_id, frame)`` of training
+        scenes, stored or streamed (hard-scene revision, Eq. 12); None for no state."""
         if not states:
             return None
-        dataset, entries = self.train_dataset, self._training_entries()
-        return collate([imitation_item(dataset.store, entries[sid], t, self) for sid, t in states])
+        dataset, entries, items = self.train_dataset, self._training_entries(), []
+        for sid, t in states:
+            if sid in entries:
+                items.append(imitation_item(dataset.store, entries[sid], t, self))
+                continue
+            scene = self.streamed_scene(sid)
+            if scene is None:
+                raise SceneError(f"hard scene {sid} is neither a stored nor a streamed training scene of {self.root}")
+            renderer = self._stream_renderers.setdefault(sid, SceneRenderer(scene, self.camera_config()))
+            items.append(scene_imitation_item(scene, lambda frames, camera, r=renderer, sc=scene: r.front(
+                torch.as_tensor(sc.ego_xyyaw()[frames], dtype=torch.float64),
+                torch.as_tensor(frames, dtype=torch.long)), t, self))
+        return collate(items)
+
+    def streamed_scene(self, scene_id: str) -> Scene | None:
+        """The training stream's scene ``scene_id`` (``SceneStream``), generated again from its generator index: a
+        streamed scene is deterministic in ``(synthetic_seed, index)``, so a hard-scene queue keeps only its id and
+        survives a resume. The last ``STREAM_SCENES_KEPT`` are kept. None: not a scene this stream draws."""
+        from roxdrive.scenes.synthetic import generate_scene, parse_scene_id, scene_split
+
+        if not self.train_stream:
+            return None
+        try:
+            info = parse_scene_id(scene_id)
+        except ValueError:
+            return None
+        seed, index = info["seed"], info["index"]
+        if seed != self.synthetic_seed or index < self.synthetic_scenes or scene_split(seed, index) != "train":
+            return None  # the rule SceneStream draws by
+        scene = self._stream_scenes.pop(scene_id, None)
+        if scene is None:
+            scene = generate_scene(seed, index, "train", self.synthetic_duration_s)
+            if scene.scene_id != scene_id:
+                return None
+        self._stream_scenes[scene_id] = scene
+        while len(self._stream_scenes) > STREAM_SCENES_KEPT:
+            dropped, _ = self._stream_scenes.popitem(last=False)
+            self._stream_renderers.pop(dropped, None)
+        return scene
 
     def _training_entries(self) -> dict[str, IndexEntry]:
         return {entry.scene_id: entry for entry, _ in self.train_dataset.windows}

@@ -10,6 +10,7 @@ from callbacks import AVFEFilter, HardScene, HardSceneQueue
 from datamodules import DrivingDataModule, ImitationBatch
 from roxdrive.avfe import AVFE, InverseDynamicsVelocityField
 from roxdrive.faithfulness import avfe_eligible, faithfulness_score, judged_frames
+from roxdrive.geometry import global_to_ego_xyyaw
 from roxdrive.grpo import is_hard_scene, rank_entries, rollout_progress
 from roxdrive.scenes import write_index, write_scene
 from roxdrive.world_model import EmbeddedWorldModel
@@ -211,6 +212,38 @@ def test_pop_batch_rereads_logged_states_and_state_round_trip(tmp_path):
     queue.load_state_dict({"queues": [[["nope", 8]]], "admitted": 1, "revisions": 0})
     with pytest.raises(ValueError, match="not in the training split"):
         queue.pop_batch(dm, decision_frames=12)
+
+
+def test_a_streamed_hard_scene_is_revised_from_its_id_and_survives_a_resume(tmp_path):
+    """The training stream's scenes are not stored: the queue keeps the id, the DataModule generates the scene
+    again (deterministic in seed and index), and the revision sample is the logged state rendered from it."""
+    from roxdrive.render import SceneRenderer
+    from roxdrive.scenes.synthetic import generate_scene, scene_id, scene_split
+
+    kw = dict(task="closed_loop", batch_size=2, num_workers=0, train_stream=True, synthetic_scenes=8,
+              synthetic_duration_s=20.0, root=str(tmp_path / "synthetic"), image_height=16, image_width=32)
+    dm = DrivingDataModule(**kw)
+    batch = next(iter(dm.train_dataloader()))
+    sid, start = batch.scene_id[0], int(batch.start_frame[0])
+    assert sid not in {entry.scene_id for entry, _ in dm.train_dataset.windows}  # a streamed scene
+    queue = HardSceneQueue(size=4, max_steps_per_scene=2)
+    queue.admit([sid], torch.tensor([start]), torch.tensor([True]))
+    resumed = HardSceneQueue(size=4, max_steps_per_scene=2)
+    resumed.load_state_dict(queue.state_dict())
+    revision = resumed.pop_batch(DrivingDataModule(**kw), decision_frames=12)  # a fresh DataModule, as on resume
+    assert revision.scene_id == [sid, sid] and revision.frame.tolist() == [start, start + 12]
+    scene = generate_scene(0, int(sid.split("-")[2]), "train", 20.0)
+    xyyaw = torch.as_tensor(scene.ego_xyyaw())
+    hist = torch.tensor([start - 8, start - 4, start])
+    expected = SceneRenderer(scene, dm.camera_config()).front(xyyaw[hist], hist)
+    torch.testing.assert_close(revision.frames[0, :, 0], expected)
+    future = global_to_ego_xyyaw(xyyaw[start + 1:start + 1 + dm.future_frames], xyyaw[start]).float()
+    torch.testing.assert_close(revision.future[0], future)
+    assert DrivingDataModule(**kw).stored_scene_frames(sid) == scene.num_frames
+    val_index = next(i for i in range(8, 100) if scene_split(0, i) == "val")  # the stream draws no val scene
+    for other in (scene_id(0, val_index), scene_id(5, int(sid.split("-")[2])), "not-a-scene"):
+        assert DrivingDataModule(**kw).stored_scene_frames(other) is None
+    assert DrivingDataModule(**{**kw, "train_stream": False}).stored_scene_frames(sid) is None
 
 
 def test_queues_of_a_ddp_run_are_dealt_to_the_ranks_of_the_resumed_run():
