@@ -24,7 +24,8 @@ episodes before it), one table per row with the mean and the spread over seeds, 
 verdict on the paper's claim (``claim_verdict``), a figure of the per-seed failures (``docs/figures``) and each
 run's command.
 
-Rows (``--only``): ``filter`` (all rollouts / AVFE at eta 0.75 / the oracle filter), ``eta`` ({0.5, 0.75, 1.0,
+Rows (``--only``): ``filter`` (all rollouts / AVFE at eta 0.75 / the oracle filter), ``filter_budget`` (the same
+with ``advantage.normaliser: budget``), ``group_mode`` (``first`` / ``induced`` / ``sample``), ``eta`` ({0.5, 0.75, 1.0,
 1.5, inf}), ``group_size_budget`` (G in {2, 4, 6, 8} at 64 rollouts per update), ``group_size_scenes`` (G in
 {2, 4, 6, 8} at 8 scenes per update), ``hard_scene`` (the hard-scene queue on / off, on stored training scenes),
 ``l_geo`` (the AVFE stage: RF only vs RF + L_geo, ``benchmarks/avfe_ablation.py`` per seed, its own budget
@@ -119,6 +120,10 @@ AVFE_075 = Variant("AVFE, eta 0.75", {"callbacks": [avfe_filter(0.75)]})
 STORED = {"data.init_args.train_stream": False, "data.init_args.stream_renderers": False}
 
 
+BUDGET = {"model.init_args.advantage.normaliser": "budget"}
+INDUCED = {"model.init_args.group.mode": "induced", "data.init_args.rollout_frames": 84}  # k <= 3 before L = 4 steps
+
+
 def group_size(G: int, scenes: int) -> Variant:
     return Variant(f"G = {G}", {"model.init_args.group.size": G, "model.init_args.selection.scenes_per_update": scenes})
 
@@ -131,6 +136,19 @@ ROWS = {row.key: row for row in (
         (Claim("AVFE, eta 0.75", "all rollouts", "paper: the AVFE filter lowers failures"),
          Claim("oracle filter", "all rollouts", "the upper bound: dropping exactly the unfaithful sessions"),
          Claim("oracle filter", "AVFE, eta 0.75", "what the AVFE's own errors cost"))),
+    Row("filter_budget", "the filter row with the loss over the group budget (Dr. GRPO's constant normaliser)",
+        "as 'filter'; a filter then changes which rollouts teach, not the step size", "all rollouts",
+        (Variant("all rollouts", BUDGET), Variant("AVFE, eta 0.75", BUDGET | AVFE_075.changes),
+         Variant("oracle filter", BUDGET | {"callbacks": [{"class_path": "callbacks.OracleFilter"}]})),
+        (Claim("AVFE, eta 0.75", "all rollouts", "paper: the AVFE filter lowers failures"),
+         Claim("oracle filter", "all rollouts", "the upper bound: dropping exactly the unfaithful sessions"),
+         Claim("oracle filter", "AVFE, eta 0.75", "what the AVFE's own errors cost"))),
+    Row("group_mode", "the group mode: decisions at policy-induced states vs at the logged start vs sampled groups",
+        "Sec. 4.1: RL exposes the planner to the states its own decisions induce", "first",
+        (Variant("first"), Variant("induced", INDUCED),
+         Variant("sample", {"model.init_args.group.mode": "sample"})),
+        (Claim("induced", "first", "ours: training where the policy's own actions lead"),
+         Claim("first", "sample", "ours: one trained decision per group"))),
     Row("eta", "the AVFE threshold eta", "best near eta = 0.75", "AVFE, eta 0.75",
         (Variant("eta 0.5", {"callbacks": [avfe_filter(0.5)]}), AVFE_075,
          Variant("eta 1.0", {"callbacks": [avfe_filter(1.0)]}), Variant("eta 1.5", {"callbacks": [avfe_filter(1.5)]}),

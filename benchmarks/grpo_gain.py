@@ -173,6 +173,7 @@ def main() -> None:
     parser.add_argument("--figures", type=Path, default=REPO / "docs/figures")
     parser.add_argument("fit_overrides", nargs="*", help="arguments for `train.py fit` (after --)")
     args = parser.parse_args()
+    args.runs, args.results, args.figures = (p.resolve() for p in (args.runs, args.results, args.figures))
     config = yaml.safe_load(open(REPO / args.config))
     start, _ = grpo_checkpoints(config)
     reference = REPO / start

@@ -54,8 +54,9 @@ class GroupConfig:
         branch_steps: ``induced`` only: the greedy steps k before the branch, drawn uniformly per window where the
             greedy policy does not fail (each in [0, steps); 0 is the logged start).
         failure_lead: ``induced`` only: where the greedy policy fails at step f, the window branches at
-            max(f - failure_lead, 0) (0: at the failing decision). The DataModule's ``rollout_frames`` should
-            hold (max k + steps) chunks: a window whose scene ends sooner branches earlier.
+            max(f - failure_lead, 0) (0: at the failing decision; 2 by measurement: at the failing decision or the
+            one before, nearly every decision still fails, docs/grpo.md). The DataModule's ``rollout_frames``
+            should hold (max k + steps) chunks: a window whose scene ends sooner branches earlier.
     """
 
     mode: GroupModeName = "sample"
@@ -63,7 +64,7 @@ class GroupConfig:
     steps: int = 4
     temperature: float = 1.0
     branch_steps: list[int] = field(default_factory=lambda: [0, 1, 2])
-    failure_lead: int = 0
+    failure_lead: int = 2
 
     def problems(self) -> list[str]:
         problems = []

@@ -487,7 +487,7 @@ def cat_records(records: list[RolloutRecord], order: Tensor) -> RolloutRecord:
 def induced_state_rollout(planner: nn.Module, world_model: WorldModel, scenes: list[Scene], start_frames: Tensor,
                           branches: int, steps: int, scorer_config: ScorerConfig, temperature: float,
                           generator: torch.Generator | None, history_frames: int, history_stride: int,
-                          branch_steps: Sequence[int] = (0, 1, 2), failure_lead: int = 0,
+                          branch_steps: Sequence[int] = (0, 1, 2), failure_lead: int = 2,
                           timer: Timer | None = None) -> tuple[RolloutRecord, Tensor, Tensor, Tensor]:
     """Groups at policy-induced states (ours; Sec. 4.1's premise, VinePPO's Monte-Carlo values from intermediate
     states): the greedy policy drives each window ``steps`` steps once; the window branches at step ``k``, where
@@ -559,7 +559,7 @@ class GroupMode:
         self.size = int(size)
 
     @classmethod
-    def from_knobs(cls, size: int, branch_steps: Sequence[int] = (0, 1, 2), failure_lead: int = 0) -> GroupMode:
+    def from_knobs(cls, size: int, branch_steps: Sequence[int] = (0, 1, 2), failure_lead: int = 2) -> GroupMode:
         """The mode from the group knobs (``grpo_update.GroupConfig``); a mode reads the ones it documents."""
         return cls(size)
 
@@ -635,12 +635,12 @@ class InducedStateGroups(_Enumerating):
 
     name = "induced"
 
-    def __init__(self, size: int, branch_steps: Sequence[int] = (0, 1, 2), failure_lead: int = 0):
+    def __init__(self, size: int, branch_steps: Sequence[int] = (0, 1, 2), failure_lead: int = 2):
         super().__init__(size)
         self.branch_steps, self.failure_lead = tuple(int(k) for k in branch_steps), int(failure_lead)
 
     @classmethod
-    def from_knobs(cls, size: int, branch_steps: Sequence[int] = (0, 1, 2), failure_lead: int = 0) -> GroupMode:
+    def from_knobs(cls, size: int, branch_steps: Sequence[int] = (0, 1, 2), failure_lead: int = 2) -> GroupMode:
         return cls(size, branch_steps, failure_lead)
 
     def __call__(self, planner, world_model, scenes, start_frames, steps, scorer_config, temperature, generator,
@@ -657,7 +657,7 @@ GROUP_MODES: dict[str, type[GroupMode]] = {mode.name: mode for mode in (SampledG
 GroupModeName = Literal["sample", "tree", "first", "induced"]
 
 
-def group_mode(name: str, size: int, branch_steps: Sequence[int] = (0, 1, 2), failure_lead: int = 0) -> GroupMode:
+def group_mode(name: str, size: int, branch_steps: Sequence[int] = (0, 1, 2), failure_lead: int = 2) -> GroupMode:
     """The group mode called ``name`` from its knobs (``GROUP_MODES``; each mode reads the knobs it documents)."""
     if name not in GROUP_MODES:
         raise ValueError(f"group mode {name!r}: choose one of {', '.join(GROUP_MODES)}")
