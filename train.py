@@ -4,8 +4,8 @@ A ``--config`` value that is not a file in the working directory is looked up in
 ``configs/`` folder, with or without ``.yaml``: ``--config avfe.yaml``, ``--config avfe`` and
 ``--config configs/avfe.yaml`` name the same file. Seeding is on by default (``--seed_everything``),
 the resolved config is saved beside every run (``config.yaml`` in the logger's folder, and in
-the wandb run's config), and every run gets ``callbacks.StageTimer`` (where the time went, printed at the end)
-and ``callbacks.RunSummary`` (what a fit or validate produced: key metrics beside their baseline, the
+the wandb run's config), and every run gets ``roxdrive.callbacks.StageTimer`` (where the time went, printed at the end)
+and ``roxdrive.callbacks.RunSummary`` (what a fit or validate produced: key metrics beside their baseline, the
 checkpoint, the next command). A bad argument or input prints ``error: <message>`` and the argument it names,
 and exits 2; ``--debug`` (or ``ROXDRIVE_DEBUG=1``) shows the traceback instead. Checkpoints load with
 ``weights_only=True`` (``roxdrive.stages.checkpoint_io.SafeCheckpointIO``).
@@ -24,8 +24,8 @@ from lightning.pytorch import LightningDataModule, LightningModule, Trainer
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI, SaveConfigCallback
 from lightning.pytorch.loggers import WandbLogger
 from lightning.pytorch.plugins.io import TorchCheckpointIO
+from roxdrive.callbacks import RunSummary, StageTimer
 
-from callbacks import RunSummary, StageTimer
 from roxdrive.checkpoints import load_checkpoint_file
 from roxdrive.errors import debug_requested, readable_errors
 from roxdrive.stages.checkpoint_io import SafeCheckpointIO

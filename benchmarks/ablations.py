@@ -58,6 +58,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from roxdrive.checkpoints import load_planner, weights_hash  # noqa: E402
+from roxdrive.deprecated_paths import RENAMED  # noqa: E402
 from roxdrive.evaluation import (  # noqa: E402
     PlannerOutcomes,
     closed_loop_outcomes,
@@ -108,10 +109,10 @@ class Row:
 
 
 def avfe_filter(eta: float) -> dict:
-    return {"class_path": "callbacks.AVFEFilter", "init_args": {"eta": eta}}
+    return {"class_path": "roxdrive.callbacks.AVFEFilter", "init_args": {"eta": eta}}
 
 
-HARD_SCENE_QUEUE = {"class_path": "callbacks.HardSceneQueue",
+HARD_SCENE_QUEUE = {"class_path": "roxdrive.callbacks.HardSceneQueue",
                     "init_args": {"size": 4, "every_n_updates": 4, "max_steps_per_scene": 10, "alpha": 1.0,
                                   "gradient_clip": 30.0}}
 ALL_ROLLOUTS = Variant("all rollouts")
@@ -127,7 +128,7 @@ ROWS = {row.key: row for row in (
     Row("filter", "AVFE filter vs all rollouts vs the oracle filter",
         "Table 'RL w. All Rollouts' / 'RL w. AVFE': failures 237 + 672 -> 189 + 562, DS 0.562 -> 0.588",
         "all rollouts",
-        (ALL_ROLLOUTS, AVFE_075, Variant("oracle filter", {"callbacks": [{"class_path": "callbacks.OracleFilter"}]})),
+        (ALL_ROLLOUTS, AVFE_075, Variant("oracle filter", {"callbacks": [{"class_path": "roxdrive.callbacks.OracleFilter"}]})),
         (Claim("AVFE, eta 0.75", "all rollouts", "paper: the AVFE filter lowers failures"),
          Claim("oracle filter", "all rollouts", "the upper bound: dropping exactly the unfaithful sessions"),
          Claim("oracle filter", "AVFE, eta 0.75", "what the AVFE's own errors cost"))),
@@ -178,7 +179,7 @@ def run_config(base: dict, variant: Variant, seed: int, updates: int, run_dir: P
                                      "init_args": {"save_dir": str(run_dir), "name": "", "version": ""}}}
     callbacks = [copy.deepcopy(c) for c in variant.changes.get("callbacks", [])]
     for callback in callbacks:
-        if callback["class_path"] == "callbacks.AVFEFilter":
+        if callback["class_path"] == "roxdrive.callbacks.AVFEFilter":
             callback["init_args"]["checkpoint"] = avfe
             model["world_model"]["init_args"]["observed_history"] = None  # the filter reads every frame
     config["trainer"]["callbacks"] = callbacks + [
@@ -198,11 +199,27 @@ THROUGHPUT_ONLY = ("num_workers", "stream_renderers")
 THROUGHPUT_ONLY_WORLD_MODEL = ("observed_history",)
 
 
+def hashed_class_paths(node: Any) -> Any:
+    """``node`` with every ``class_path`` under ``roxdrive.callbacks`` / ``roxdrive.datamodules`` written by its
+    old top-level name (``roxdrive.deprecated_paths.RENAMED``), the name the stored runs were hashed with: a class
+    is one run's class under either name."""
+    if isinstance(node, list):
+        return [hashed_class_paths(item) for item in node]
+    if not isinstance(node, dict):
+        return node
+    out = {key: hashed_class_paths(value) for key, value in node.items()}
+    path = out.get("class_path")
+    for old, new in RENAMED.items():
+        if isinstance(path, str) and path.startswith(new + "."):
+            out["class_path"] = old + path[len(new):]
+    return out
+
+
 def run_id(config: dict, fit_overrides: list[str]) -> str:
     """A run's identity: the same ``train.py fit`` config (its run folder, logger and ``THROUGHPUT_ONLY`` loader
-    and ``THROUGHPUT_ONLY_WORLD_MODEL`` knobs left out) and overrides are the same run, whichever row or variant
-    name asks for it (G = 8 at 8 scenes is the base config's "all rollouts")."""
-    config = copy.deepcopy(config)
+    and ``THROUGHPUT_ONLY_WORLD_MODEL`` knobs left out, class paths by ``hashed_class_paths``) and overrides are the
+    same run, whichever row or variant name asks for it (G = 8 at 8 scenes is the base config's "all rollouts")."""
+    config = hashed_class_paths(config)
     config["trainer"]["callbacks"][-1]["init_args"]["dirpath"] = None
     config["trainer"]["logger"] = None
     for knob in THROUGHPUT_ONLY:

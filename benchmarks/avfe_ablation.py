@@ -25,9 +25,9 @@ from pathlib import Path
 import lightning.pytorch as pl
 import lightning.pytorch.callbacks as plc
 import yaml
+from roxdrive.callbacks import StageTimer
+from roxdrive.datamodules import DrivingDataModule
 
-from callbacks import StageTimer
-from datamodules import DrivingDataModule
 from roxdrive.avfe import InverseDynamicsVelocityField
 from roxdrive.stages.avfe import AVFEModule
 

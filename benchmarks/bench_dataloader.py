@@ -13,8 +13,7 @@ import argparse
 import time
 
 import torch
-
-from datamodules import DrivingDataModule
+from roxdrive.datamodules import DrivingDataModule
 
 
 def bench(task: str, root: str, batches: int, num_workers: int, seed: int = 0) -> tuple[float, int]:

@@ -5,7 +5,7 @@ Usage: ``python benchmarks/bench_grpo.py [--config configs/grpo_paper.yaml] [--u
 
 Builds the model, the data and the ``AVFEFilter`` / ``HardSceneQueue`` callbacks from the stage config exactly as
 ``python train.py fit`` would (extra arguments are CLI overrides, e.g. ``--model.init_args.group.size 6``), then
-runs ``--warmup + --updates`` RL updates without logger, checkpoints or validation, prints ``callbacks.StageTimer``'s
+runs ``--warmup + --updates`` RL updates without logger, checkpoints or validation, prints ``roxdrive.callbacks.StageTimer``'s
 summary and the breakdown of the ``--updates`` timed updates (the warm-up ones excluded) in ms per update and
 shares:
 
@@ -49,9 +49,9 @@ from torch import Tensor
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench_render import tensor_boxes  # noqa: E402
+from roxdrive.callbacks import AVFEFilter, HardSceneQueue, StageTimer  # noqa: E402
 
 import train  # noqa: E402
-from callbacks import AVFEFilter, HardSceneQueue, StageTimer  # noqa: E402
 from roxdrive.faithfulness import Estimator, FilterResult  # noqa: E402
 from roxdrive.rollout import RolloutRecord  # noqa: E402
 from roxdrive.scenes import Scene  # noqa: E402

@@ -5,7 +5,7 @@ Usage: ``python benchmarks/grpo_diagnosis.py [--planner runs/pretrain/checkpoint
 
 Rolls the planner out as ``configs/grpo_paper.yaml`` does (G sampled sessions per window at T = 1, 4 x 12 frames, the
 embedded world model with ``--unfaithful-prob`` unfaithful sessions) on the first ``--windows`` windows of the
-synthetic training stream (``datamodules.driving.SceneStream``), filters with the AVFE at ``--eta`` (Algorithm 2),
+synthetic training stream (``roxdrive.datamodules.driving.SceneStream``), filters with the AVFE at ``--eta`` (Algorithm 2),
 and prints, with and without the filter:
 
 * the share of groups whose kept rollouts are mixed (a failure and a safe one), all safe, all failed, skipped;
@@ -27,9 +27,10 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from callbacks import AVFEFilter  # noqa: E402
-from datamodules import DrivingDataModule  # noqa: E402
-from datamodules.driving import SceneStream, collate  # noqa: E402
+from roxdrive.callbacks import AVFEFilter  # noqa: E402
+from roxdrive.datamodules import DrivingDataModule  # noqa: E402
+from roxdrive.datamodules.driving import SceneStream, collate  # noqa: E402
+
 from roxdrive import grpo  # noqa: E402
 from roxdrive.avfe import AVFE  # noqa: E402
 from roxdrive.checkpoints import load_planner  # noqa: E402

@@ -21,7 +21,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from datamodules import DrivingDataModule  # noqa: E402
+from roxdrive.datamodules import DrivingDataModule  # noqa: E402
+
 from roxdrive import grpo  # noqa: E402
 from roxdrive.checkpoints import load_planner  # noqa: E402
 from roxdrive.planner import parameter_groups  # noqa: E402

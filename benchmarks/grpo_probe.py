@@ -5,7 +5,7 @@ Usage (the rows of docs/grpo.md "Diagnosis"): ``python benchmarks/grpo_probe.py 
 
 A quick experiment harness for the knobs of ``GRPOModule`` without Lightning, the AVFE filter or the hard-scene
 queue (faithful world model): every update draws ``--B`` windows from the synthetic training stream (seed 0,
-train-split indices from 64 on, ``--wps`` windows per scene: ``datamodules.driving.SceneStream``'s scenes), rolls
+train-split indices from 64 on, ``--wps`` windows per scene: ``roxdrive.datamodules.driving.SceneStream``'s scenes), rolls
 out ``--G`` sampled sessions each (4 x 12 frames), optionally keeps only groups with mixed failure outcomes
 (``--mixed``, dynamic sampling) or only windows the current greedy policy fails (``--mine``), and takes one AdamW
 step on Eqs. 9-11 with the advantage divisor ``--scale``, ``--beta`` KL(pi_theta || pi_ref) and ``--lam``

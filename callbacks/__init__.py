@@ -1,9 +1,14 @@
-"""Lightning callbacks: the GRPO stage's AVFE rollout filter (and its oracle upper bound) and hard-scene queue (their rules live in
-``roxdrive.faithfulness`` and ``roxdrive.grpo``), and the timing summary and run summary every stage gets."""
+"""Lightning callbacks, installed as ``roxdrive.callbacks``: the GRPO stage's AVFE rollout filter (and its oracle
+upper bound) and hard-scene queue (their rules live in ``roxdrive.faithfulness`` and ``roxdrive.grpo``), and the
+timing summary and run summary every stage gets."""
 
-from callbacks.avfe_filter import AVFEFilter, OracleFilter
-from callbacks.hard_scene_queue import HardScene, HardSceneQueue
-from callbacks.run_summary import RunSummary
-from callbacks.timing import StageTimer
+from roxdrive.deprecated_paths import redirect
+
+redirect(__name__, "roxdrive.callbacks")  # imported as ``callbacks`` (the repository root on sys.path): the old name
+
+from roxdrive.callbacks.avfe_filter import AVFEFilter, OracleFilter  # noqa: E402
+from roxdrive.callbacks.hard_scene_queue import HardScene, HardSceneQueue  # noqa: E402
+from roxdrive.callbacks.run_summary import RunSummary  # noqa: E402
+from roxdrive.callbacks.timing import StageTimer  # noqa: E402
 
 __all__ = ["AVFEFilter", "OracleFilter", "HardScene", "HardSceneQueue", "RunSummary", "StageTimer"]

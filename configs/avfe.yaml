@@ -22,7 +22,7 @@ model:
     warmup_steps: 50
     cpu_threads: 1             # one core trains, the other renders in the DataLoader worker
 data:
-  class_path: datamodules.DrivingDataModule
+  class_path: roxdrive.datamodules.DrivingDataModule
   init_args:
     source: synthetic
     root: data/synthetic

@@ -21,7 +21,7 @@ model:
     episodes_per_scene: 3     # 3 episodes 90 frames apart per scene: 200 x 3 = 600 held-out episodes
     episode_stride: 90
 data:
-  class_path: datamodules.DrivingDataModule
+  class_path: roxdrive.datamodules.DrivingDataModule
   init_args:
     source: synthetic
     root: data/eval_dev       # the development set (docs/grpo.md): 200 scenes of generator seed 1, a seed no

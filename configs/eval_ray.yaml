@@ -21,7 +21,7 @@ model:
         num_actors: 2
         num_cpus: 1.0
 data:
-  class_path: datamodules.DrivingDataModule
+  class_path: roxdrive.datamodules.DrivingDataModule
   init_args:
     source: synthetic
     root: data/eval_dev

@@ -29,7 +29,7 @@ model:
       episode_stride: 12
     picture_every_n_updates: 25
 data:
-  class_path: datamodules.DrivingDataModule
+  class_path: roxdrive.datamodules.DrivingDataModule
   init_args:
     source: synthetic
     root: data/synthetic
@@ -51,9 +51,9 @@ trainer:
     class_path: lightning.pytorch.loggers.WandbLogger
     init_args: {project: roxdrive, name: grpo_paper, save_dir: runs/grpo_paper, offline: true}
   callbacks:
-    - class_path: callbacks.AVFEFilter
+    - class_path: roxdrive.callbacks.AVFEFilter
       init_args: {checkpoint: runs/avfe/checkpoints/last.ckpt, eta: 0.75}
-    - class_path: callbacks.HardSceneQueue
+    - class_path: roxdrive.callbacks.HardSceneQueue
       init_args: {size: 4, every_n_updates: 4, max_steps_per_scene: 10, alpha: 1.0, gradient_clip: 30.0}
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args: {dirpath: runs/grpo_paper/checkpoints, save_last: true, enable_version_counter: false, every_n_train_steps: 50}

@@ -46,7 +46,7 @@ model:
       episode_stride: 12
     picture_every_n_updates: 0
 data:
-  class_path: datamodules.DrivingDataModule
+  class_path: roxdrive.datamodules.DrivingDataModule
   init_args:
     source: synthetic
     root: data/synthetic

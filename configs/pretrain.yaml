@@ -18,7 +18,7 @@ model:
     vocabulary: runs/pretrain/vocabulary.npz
     lr: 2.0e-3
 data:
-  class_path: datamodules.DrivingDataModule
+  class_path: roxdrive.datamodules.DrivingDataModule
   init_args:
     source: synthetic
     root: data/synthetic

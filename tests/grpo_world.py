@@ -5,8 +5,8 @@ from pathlib import Path
 
 import torch
 from closed_loop_scenes import TINY_CAMERA, straight_scene
+from roxdrive.datamodules import DrivingDataModule
 
-from datamodules import DrivingDataModule
 from roxdrive.avfe import InverseDynamicsVelocityField
 from roxdrive.planner import CameraPlanner
 from roxdrive.scenes import write_index, write_scene

@@ -14,8 +14,8 @@ import torch
 import yaml
 from closed_loop_scenes import TINY_CAMERA, straight_scene
 from grpo_world import CHUNK, STEPS, N, make_world
+from roxdrive.callbacks import OracleFilter
 
-from callbacks import OracleFilter
 from roxdrive.evaluation import PlannerOutcomes, paired_flips
 from roxdrive.scenes import write_index, write_scene
 
@@ -136,7 +136,7 @@ def test_run_config_applies_the_protocol_and_only_the_variants_knob(tmp_path):
     assert model["planner_checkpoint"] == "p.ckpt" and model["seed"] == 2 and config["seed_everything"] == 2
     assert config["trainer"]["max_steps"] == 40 and config["trainer"]["limit_val_batches"] == 0
     first, last = config["trainer"]["callbacks"]
-    assert first == {"class_path": "callbacks.AVFEFilter", "init_args": {"eta": 0.75, "checkpoint": "a.ckpt"}}
+    assert first == {"class_path": "roxdrive.callbacks.AVFEFilter", "init_args": {"eta": 0.75, "checkpoint": "a.ckpt"}}
     assert last["init_args"]["dirpath"] == str(tmp_path / "run" / "checkpoints")
     assert base["model"]["init_args"]["world_model"]["init_args"]["unfaithful_prob"] == 0.0  # base untouched
     # the same config is the same run whichever row names it: G = 8 at 8 scenes is the base's "all rollouts"
@@ -197,7 +197,7 @@ def tiny_configs(root: Path, world: dict) -> tuple[Path, Path]:
     write_scene(straight_scene("e_car", car_x=18.0, split="test", T=120), Path(world["data"]) / "e_car.npz")
     write_index(Path(world["data"]))
     camera = {"height": TINY_CAMERA.height, "width": TINY_CAMERA.width}
-    data = {"class_path": "datamodules.DrivingDataModule",
+    data = {"class_path": "roxdrive.datamodules.DrivingDataModule",
             "init_args": {"source": "scenes", "root": world["data"], "task": "closed_loop", "batch_size": 2,
                           "num_workers": 0, "image_height": camera["height"], "image_width": camera["width"],
                           "future_frames": N, "rollout_frames": CHUNK * STEPS, "window_stride": 30}}
@@ -216,6 +216,28 @@ def tiny_configs(root: Path, world: dict) -> tuple[Path, Path]:
     (root / "base.yaml").write_text(yaml.safe_dump(base))
     (root / "eval.yaml").write_text(yaml.safe_dump(held_out))
     return root / "base.yaml", root / "eval.yaml"
+
+
+def test_every_stored_run_is_found_by_the_current_configs_run_ids():
+    """The cache of trained runs keys on ``run_id``: renaming a class (``callbacks.AVFEFilter`` became
+    ``roxdrive.callbacks.AVFEFilter``) must not orphan the stored records, so every stored GRPO record under
+    benchmarks/results/ablations/*/ is some (row, variant, seed)'s run of today's configs, and a config is the same
+    run under either name of its classes."""
+    base = yaml.safe_load((REPO / "configs/grpo.yaml").read_text())
+    stored = {path.stem: record for path in (REPO / "benchmarks/results/ablations").glob("*/*.json")
+              if (record := json.loads(path.read_text())).get("kind") == "grpo"}
+    assert len(stored) >= 40 and all(rid == record["id"] for rid, record in stored.items())
+    seeds = sorted({record["seed"] for record in stored.values()})
+    ids = {ablations.run_id(ablations.run_config(base, variant, seed, 40, REPO / "runs/ablations",
+                                                 "runs/pretrain/checkpoints/last.ckpt",
+                                                 "runs/avfe/checkpoints/last.ckpt"), [])
+           for row in ablations.ROWS.values() for variant in row.variants for seed in seeds}
+    assert sorted(set(stored) - ids) == []
+    config = ablations.run_config(base, ablations.ROWS["filter"].variants[1], 0, 40, REPO / "r", "p", "a")
+    old = json.loads(json.dumps(config).replace('"roxdrive.callbacks.', '"callbacks.')
+                     .replace('"roxdrive.datamodules.', '"datamodules.'))
+    assert old != config and old["trainer"]["callbacks"][0]["class_path"] == "callbacks.AVFEFilter"
+    assert ablations.run_id(old, []) == ablations.run_id(config, [])
 
 
 def test_the_driver_writes_paired_tables_end_to_end(tmp_path):
@@ -237,7 +259,7 @@ def test_the_driver_writes_paired_tables_end_to_end(tmp_path):
     by_name = {name: r for r in records for name in r["variant_names"]}
     assert set(by_name) == {"all rollouts", "AVFE, eta 0.75", "oracle filter", "queue off", "queue on"}
     config = yaml.safe_load((out / "runs" / by_name["oracle filter"]["id"] / "config.yaml").read_text())
-    assert config["trainer"]["callbacks"][0]["class_path"] == "callbacks.OracleFilter"
+    assert config["trainer"]["callbacks"][0]["class_path"] == "roxdrive.callbacks.OracleFilter"
 
     doc = (out / "results.md").read_text()
     assert "## AVFE filter vs all rollouts vs the oracle filter (`--only filter`)" in doc

@@ -23,9 +23,9 @@ import lightning.pytorch as pl
 import pytest
 import torch
 from factories import arc_scene
+from roxdrive.datamodules import DrivingDataModule
 from torch import nn
 
-from datamodules import DrivingDataModule
 from roxdrive.avfe import AVFE, InverseDynamicsVelocityField, TokenNormalizer, block_mean
 from roxdrive.checkpoints import STAGE_KEY, CheckpointError, load_checkpoint_file
 from roxdrive.flow import geo_gate, sample_sigma

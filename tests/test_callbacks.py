@@ -5,9 +5,9 @@ and state round trip."""
 import pytest
 import torch
 from factories import RATE, arc_scene
+from roxdrive.callbacks import AVFEFilter, HardScene, HardSceneQueue
+from roxdrive.datamodules import DrivingDataModule, ImitationBatch
 
-from callbacks import AVFEFilter, HardScene, HardSceneQueue
-from datamodules import DrivingDataModule, ImitationBatch
 from roxdrive.avfe import AVFE, InverseDynamicsVelocityField
 from roxdrive.faithfulness import avfe_eligible, faithfulness_score, judged_frames
 from roxdrive.grpo import is_hard_scene, rank_entries, rollout_progress

@@ -5,10 +5,16 @@ import math
 import pytest
 import torch
 from factories import RATE, arc_scene
+from roxdrive.datamodules import (
+    ClosedLoopBatch,
+    DrivingDataModule,
+    ImitationBatch,
+    InverseDynamicsBatch,
+    driving,
+)
+from roxdrive.datamodules.driving import SceneGroupedSampler
 from torch.utils.data import DataLoader
 
-from datamodules import ClosedLoopBatch, DrivingDataModule, ImitationBatch, InverseDynamicsBatch, driving
-from datamodules.driving import SceneGroupedSampler
 from roxdrive.render import CameraConfig, SceneRenderer
 from roxdrive.scenes import SceneError, write_index, write_scene
 

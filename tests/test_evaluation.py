@@ -9,9 +9,9 @@ import pytest
 import torch
 from closed_loop_scenes import TINY_CAMERA, ThreeSpeedPlanner, straight_scene
 from lightning.pytorch.loggers import CSVLogger
+from roxdrive.datamodules import DrivingDataModule
 from torch import nn
 
-from datamodules import DrivingDataModule
 from roxdrive.action_following import action_following, action_following_row, trajectory_errors
 from roxdrive.avfe import AVFE, InverseDynamicsVelocityField
 from roxdrive.checkpoints import CheckpointError, load_planner, planner_meta, stamp, weights_hash

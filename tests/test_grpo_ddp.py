@@ -55,7 +55,7 @@ model:
       init_args: {{camera: {{height: {TINY_CAMERA.height}, width: {TINY_CAMERA.width}}}, chunk_frames: {CHUNK},
                   unfaithful_prob: 0.5}}
 data:
-  class_path: datamodules.DrivingDataModule
+  class_path: roxdrive.datamodules.DrivingDataModule
   init_args: {{source: scenes, root: {world["data"]}, task: closed_loop, batch_size: 1, num_workers: 0,
               image_height: {TINY_CAMERA.height}, image_width: {TINY_CAMERA.width}, future_frames: {N},
               rollout_frames: {CHUNK * STEPS}, window_stride: 30}}
@@ -67,9 +67,9 @@ trainer:
   limit_val_batches: 0
   num_sanity_val_steps: 0
   callbacks:
-    - class_path: callbacks.AVFEFilter
+    - class_path: roxdrive.callbacks.AVFEFilter
       init_args: {{checkpoint: {world["avfe"]}}}
-    - class_path: callbacks.HardSceneQueue
+    - class_path: roxdrive.callbacks.HardSceneQueue
       init_args: {{every_n_updates: 2}}
     - class_path: dump_policy.DumpPolicy
       init_args: {{folder: {tmp_path}}}

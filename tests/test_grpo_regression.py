@@ -9,8 +9,8 @@ import torch
 from closed_loop_scenes import TINY_CAMERA
 from grpo_world import CHUNK, STEPS, datamodule, make_world
 from lightning.pytorch.callbacks import Callback
+from roxdrive.callbacks import AVFEFilter, HardSceneQueue
 
-from callbacks import AVFEFilter, HardSceneQueue
 from roxdrive.grpo_update import GroupConfig
 from roxdrive.stages.grpo import GRPOModule
 from roxdrive.world_model import EmbeddedWorldModel

@@ -11,8 +11,8 @@ import torch
 from closed_loop_scenes import TINY_CAMERA, straight_scene
 from grpo_world import CHUNK, STEPS, N, anchors, datamodule, make_world
 from lightning.pytorch.callbacks import Callback, ModelCheckpoint
+from roxdrive.callbacks import AVFEFilter, HardScene, HardSceneQueue
 
-from callbacks import AVFEFilter, HardScene, HardSceneQueue
 from roxdrive.batches import ClosedLoopBatch
 from roxdrive.checkpoints import CheckpointError, load_checkpoint_file, load_planner
 from roxdrive.evaluation import ClosedLoopEvaluator

@@ -117,7 +117,7 @@ model:
   class_path: roxdrive.stages.evaluation.ClosedLoopEvalModule
   init_args: {{planner: {paths['pretrain']}, preset: embedded, episodes_per_scene: 2, episode_stride: 12}}
 data:
-  class_path: datamodules.DrivingDataModule
+  class_path: roxdrive.datamodules.DrivingDataModule
   init_args: {{source: scenes, root: {tmp_path / 'data'}, task: closed_loop, image_height: 16, image_width: 32,
                future_frames: {CHUNK}, num_workers: 0}}
 """)

@@ -386,7 +386,7 @@ def test_scene_outside_the_official_split_is_an_error(tmp_path):
 
 @pytest.mark.parametrize("task", ["imitation", "inverse_dynamics", "closed_loop"])
 def test_datamodule_reads_every_task_window(converted, task):
-    from datamodules import DrivingDataModule
+    from roxdrive.datamodules import DrivingDataModule
 
     _, out, _ = converted
     dm = DrivingDataModule(source="nuscenes", root=str(out), task=task, cameras=["CAM_FRONT"], batch_size=2,

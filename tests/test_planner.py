@@ -9,9 +9,9 @@ import pytest
 import torch
 from factories import arc_scene
 from jsonargparse import ArgumentParser
+from roxdrive.datamodules import DrivingDataModule
 from torch import nn
 
-from datamodules import DrivingDataModule
 from roxdrive.checkpoints import CheckpointError, load_planner, planner_meta, same_anchors, stamp
 from roxdrive.losses import expert_matched_index, imitation_loss, trajectory_l1
 from roxdrive.planner import (

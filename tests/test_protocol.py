@@ -8,9 +8,9 @@ from pathlib import Path
 import pytest
 import torch
 import yaml
+from roxdrive.datamodules import DrivingDataModule
 
 import train
-from datamodules import DrivingDataModule
 from roxdrive.checkpoints import weights_hash
 from roxdrive.scenes import SceneError
 from roxdrive.scenes.synthetic import HELD_OUT_SEEDS

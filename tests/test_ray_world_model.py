@@ -17,9 +17,9 @@ from closed_loop_scenes import SPEED, TINY_CAMERA, ThreeSpeedPlanner, straight_s
 from grpo_world import STEPS, datamodule, make_world
 from lightning.pytorch.callbacks import Callback
 from ray_models import FailOnMarker
+from roxdrive.callbacks import AVFEFilter
 from torch import nn
 
-from callbacks import AVFEFilter
 from roxdrive.evaluation import ClosedLoopEvaluator
 from roxdrive.geometry import ego_to_global_xyyaw
 from roxdrive.grpo_update import GroupConfig

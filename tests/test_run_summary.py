@@ -4,8 +4,8 @@ import warnings
 from pathlib import Path
 
 import yaml
+from roxdrive.callbacks.run_summary import NEXT_COMMANDS, Headline, summary_lines
 
-from callbacks.run_summary import NEXT_COMMANDS, Headline, summary_lines
 from roxdrive.avfe import InverseDynamicsVelocityField
 from roxdrive.stages.avfe import AVFEModule
 from roxdrive.stages.grpo import GRPOModule

@@ -1,12 +1,12 @@
-"""roxdrive.timing.Timer (sections, pop into totals, counts) and callbacks.StageTimer on a two-step fit."""
+"""roxdrive.timing.Timer (sections, pop into totals, counts) and roxdrive.callbacks.StageTimer on a two-step fit."""
 
 import time
 
 import lightning.pytorch as pl
 import pytest
 from lightning.pytorch.demos.boring_classes import BoringModel
+from roxdrive.callbacks import StageTimer
 
-from callbacks import StageTimer
 from roxdrive.timing import Timer, section
 
 

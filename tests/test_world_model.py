@@ -7,8 +7,8 @@ from pathlib import Path
 import pytest
 import torch
 from closed_loop_scenes import SPEED, TINY_CAMERA, straight_scene
+from roxdrive.datamodules.driving import ego_speed_accel
 
-from datamodules.driving import ego_speed_accel
 from roxdrive.geometry import ego_to_global_xyyaw, global_to_ego_xyyaw
 from roxdrive.render import SceneRenderer
 from roxdrive.world_model import (

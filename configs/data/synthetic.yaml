@@ -1,7 +1,7 @@
 # The embedded synthetic driving world (generated into `root` on first use; no download).
 # Combine with a stage config: python train.py fit --config avfe.yaml --config data/synthetic.yaml
 data:
-  class_path: datamodules.DrivingDataModule
+  class_path: roxdrive.datamodules.DrivingDataModule
   init_args:
     source: synthetic
     root: data/synthetic

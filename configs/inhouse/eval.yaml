@@ -10,7 +10,7 @@ model:
     planner: runs/inhouse/pretrain/checkpoints/last.ckpt
     preset: inhouse           # 10 x 8 frames, scorer_preset inhouse
 data:
-  class_path: datamodules.DrivingDataModule
+  class_path: roxdrive.datamodules.DrivingDataModule
   init_args:
     source: scenes
     root: data/inhouse

@@ -41,7 +41,7 @@ model:
       episode_stride: 80
     picture_every_n_updates: 100
 data:
-  class_path: datamodules.DrivingDataModule
+  class_path: roxdrive.datamodules.DrivingDataModule
   init_args:
     source: scenes
     root: data/inhouse
@@ -68,9 +68,9 @@ trainer:
     class_path: lightning.pytorch.loggers.WandbLogger
     init_args: {project: roxdrive, name: inhouse-grpo-vla, save_dir: runs/inhouse/grpo_vla, offline: true}
   callbacks:
-    - class_path: callbacks.AVFEFilter
+    - class_path: roxdrive.callbacks.AVFEFilter
       init_args: {checkpoint: runs/inhouse/avfe/checkpoints/last.ckpt, eta: 0.75, min_speed: 0.6}
-    - class_path: callbacks.HardSceneQueue
+    - class_path: roxdrive.callbacks.HardSceneQueue
       init_args: {size: 4, every_n_updates: 4, max_steps_per_scene: 10, alpha: 1.0, gradient_clip: 1.0}
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args: {dirpath: runs/inhouse/grpo_vla/checkpoints, save_last: true, enable_version_counter: false, every_n_train_steps: 100}

@@ -29,7 +29,7 @@ model:
     backbone_lr_scale: 0.1     # the pretrained backbone at 0.1x the new heads' rate, as in the RL stage
     weight_decay: 0.01
 data:
-  class_path: datamodules.DrivingDataModule
+  class_path: roxdrive.datamodules.DrivingDataModule
   init_args:
     source: scenes
     root: data/inhouse

@@ -30,7 +30,7 @@ model:
     warmup_steps: 1000
     plot_windows: 8
 data:
-  class_path: datamodules.DrivingDataModule
+  class_path: roxdrive.datamodules.DrivingDataModule
   init_args:
     source: nuscenes
     root: data/nuscenes_canonical

@@ -11,7 +11,7 @@ model:
     planner: runs/nuscenes/pretrain/checkpoints/last.ckpt
     preset: nuscenes          # 2 x 24 frames, scorer_preset nuscenes
 data:
-  class_path: datamodules.DrivingDataModule
+  class_path: roxdrive.datamodules.DrivingDataModule
   init_args:
     source: nuscenes
     root: data/nuscenes_canonical

@@ -42,7 +42,7 @@ model:
       gradient_clip: 10.0
     picture_every_n_updates: 25
 data:
-  class_path: datamodules.DrivingDataModule
+  class_path: roxdrive.datamodules.DrivingDataModule
   init_args:
     source: nuscenes
     root: data/nuscenes_canonical
@@ -69,9 +69,9 @@ trainer:
     class_path: lightning.pytorch.loggers.WandbLogger
     init_args: {project: roxdrive, name: nuscenes-grpo, save_dir: runs/nuscenes/grpo, offline: true}
   callbacks:
-    - class_path: callbacks.AVFEFilter
+    - class_path: roxdrive.callbacks.AVFEFilter
       init_args: {checkpoint: runs/nuscenes/avfe/checkpoints/last.ckpt, eta: 0.75, min_speed: 0.6}
-    - class_path: callbacks.HardSceneQueue
+    - class_path: roxdrive.callbacks.HardSceneQueue
       init_args: {size: 4, every_n_updates: 4, max_steps_per_scene: 10, alpha: 1.0, gradient_clip: 30.0}
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args: {dirpath: runs/nuscenes/grpo/checkpoints, save_last: true, enable_version_counter: false, every_n_train_steps: 25}

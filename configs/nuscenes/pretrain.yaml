@@ -23,7 +23,7 @@ model:
     lr: 2.0e-4
     weight_decay: 0.01
 data:
-  class_path: datamodules.DrivingDataModule
+  class_path: roxdrive.datamodules.DrivingDataModule
   init_args:
     source: nuscenes
     root: data/nuscenes_canonical

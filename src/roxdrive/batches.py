@@ -19,13 +19,10 @@ from roxdrive.scenes import Scene
 if TYPE_CHECKING:  # batches sit below rendering in the import order: the type only
     from roxdrive.render import SceneRenderer
 
-#: the DataModule the command-line tools build (``python -m roxdrive.evaluation``, ``python -m roxdrive.vocabulary``),
-#: named by class path as in the stage configs: ``datamodules`` imports ``roxdrive``, never the reverse.
-DATAMODULE = "datamodules.DrivingDataModule"
-
-
-def build_datamodule(class_path: str = DATAMODULE, **init_args: Any) -> Any:
-    """The DataModule ``class_path`` (``package.module.Class``) built with ``init_args``."""
+def build_datamodule(class_path: str, **init_args: Any) -> Any:
+    """The DataModule that a config's ``class_path`` (``package.module.Class``) names, built with ``init_args``
+    (the config decides the class: the package names no DataModule; its command lines, ``__main__`` modules,
+    default to ``roxdrive.datamodules.DrivingDataModule``)."""
     module, _, name = class_path.rpartition(".")
     try:
         cls = getattr(importlib.import_module(module), name)

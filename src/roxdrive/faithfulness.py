@@ -248,7 +248,7 @@ def faithful_mask(estimator: Estimator, video: Tensor, commanded: Tensor, frames
 
 
 class RolloutFilter(Protocol):
-    """What the GRPO stage asks of its rollout filter (Algorithm 1 line 14; ``callbacks.AVFEFilter``)."""
+    """What the GRPO stage asks of its rollout filter (Algorithm 1 line 14; ``roxdrive.callbacks.AVFEFilter``)."""
 
     def filter(self, record: RolloutRecord) -> FilterResult:
         """Faithful mask ``[B, G]`` of a rollout record."""

@@ -1,6 +1,6 @@
 """How well the AVFE filter (Algorithm 2, S_g of Eq. 22) tells faithful world-model sessions from unfaithful ones.
 
-``judge_record`` is Algorithm 2 on a rollout record (the ``callbacks.AVFEFilter`` callback calls it);
+``judge_record`` is Algorithm 2 on a rollout record (the ``roxdrive.callbacks.AVFEFilter`` callback calls it);
 ``filter_quality_rows`` tabulates its verdicts against the world model's own error draw (``RolloutRecord.is_faithful``,
 ``error_kind``): for the faithful sessions the share kept at eta, for every error kind and for all unfaithful
 sessions the share rejected, for each the S_g percentiles (10 / 50 / 90) and, against the faithful ones, the AUROC

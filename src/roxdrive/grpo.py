@@ -256,7 +256,7 @@ def rollout_progress(scenes: list[Scene], executed: Tensor, start_xyyaw: Tensor,
 def is_hard_scene(is_terminal: Tensor, achieved: Tensor, expert: Tensor, ran: Tensor,
                   min_progress_ratio: float = 0.5) -> Tensor:
     """Admission rule: no rollout that ran meets the safety-progress criterion (Algorithm 1 lines 16-18; the
-    criterion's decisions are documented in ``callbacks.hard_scene_queue``).
+    criterion's decisions are documented in ``roxdrive.callbacks.hard_scene_queue``).
 
     Args:
         is_terminal: ``[B, G]`` bool, the rollout hit a terminal event (raw collision or boundary contact).
@@ -292,7 +292,7 @@ def revision_frames(start_frame: int, num_frames: int, decision_frames: int, bef
 
 
 class RevisionData(Protocol):
-    """What hard-scene revision (Eq. 12) asks of the DataModule (``datamodules.DrivingDataModule`` implements it):
+    """What hard-scene revision (Eq. 12) asks of the DataModule (``roxdrive.datamodules.DrivingDataModule`` implements it):
     the stored training scenes by id and the imitation samples of their logged states."""
 
     history_frames: int  #: frames the planner observes ...
@@ -311,7 +311,7 @@ class RevisionData(Protocol):
 
 class HardSceneReplay(Protocol):
     """What the GRPO stage asks of its hard-scene queue D_hard (Algorithm 1 lines 16-19;
-    ``callbacks.HardSceneQueue``)."""
+    ``roxdrive.callbacks.HardSceneQueue``)."""
 
     alpha: float  #: weight of L_hard (Eq. 4)
     gradient_clip: float  #: gradient-norm clipping of the revision gradient

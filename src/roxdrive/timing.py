@@ -1,7 +1,7 @@
 """Wall-clock sections of a training step, shared by every stage (Lightning-free).
 
 A stage wraps the parts of its step in ``timer.section(name)``; ``pop`` hands the seconds since the last pop
-to the per-update log and adds them to ``totals``, which ``callbacks.StageTimer`` prints at the end of a run
+to the per-update log and adds them to ``totals``, which ``roxdrive.callbacks.StageTimer`` prints at the end of a run
 beside the loop's own time (framework, data loading, validation). ``count`` adds to a throughput counter
 (e.g. the scene rollouts of a GRPO update). ``clock`` is wall time by default; ``time.process_time`` (CPU seconds
 of the process) measures the same on a machine shared with other jobs.

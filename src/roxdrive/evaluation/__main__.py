@@ -10,9 +10,10 @@
   keeps faithful and rejects unfaithful policy-driven sessions, per error kind (``roxdrive.filter_quality``,
   docs/avfe.md).
 
-The data come from the DataModule named by ``--datamodule`` (a class path, default ``DATAMODULE``), built from
-the data options (``roxdrive.batches.build_datamodule``). Nothing imports this module but ``python -m``: it sits
-above evaluation, headroom and the reports, so the package has no import cycle.
+The data come from the DataModule named by ``--datamodule`` (a class path; by default
+``roxdrive.datamodules.DrivingDataModule``), built from the data options. Nothing imports this module but
+``python -m``: it is the command-line layer, above evaluation, headroom and the reports (so the package has no
+import cycle), and with ``roxdrive.vocabulary.__main__`` the one place in the package that imports the DataModule.
 """
 
 from __future__ import annotations
@@ -25,8 +26,9 @@ import torch
 from torch import Tensor
 
 from roxdrive.action_following import action_following
-from roxdrive.batches import DATAMODULE, build_datamodule
+from roxdrive.batches import build_datamodule
 from roxdrive.checkpoints import weights_hash
+from roxdrive.datamodules import DrivingDataModule
 from roxdrive.errors import DEBUG_ENV, argparse_options, debug_requested, readable_errors
 from roxdrive.evaluation import (
     CONSTANT_VELOCITY,
@@ -46,9 +48,10 @@ from roxdrive.world_model import embedded_world_model
 
 def _split_items(args: argparse.Namespace, frames: int) -> tuple[object, list[Scene], Tensor]:
     """The DataModule of the CLI's data options and its ``closed_loop`` scenes and start frames of ``args.split``."""
-    dm = build_datamodule(args.datamodule, source=args.source, root=args.root, task="closed_loop", rollout_frames=frames,
-                           image_height=args.image_height, image_width=args.image_width, hfov_deg=args.hfov_deg,
-                           max_scenes=args.max_scenes, num_workers=0)
+    options = dict(source=args.source, root=args.root, task="closed_loop", rollout_frames=frames,
+                   image_height=args.image_height, image_width=args.image_width, hfov_deg=args.hfov_deg,
+                   max_scenes=args.max_scenes, num_workers=0)
+    dm = DrivingDataModule(**options) if args.datamodule is None else build_datamodule(args.datamodule, **options)
     dm.setup("validate" if args.split == "val" else "test")
     dataset = dm.datasets[args.split]
     items = [dataset[i] for i in range(len(dataset))]
@@ -135,7 +138,8 @@ def main(argv: Sequence[str] | None = None) -> None:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--debug", action="store_true", help=f"show the traceback of an error (or {DEBUG_ENV}=1)")
     data = argparse.ArgumentParser(add_help=False)
-    data.add_argument("--datamodule", default=DATAMODULE, help="class path of the DataModule the data come from")
+    data.add_argument("--datamodule", default=None, help="class path of the DataModule the data come from "
+                      "(default: roxdrive.datamodules.DrivingDataModule)")
     data.add_argument("--source", default="synthetic", help="DataModule source (synthetic | scenes | nuscenes)")
     data.add_argument("--root", default="data/synthetic", help="dataset folder")
     data.add_argument("--image-height", type=int, default=64)

@@ -133,7 +133,7 @@ class AVFEModule(pl.LightningModule):
             uncovered ones are reported only over windows that cover them, with a warning.
     """
 
-    #: the end-of-run summary (``callbacks.RunSummary``): (metric, unit, baseline metric, baseline name); the first
+    #: the end-of-run summary (``roxdrive.callbacks.RunSummary``): (metric, unit, baseline metric, baseline name); the first
     #: is the progress bar's headline.
     summary_stage = "avfe"
     summary_metrics = (("val/ade_3s", "m", "val/mean_token_ade_3s", "mean-token baseline"),

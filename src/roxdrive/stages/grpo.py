@@ -13,10 +13,10 @@ learning-rate schedule all count RL updates.
 The group modes are ``roxdrive.rollout.GROUP_MODES`` (``group.mode``), the scene selections
 ``roxdrive.selection.SCENE_SELECTIONS`` (``selection.scenes``); the math and the hard-scene admission rule are
 ``roxdrive.grpo``'s, the filter rule ``roxdrive.faithfulness``'s. The AVFE filter and the queue are callbacks
-(``callbacks.AVFEFilter``, ``callbacks.HardSceneQueue``) that attach themselves in their ``setup`` to
+(``roxdrive.callbacks.AVFEFilter``, ``roxdrive.callbacks.HardSceneQueue``) that attach themselves in their ``setup`` to
 ``avfe_filter`` (a ``roxdrive.faithfulness.RolloutFilter``) and ``hard_queue`` (a ``roxdrive.grpo.HardSceneReplay``);
 without the filter every rollout is kept ("RL w. All Rollouts"), without the queue there is no revision. The step's
-sections are timed with ``self.timer`` (logged as ``time/*``); ``callbacks.StageTimer`` adds the loop's time and
+sections are timed with ``self.timer`` (logged as ``time/*``); ``roxdrive.callbacks.StageTimer`` adds the loop's time and
 prints the run's summary.
 
 All G sessions of a scene are opened, rolled out and scored on the rank that drew the scene, so a group's
@@ -161,7 +161,7 @@ class GRPOModule(pl.LightningModule):
     ``closed_loop/reference_{failures,driving_score}``, the pretrained planner's on the same episodes and draws.
     """
 
-    #: the end-of-run summary (``callbacks.RunSummary``): (metric, unit, baseline metric, baseline name); the first
+    #: the end-of-run summary (``roxdrive.callbacks.RunSummary``): (metric, unit, baseline metric, baseline name); the first
     #: is the progress bar's headline; the baselines are pi_ref's (the pretrained planner's) table on the same
     #: validation episodes, measured at the first validation of a run.
     summary_stage = "grpo"
@@ -204,12 +204,12 @@ class GRPOModule(pl.LightningModule):
         self.world_model, self.val_world_model = world_model, val_world_model
         self.scorer_config = getattr(ScorerConfig, scorer_preset)(**(scorer_overrides or {}))
         self.updates = 0  # RL updates done (the schedule's clock; saved in checkpoints)
-        self.timer = Timer()  # sections of every update (logged as time/*; callbacks.StageTimer sums the run)
+        self.timer = Timer()  # sections of every update (logged as time/*; roxdrive.callbacks.StageTimer sums the run)
         self.generator = torch.Generator().manual_seed(seed)
         self.evaluator: ClosedLoopEvaluator | None = None
         self.rule: GRPOUpdate | None = None  # built in setup, once the world model is known
-        self.avfe_filter: RolloutFilter | None = None  # attached by callbacks.AVFEFilter in its setup
-        self.hard_queue: grpo.HardSceneReplay | None = None  # attached by callbacks.HardSceneQueue in its setup
+        self.avfe_filter: RolloutFilter | None = None  # attached by roxdrive.callbacks.AVFEFilter in its setup
+        self.hard_queue: grpo.HardSceneReplay | None = None  # attached by roxdrive.callbacks.HardSceneQueue in its setup
         self._resume_state: dict[str, Any] | None = None
 
     # ---------------------------------------------------------------------------------------- setup

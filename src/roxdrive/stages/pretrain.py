@@ -46,7 +46,7 @@ class PlannerPretrainModule(pl.LightningModule):
         log_baseline: also log the constant-velocity baseline's metrics as ``val/cv_<metric>``.
     """
 
-    #: the end-of-run summary (``callbacks.RunSummary``): (metric, unit, baseline metric, baseline name); the first
+    #: the end-of-run summary (``roxdrive.callbacks.RunSummary``): (metric, unit, baseline metric, baseline name); the first
     #: is the progress bar's headline.
     summary_stage = "pretrain"
     summary_metrics = tuple((f"val/{k}", unit, f"val/cv_{k}", "constant velocity")
@@ -97,7 +97,7 @@ class PlannerPretrainModule(pl.LightningModule):
         needed = ("frame_rate", "future_frames", "expert_futures")
         if dm is None or not all(hasattr(dm, a) for a in needed):
             raise ValueError("PlannerPretrainModule needs a DrivingDataModule (data.class_path: "
-                             "datamodules.DrivingDataModule) with task: imitation")
+                             "roxdrive.datamodules.DrivingDataModule) with task: imitation")
         problems = []
         if getattr(dm, "task", "imitation") != "imitation":
             problems.append(f"data.init_args.task is {dm.task!r}; set it to imitation")

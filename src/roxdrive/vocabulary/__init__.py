@@ -5,13 +5,9 @@ an anchor-selection head over a fixed anchor set, 3,394 anchors in the in-house 
 regression head). Anchors are k-means centroids (scikit-learn ``KMeans``) of the flattened
 ``(x, y, yaw)`` sequences of every imitation window's expert future, ego frame, at the data rate.
 
-Command line::
+Command line (``roxdrive.vocabulary.__main__``)::
 
     python -m roxdrive.vocabulary build --data configs/pretrain.yaml --k 128 --out runs/pretrain/vocabulary.npz
-
-``--data`` is a stage YAML (its ``data:`` block builds the ``DrivingDataModule``), a YAML holding only a
-DataModule's ``init_args`` (or a ``class_path``/``init_args`` pair), or a dataset folder in the canonical
-scene format (read as ``source: scenes``).
 
 File format (``.npz``): ``anchors [K, n, 3] float32`` (x, y in m, yaw in rad; ego frame x forward, y left),
 and scalars ``frame_rate`` (Hz), ``horizon_frames`` (n), ``source`` (str), ``k``, ``seed``, ``n_init``.
@@ -19,19 +15,13 @@ and scalars ``frame_rate`` (Hz), ``horizon_frames`` (n), ``source`` (str), ``k``
 
 from __future__ import annotations
 
-import argparse
 import os
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
-import yaml
 from sklearn.cluster import KMeans
-
-from roxdrive.batches import DATAMODULE, build_datamodule
-from roxdrive.errors import DEBUG_ENV, argparse_options, debug_requested, readable_errors
 
 
 class VocabularyError(ValueError):
@@ -132,22 +122,6 @@ def load_vocabulary(path: str | os.PathLike, frame_rate: float, horizon_frames: 
     return Vocabulary(anchors=torch.from_numpy(anchors.astype(np.float32)), **meta)
 
 
-def datamodule_from(data: str | os.PathLike):
-    """A ``DrivingDataModule`` (task ``imitation``) from a stage YAML, a DataModule YAML, or a dataset folder."""
-    data = Path(data)
-    if data.is_dir():
-        return build_datamodule(source="scenes", root=str(data), task="imitation")
-    if not data.is_file():
-        raise ValueError(f"--data {data}: neither a YAML file nor a dataset folder")
-    config = yaml.safe_load(data.read_text()) or {}
-    block = config.get("data", config)
-    block = block if isinstance(block, dict) else {}
-    init_args = dict(block.get("init_args", block))
-    init_args["task"] = "imitation"
-    init_args.pop("class_path", None)
-    return build_datamodule(block.get("class_path", DATAMODULE), **init_args)
-
-
 def build_from_datamodule(dm, k: int, out: str | os.PathLike, seed: int = 0, n_init: int = 4) -> Vocabulary:
     """Cluster ``dm.expert_futures("train")`` into ``k`` anchors, write them to ``out`` and return them."""
     dm.prepare_data()
@@ -156,28 +130,3 @@ def build_from_datamodule(dm, k: int, out: str | os.PathLike, seed: int = 0, n_i
     save_vocabulary(out, anchors, frame_rate=dm.frame_rate, source=f"{dm.source}:{dm.root}", seed=seed,
                     n_init=n_init)
     return load_vocabulary(out, frame_rate=dm.frame_rate, horizon_frames=dm.future_frames, k=k)
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m roxdrive.vocabulary", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--debug", action="store_true", help=f"show the traceback of an error (or {DEBUG_ENV}=1)")
-    sub = parser.add_subparsers(dest="command", required=True)
-    build = sub.add_parser("build", help="cluster the training split's expert futures into K anchors")
-    build.add_argument("--data", required=True, help="stage YAML, DataModule YAML, or dataset folder")
-    build.add_argument("--k", type=int, required=True, help="number of anchors K")
-    build.add_argument("--out", required=True, help="output .npz file")
-    build.add_argument("--seed", type=int, default=0, help="k-means seed (default 0)")
-    build.add_argument("--n-init", type=int, default=4, help="k-means restarts (default 4)")
-    debug, argv = debug_requested(list(sys.argv[1:] if argv is None else argv))
-    args = parser.parse_args(argv)
-    with readable_errors(debug, argparse_options(args)):
-        vocab = build_from_datamodule(datamodule_from(args.data), k=args.k, out=args.out, seed=args.seed,
-                                      n_init=args.n_init)
-    print(f"wrote {args.out}: K={vocab.k} anchors of {vocab.horizon_frames} points at {vocab.frame_rate} Hz "
-          f"from {vocab.source} (seed {vocab.seed})")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
