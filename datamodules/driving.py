@@ -387,8 +387,9 @@ class DrivingDataModule(pl.LightningDataModule):
         scene_cache: scenes (with their renderers) kept per worker process.
         shuffle_scene_group: training windows are shuffled within groups of this many scenes, one group
             after another (``SceneGroupedSampler``), so each worker builds a scene's renderer about once
-            per epoch; keep it <= ``scene_cache``. 0 shuffles all windows uniformly (then nearly every
-            sample misses the cache on a dataset much larger than ``scene_cache``).
+            per epoch; keep it <= ``scene_cache``. 0 shuffles all windows uniformly, as one group (then nearly
+            every sample misses the cache on a dataset much larger than ``scene_cache``). Either way the
+            order is the (seed, epoch)'s, so a resumed run continues its epoch where the checkpoint stopped.
         cache_frames: also keep every rendered front frame of a cached scene (exact; ``12 H W`` bytes per
             frame and scene, per worker). Pays off for ``inverse_dynamics``, whose overlapping windows
             render each frame ``window_frames / window_stride`` times.
@@ -537,11 +538,12 @@ class DrivingDataModule(pl.LightningDataModule):
         if split not in self.datasets:
             self.datasets[split] = WindowDataset(self, split)
         dataset, sampler = self.datasets[split], None
-        if shuffle and self.shuffle_scene_group:
-            # seeded like Lightning's own DistributedSampler: from seed_everything's PL_GLOBAL_SEED
-            sampler = SceneGroupedSampler(dataset.window_scene, self.shuffle_scene_group,
-                                          seed=int(os.getenv("PL_GLOBAL_SEED", 0)))
-        return DataLoader(dataset, batch_size=self.batch_size, shuffle=shuffle and sampler is None, sampler=sampler,
+        if shuffle:
+            # seeded like Lightning's own DistributedSampler: from seed_everything's PL_GLOBAL_SEED; group 0 is one
+            # group of every scene (a uniform shuffle), still the order of (seed, epoch), so a resume continues it
+            group = self.shuffle_scene_group or max(1, len(set(dataset.window_scene)))
+            sampler = SceneGroupedSampler(dataset.window_scene, group, seed=int(os.getenv("PL_GLOBAL_SEED", 0)))
+        return DataLoader(dataset, batch_size=self.batch_size, sampler=sampler,
                           num_workers=self.num_workers, collate_fn=collate,
                           persistent_workers=self.num_workers > 0, drop_last=False)
 
@@ -549,7 +551,7 @@ class DrivingDataModule(pl.LightningDataModule):
         if not self.train_stream:
             loader = self._loader("train", shuffle=True)
             trainer = self.trainer
-            if trainer is not None and trainer.global_step and isinstance(loader.sampler, SceneGroupedSampler):
+            if trainer is not None and trainer.global_step:
                 # a resume mid-epoch: the epoch's order is (seed, epoch)'s, so the batches the checkpoint had
                 # consumed (accumulate_grad_batches per optimizer step) are skipped
                 consumed = trainer.global_step * trainer.accumulate_grad_batches

@@ -62,7 +62,7 @@ def make_world(root: Path) -> dict:
                 avfe=avfe_checkpoint(root / "avfe.ckpt"))
 
 
-def datamodule(world, batch_size: int = 2) -> DrivingDataModule:
+def datamodule(world, batch_size: int = 2, **options) -> DrivingDataModule:
     return DrivingDataModule(source="scenes", root=world["data"], task="closed_loop", batch_size=batch_size,
                              num_workers=0, image_height=TINY_CAMERA.height, image_width=TINY_CAMERA.width,
-                             future_frames=N, rollout_frames=CHUNK * STEPS, window_stride=30)
+                             future_frames=N, rollout_frames=CHUNK * STEPS, window_stride=30, **options)

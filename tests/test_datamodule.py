@@ -169,6 +169,25 @@ def test_grouped_shuffle_builds_each_renderer_once_per_epoch(tmp_path, monkeypat
     assert sorted(builds) == [f"g{i}" for i in range(6)]
 
 
+def test_shuffle_scene_group_zero_is_one_uniform_shuffle_of_the_seed_and_epoch(tmp_path):
+    """0: every window in one group, so the order mixes all scenes and is (seed, epoch)'s alone (a resume can
+    skip into it, tests/test_grpo_stage.py), not drawn from the global torch RNG."""
+    for i in range(7):
+        write_scene(arc_scene(f"g{i}", "train" if i < 6 else "val"), tmp_path / f"g{i}.npz")
+    write_index(tmp_path)
+    dm = make_dm(tmp_path, task="imitation", future_frames=24, shuffle_scene_group=0)
+    dm.setup("fit")
+    sampler = dm.train_dataloader().sampler
+    assert isinstance(sampler, SceneGroupedSampler) and sampler.group_scenes == 6
+    first = list(sampler)
+    torch.manual_seed(123)  # the global RNG plays no part
+    assert first == list(sampler) and sorted(first) == list(range(len(dm.train_dataset)))
+    scenes = [sampler.window_scene[i] for i in first[:8]]
+    assert len(set(scenes)) > 2  # not scene after scene
+    sampler.set_epoch(1)
+    assert list(sampler) != first
+
+
 def _stream_ids(loader, batches: int) -> list[list[tuple[str, int]]]:
     out = []
     for batch in loader:

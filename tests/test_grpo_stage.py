@@ -469,9 +469,12 @@ class UpdateProbe(Callback):
         self.losses.append([float(trainer.callback_metrics[k]) for k in self.KEYS])
 
 
-def test_four_updates_straight_equal_a_crash_at_update_three_and_a_resume(world, tmp_path):
+@pytest.mark.parametrize("shuffle_scene_group", [16, 0], ids=["scene groups", "one shuffle"])
+def test_four_updates_straight_equal_a_crash_at_update_three_and_a_resume(world, tmp_path, shuffle_scene_group):
     """The update after a resume is the update the uninterrupted run made: same windows, rollouts (the sampler,
-    the world model's error draws, the AVFE's noise), losses, returns, kept masks, and the same final weights."""
+    the world model's error draws, the AVFE's noise), losses, returns, kept masks, and the same final weights;
+    with the windows shuffled in scene groups (the default) and as one uniform shuffle (``shuffle_scene_group:
+    0``). The epoch's window order is drawn before the crash: a resume must continue that order."""
 
     def run(root, crash: bool, ckpt_path=None):
         probe = UpdateProbe()
@@ -482,9 +485,9 @@ def test_four_updates_straight_equal_a_crash_at_update_three_and_a_resume(world,
         fit = trainer(root, 4, [*callbacks, Crash(after=3)] if crash else callbacks, plugins=[SafeCheckpointIO()])
         if crash:
             with pytest.raises(RuntimeError, match="killed"):
-                fit.fit(module, datamodule(world))
+                fit.fit(module, datamodule(world, shuffle_scene_group=shuffle_scene_group))
         else:
-            fit.fit(module, datamodule(world), ckpt_path=ckpt_path)
+            fit.fit(module, datamodule(world, shuffle_scene_group=shuffle_scene_group), ckpt_path=ckpt_path)
         return module, probe
 
     straight, whole = run(tmp_path / "straight", crash=False)
