@@ -3,7 +3,6 @@
 import os
 from pathlib import Path
 
-import psutil
 import pytest
 
 from roxdrive.ray_world_model import start_local_ray
@@ -19,6 +18,7 @@ def ray_session():
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")  # 127.0.0.1 stays the node's address
     ray = pytest.importorskip("ray")
+    psutil = pytest.importorskip("psutil")  # the ray extra's (a dev-only install collects every other test)
     path = os.environ.get("PYTHONPATH")
     os.environ["PYTHONPATH"] = os.pathsep.join([str(TESTS), *filter(None, [path])])
     start_local_ray(num_cpus=2, object_store_memory=200 * 1024**2)
