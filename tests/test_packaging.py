@@ -3,6 +3,7 @@
 modules and classes, whether the repository root is on ``sys.path`` (its folders are found first) or not (the
 installed ``callbacks`` / ``datamodules`` modules); the new names do not warn."""
 
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -72,8 +73,13 @@ def test_the_wheel_installs_the_new_names_and_the_old_ones_as_shims(tmp_path):
     """A regular (not editable) install: the wheel holds ``roxdrive/callbacks`` and ``roxdrive/datamodules``, no
     top-level package folders, and works from a folder that is not the repository."""
     pytest.importorskip("setuptools")
+    source = tmp_path / "source"  # a copy: setuptools builds in the source tree (build/, *.egg-info)
+    for name in ("src", "callbacks", "datamodules"):
+        shutil.copytree(REPO / name, source / name, ignore=shutil.ignore_patterns("__pycache__", "*.egg-info"))
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy(REPO / name, source / name)
     build = subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation",
-                            "-w", str(tmp_path / "dist"), str(REPO)], capture_output=True, text=True, timeout=300)
+                            "-w", str(tmp_path / "dist"), str(source)], capture_output=True, text=True, timeout=300)
     assert build.returncode == 0, build.stderr
     (wheel,) = (tmp_path / "dist").glob("roxdrive-*.whl")
     names = zipfile.ZipFile(wheel).namelist()
