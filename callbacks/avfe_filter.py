@@ -22,8 +22,7 @@ import torch
 from torch import Tensor
 
 from roxdrive.avfe import AVFE
-from roxdrive.faithfulness import Estimator, FilterResult, faithful_mask
-from roxdrive.filter_quality import judge_record
+from roxdrive.faithfulness import Estimator, FilterResult, faithful_mask, judge_record
 from roxdrive.rollout import RolloutRecord
 
 
@@ -106,7 +105,7 @@ class AVFEFilter(pl.Callback):
 
     def filter(self, record: RolloutRecord) -> FilterResult:
         """Faithful mask ``[B, G]`` of a rollout record (``roxdrive.rollout``, any group mode): Algorithm 2 with this
-        filter's estimator, thresholds and noise stream (``roxdrive.filter_quality.judge_record``: each rollout is
+        filter's estimator, thresholds and noise stream (``roxdrive.faithfulness.judge_record``: each rollout is
         judged on its frames up to its first terminal point)."""
         self._check_estimator()
         return judge_record(self.estimator, record, self.eta, self.min_speed, self.frame_rate, self.sampler_steps,

@@ -12,12 +12,16 @@ from closed_loop_scenes import TINY_CAMERA, straight_scene
 from grpo_world import CHUNK, STEPS, N, anchors, datamodule, make_world
 from lightning.pytorch.callbacks import Callback, ModelCheckpoint
 from roxdrive.callbacks import AVFEFilter, HardScene, HardSceneQueue
+from update_trace import UpdateTrace
 
 from roxdrive.batches import ClosedLoopBatch
 from roxdrive.checkpoints import CheckpointError, load_checkpoint_file, load_planner
 from roxdrive.evaluation import ClosedLoopEvaluator
 from roxdrive.grpo_update import (
     AdvantageConfig,
+    AllScenes,
+    DynamicSampling,
+    GreedyFailureMining,
     GroupConfig,
     GRPOUpdate,
     OptimisationConfig,
@@ -28,7 +32,6 @@ from roxdrive.grpo_update import (
 from roxdrive.planner import CameraPlanner
 from roxdrive.rollout import observation_rows, tree_rollout
 from roxdrive.scoring import ScorerConfig
-from roxdrive.selection import AllScenes, DynamicSampling, GreedyFailureMining
 from roxdrive.stages.checkpoint_io import SafeCheckpointIO
 from roxdrive.stages.grpo import GRPOModule
 from roxdrive.timing import Timer
@@ -504,3 +507,35 @@ def test_four_updates_straight_equal_a_crash_at_update_three_and_a_resume(world,
     assert torch.equal(got.keep, expected.keep) and torch.equal(got.returns, expected.returns)
     assert after.losses[0] == whole.losses[3]
     assert torch.equal(policy_vector(resumed), policy_vector(straight))
+
+
+# ------------------------------------------------------------------------------------ files of one update
+#: the helpers every layer uses: typed batches, input checks, the section timer
+SUPPORT_FILES = {"src/roxdrive/batches.py", "src/roxdrive/checks.py", "src/roxdrive/timing.py"}
+#: the components an update drives, the same for every stage: planner, world model, renderer, scenes, geometry,
+#: the AVFE network (when a rollout is eligible for the filter)
+COMPONENT_FILES = {"src/roxdrive/planner.py", "src/roxdrive/world_model.py", "src/roxdrive/render.py",
+                   "src/roxdrive/scenes/__init__.py", "src/roxdrive/geometry.py", "src/roxdrive/avfe.py",
+                   "src/roxdrive/flow.py"}
+
+
+@pytest.mark.parametrize("mode, scenes", [("sample", "all"), ("tree", "greedy_failures")])
+def test_one_update_from_training_step_to_the_loss_runs_at_most_eight_algorithm_files(world, tmp_path, mode, scenes):
+    """Issue 27's bound, measured (``tests/update_trace.py``: ``sys.setprofile`` from ``training_step`` until
+    ``GRPOUpdate.losses`` returns) on an update with the AVFE filter and the hard-scene queue: every executed
+    project file that is neither a helper nor a component is the GRPO method's (stage glue, update, group modes,
+    reward, filter rule, math, the two callbacks), and those are at most 8 (docs/layout.md); all project files
+    executed are 16 (sample; no session eligible for the AVFE) and 18 (tree with failure mining; the AVFE runs)."""
+    trace = UpdateTrace()
+    module = grpo_module(world, group=GroupConfig(mode=mode, size=2, steps=STEPS),
+                         selection=SelectionConfig(scenes=scenes))
+    callbacks = [AVFEFilter(checkpoint=world["avfe"]), HardSceneQueue(every_n_updates=1, max_steps_per_scene=2), trace]
+    trainer(tmp_path, 1, callbacks).fit(module, datamodule(world))
+    files = trace.files
+    assert files is not None and SUPPORT_FILES <= files
+    algorithm = files - SUPPORT_FILES - COMPONENT_FILES
+    assert len(algorithm) <= 8, sorted(algorithm)
+    assert algorithm == {"src/roxdrive/stages/grpo.py", "src/roxdrive/grpo_update.py", "src/roxdrive/rollout.py",
+                         "src/roxdrive/scoring.py", "src/roxdrive/faithfulness.py", "src/roxdrive/grpo.py",
+                         "callbacks/avfe_filter.py", "callbacks/hard_scene_queue.py"}
+    assert len(files) == (16 if mode == "sample" else 18), sorted(files)

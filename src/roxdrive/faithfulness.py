@@ -7,6 +7,8 @@ trajectories start from is ``origin`` (default zeros = the ego-frame start). Tra
 on the commanded trajectory from ``origin``:
 
     L_t = sum_{i=1..t} |c_i - c_{i-1}|  (c_0 = origin),   L_bar = (1/T) sum_{t=1..T} L_t.
+
+Algorithm 2 (the AVFE filter) is ``faithful_mask`` on videos and ``judge_record`` on a rollout record.
 """
 
 from __future__ import annotations
@@ -253,3 +255,19 @@ class RolloutFilter(Protocol):
     def filter(self, record: RolloutRecord) -> FilterResult:
         """Faithful mask ``[B, G]`` of a rollout record."""
         ...
+
+
+def judge_record(estimator: Estimator, record: RolloutRecord, eta: float = 0.75, min_speed: float = 0.6,
+                 frame_rate: float = 12.0, sampler_steps: int = 10, generator: torch.Generator | None = None,
+                 device: torch.device | str = "cpu") -> FilterResult:
+    """Algorithm 2 on a rollout record: the faithful mask ``[B, G]``, each rollout judged on its front video up to
+    its first terminal point (``faithfulness.judged_frames``: the rest of a terminal chunk shows the ego driving
+    through what it hit, which no world model renders faithfully)."""
+    if record.video.shape[2] != record.video_valid.shape[2]:
+        raise ValueError(f"the rollout's front video has {record.video.shape[2]} frames, its rollout "
+                         f"{record.video_valid.shape[2]}: the world model kept no front video (observed_history), "
+                         "and the AVFE filter reads it")
+    frames = judged_frames(record.video_valid.sum(-1) - 1, record.is_terminal & record.is_valid,
+                           record.terminal_index, record.chunk_frames)
+    return faithful_mask(estimator, record.video, record.commanded_from_start(), frames, record.consumed_generated,
+                         record.is_session_failed, eta, min_speed, frame_rate, sampler_steps, generator, device)

@@ -1,7 +1,7 @@
 """How well the AVFE filter (Algorithm 2, S_g of Eq. 22) tells faithful world-model sessions from unfaithful ones.
 
-``judge_record`` is Algorithm 2 on a rollout record (the ``roxdrive.callbacks.AVFEFilter`` callback calls it);
-``filter_quality_rows`` tabulates its verdicts against the world model's own error draw (``RolloutRecord.is_faithful``,
+``filter_quality_rows`` tabulates the verdicts of ``roxdrive.faithfulness.judge_record`` (Algorithm 2 on a rollout
+record, the function the ``roxdrive.callbacks.AVFEFilter`` callback calls) against the world model's own error draw (``RolloutRecord.is_faithful``,
 ``error_kind``): for the faithful sessions the share kept at eta, for every error kind and for all unfaithful
 sessions the share rejected, for each the S_g percentiles (10 / 50 / 90) and, against the faithful ones, the AUROC
 of S_g. Only AVFE-eligible sessions are counted (the filter keeps the others unjudged). The command line is
@@ -15,28 +15,12 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-from roxdrive.faithfulness import Estimator, FilterResult, faithful_mask, judged_frames
-from roxdrive.rollout import RolloutRecord, rollout
+from roxdrive.faithfulness import Estimator, FilterResult, judge_record
+from roxdrive.rollout import rollout
 from roxdrive.world_model import FAITHFUL
 
 #: the S_g percentiles of the table.
 PERCENTILES = (10, 50, 90)
-
-
-def judge_record(estimator: Estimator, record: RolloutRecord, eta: float = 0.75, min_speed: float = 0.6,
-                 frame_rate: float = 12.0, sampler_steps: int = 10, generator: torch.Generator | None = None,
-                 device: torch.device | str = "cpu") -> FilterResult:
-    """Algorithm 2 on a rollout record: the faithful mask ``[B, G]``, each rollout judged on its front video up to
-    its first terminal point (``faithfulness.judged_frames``: the rest of a terminal chunk shows the ego driving
-    through what it hit, which no world model renders faithfully)."""
-    if record.video.shape[2] != record.video_valid.shape[2]:
-        raise ValueError(f"the rollout's front video has {record.video.shape[2]} frames, its rollout "
-                         f"{record.video_valid.shape[2]}: the world model kept no front video (observed_history), "
-                         "and the AVFE filter reads it")
-    frames = judged_frames(record.video_valid.sum(-1) - 1, record.is_terminal & record.is_valid,
-                           record.terminal_index, record.chunk_frames)
-    return faithful_mask(estimator, record.video, record.commanded_from_start(), frames, record.consumed_generated,
-                         record.is_session_failed, eta, min_speed, frame_rate, sampler_steps, generator, device)
 
 
 def _auroc(negative: Tensor, positive: Tensor) -> float:

@@ -11,7 +11,7 @@ one AdamW step of Eq. 4 (Algorithm 1 lines 19-20), so ``trainer.global_step``, `
 learning-rate schedule all count RL updates.
 
 The group modes are ``roxdrive.rollout.GROUP_MODES`` (``group.mode``), the scene selections
-``roxdrive.selection.SCENE_SELECTIONS`` (``selection.scenes``); the math and the hard-scene admission rule are
+``roxdrive.grpo_update.SCENE_SELECTIONS`` (``selection.scenes``); the math and the hard-scene admission rule are
 ``roxdrive.grpo``'s, the filter rule ``roxdrive.faithfulness``'s. The AVFE filter and the queue are callbacks
 (``roxdrive.callbacks.AVFEFilter``, ``roxdrive.callbacks.HardSceneQueue``) that attach themselves in their ``setup`` to
 ``avfe_filter`` (a ``roxdrive.faithfulness.RolloutFilter``) and ``hard_queue`` (a ``roxdrive.grpo.HardSceneReplay``);
@@ -147,7 +147,7 @@ class GRPOModule(pl.LightningModule):
         scorer_preset, scorer_overrides: ``ScorerConfig.nuscenes`` or ``.inhouse`` and field overrides (the
             reward-term ablations: ``use_collision``, ``use_lane``, ``use_quality``).
         advantage: returns and advantages: gamma, a_max, eps, zero_std_tol, scale (``AdvantageConfig``).
-        selection: which scenes an update learns from (``SelectionConfig``, ``roxdrive.selection``).
+        selection: which scenes an update learns from (``SelectionConfig``, ``roxdrive.grpo_update``).
         regularisation: the KL and entropy weights beta, lam (``RegularisationConfig``).
         optimisation: AdamW, its schedule and the RL gradient's clipping (``OptimisationConfig``).
         validation: the closed-loop validation's episodes and policy (``ValidationConfig``).
