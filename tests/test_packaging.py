@@ -93,3 +93,19 @@ def test_the_wheel_installs_the_new_names_and_the_old_ones_as_shims(tmp_path):
     res = python(OLD_NAMES, tmp_path, env={"PYTHONPATH": str(target), "PATH": ""})
     assert res.returncode == 0, res.stderr
     assert res.stdout.strip() == str(target / "roxdrive" / "__init__.py")
+
+
+def test_a_config_with_the_old_class_paths_still_runs(tmp_path, capsys):
+    """A stage config written before the rename (``class_path: callbacks.AVFEFilter``, ``datamodules.
+    DrivingDataModule``) parses and resolves its classes, as train.py reads it."""
+    import train
+
+    text = (REPO / "configs" / "grpo_paper.yaml").read_text()
+    old = text.replace("roxdrive.callbacks.", "callbacks.").replace("roxdrive.datamodules.", "datamodules.")
+    assert old != text and "class_path: callbacks.AVFEFilter" in old
+    (tmp_path / "old.yaml").write_text(old)
+    with pytest.raises(SystemExit) as exit_info:
+        train.main(["fit", "--config", str(tmp_path / "old.yaml"), "--print_config"])
+    assert exit_info.value.code in (0, None)
+    printed = capsys.readouterr().out
+    assert "class_path: callbacks.HardSceneQueue" in printed and "class_path: datamodules.DrivingDataModule" in printed
