@@ -30,9 +30,9 @@ from roxdrive.vocabulary import (
     VocabularyError,
     cluster_trajectories,
     load_vocabulary,
-    main,
     save_vocabulary,
 )
+from roxdrive.vocabulary.__main__ import main
 
 K, N = 5, 6
 
