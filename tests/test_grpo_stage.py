@@ -11,13 +11,17 @@ import torch
 from closed_loop_scenes import TINY_CAMERA, straight_scene
 from grpo_world import CHUNK, STEPS, N, anchors, datamodule, make_world
 from lightning.pytorch.callbacks import Callback, ModelCheckpoint
+from roxdrive.callbacks import AVFEFilter, HardScene, HardSceneQueue
+from update_trace import UpdateTrace
 
-from callbacks import AVFEFilter, HardScene, HardSceneQueue
 from roxdrive.batches import ClosedLoopBatch
 from roxdrive.checkpoints import CheckpointError, load_checkpoint_file, load_planner
 from roxdrive.evaluation import ClosedLoopEvaluator
 from roxdrive.grpo_update import (
     AdvantageConfig,
+    AllScenes,
+    DynamicSampling,
+    GreedyFailureMining,
     GroupConfig,
     GRPOUpdate,
     OptimisationConfig,
@@ -28,7 +32,6 @@ from roxdrive.grpo_update import (
 from roxdrive.planner import CameraPlanner
 from roxdrive.rollout import observation_rows, tree_rollout
 from roxdrive.scoring import ScorerConfig
-from roxdrive.selection import AllScenes, DynamicSampling, GreedyFailureMining
 from roxdrive.stages.checkpoint_io import SafeCheckpointIO
 from roxdrive.stages.grpo import GRPOModule
 from roxdrive.timing import Timer
@@ -502,9 +505,12 @@ class UpdateProbe(Callback):
         self.losses.append([float(trainer.callback_metrics[k]) for k in self.KEYS])
 
 
-def test_four_updates_straight_equal_a_crash_at_update_three_and_a_resume(world, tmp_path):
+@pytest.mark.parametrize("shuffle_scene_group", [16, 0], ids=["scene groups", "one shuffle"])
+def test_four_updates_straight_equal_a_crash_at_update_three_and_a_resume(world, tmp_path, shuffle_scene_group):
     """The update after a resume is the update the uninterrupted run made: same windows, rollouts (the sampler,
-    the world model's error draws, the AVFE's noise), losses, returns, kept masks, and the same final weights."""
+    the world model's error draws, the AVFE's noise), losses, returns, kept masks, and the same final weights;
+    with the windows shuffled in scene groups (the default) and as one uniform shuffle (``shuffle_scene_group:
+    0``). The epoch's window order is drawn before the crash: a resume must continue that order."""
 
     def run(root, crash: bool, ckpt_path=None):
         probe = UpdateProbe()
@@ -515,9 +521,9 @@ def test_four_updates_straight_equal_a_crash_at_update_three_and_a_resume(world,
         fit = trainer(root, 4, [*callbacks, Crash(after=3)] if crash else callbacks, plugins=[SafeCheckpointIO()])
         if crash:
             with pytest.raises(RuntimeError, match="killed"):
-                fit.fit(module, datamodule(world))
+                fit.fit(module, datamodule(world, shuffle_scene_group=shuffle_scene_group))
         else:
-            fit.fit(module, datamodule(world), ckpt_path=ckpt_path)
+            fit.fit(module, datamodule(world, shuffle_scene_group=shuffle_scene_group), ckpt_path=ckpt_path)
         return module, probe
 
     straight, whole = run(tmp_path / "straight", crash=False)
@@ -534,3 +540,35 @@ def test_four_updates_straight_equal_a_crash_at_update_three_and_a_resume(world,
     assert torch.equal(got.keep, expected.keep) and torch.equal(got.returns, expected.returns)
     assert after.losses[0] == whole.losses[3]
     assert torch.equal(policy_vector(resumed), policy_vector(straight))
+
+
+# ------------------------------------------------------------------------------------ files of one update
+#: the helpers every layer uses: typed batches, input checks, the section timer
+SUPPORT_FILES = {"src/roxdrive/batches.py", "src/roxdrive/checks.py", "src/roxdrive/timing.py"}
+#: the components an update drives, the same for every stage: planner, world model, renderer, scenes, geometry,
+#: the AVFE network (when a rollout is eligible for the filter)
+COMPONENT_FILES = {"src/roxdrive/planner.py", "src/roxdrive/world_model.py", "src/roxdrive/render.py",
+                   "src/roxdrive/scenes/__init__.py", "src/roxdrive/geometry.py", "src/roxdrive/avfe.py",
+                   "src/roxdrive/flow.py"}
+
+
+@pytest.mark.parametrize("mode, scenes", [("sample", "all"), ("tree", "greedy_failures")])
+def test_one_update_from_training_step_to_the_loss_runs_at_most_eight_algorithm_files(world, tmp_path, mode, scenes):
+    """Issue 27's bound, measured (``tests/update_trace.py``: ``sys.setprofile`` from ``training_step`` until
+    ``GRPOUpdate.losses`` returns) on an update with the AVFE filter and the hard-scene queue: every executed
+    project file that is neither a helper nor a component is the GRPO method's (stage glue, update, group modes,
+    reward, filter rule, math, the two callbacks), and those are at most 8 (docs/layout.md); all project files
+    executed are 16 (sample; no session eligible for the AVFE) and 18 (tree with failure mining; the AVFE runs)."""
+    trace = UpdateTrace()
+    module = grpo_module(world, group=GroupConfig(mode=mode, size=2, steps=STEPS),
+                         selection=SelectionConfig(scenes=scenes))
+    callbacks = [AVFEFilter(checkpoint=world["avfe"]), HardSceneQueue(every_n_updates=1, max_steps_per_scene=2), trace]
+    trainer(tmp_path, 1, callbacks).fit(module, datamodule(world))
+    files = trace.files
+    assert files is not None and SUPPORT_FILES <= files
+    algorithm = files - SUPPORT_FILES - COMPONENT_FILES
+    assert len(algorithm) <= 8, sorted(algorithm)
+    assert algorithm == {"src/roxdrive/stages/grpo.py", "src/roxdrive/grpo_update.py", "src/roxdrive/rollout.py",
+                         "src/roxdrive/scoring.py", "src/roxdrive/faithfulness.py", "src/roxdrive/grpo.py",
+                         "callbacks/avfe_filter.py", "callbacks/hard_scene_queue.py"}
+    assert len(files) == (16 if mode == "sample" else 18), sorted(files)
