@@ -140,7 +140,7 @@ ROWS = {row.key: row for row in (
     Row("filter_budget", "the filter row with the loss over the group budget (Dr. GRPO's constant normaliser)",
         "as 'filter'; a filter then changes which rollouts teach, not the step size", "all rollouts",
         (Variant("all rollouts", BUDGET), Variant("AVFE, eta 0.75", BUDGET | AVFE_075.changes),
-         Variant("oracle filter", BUDGET | {"callbacks": [{"class_path": "callbacks.OracleFilter"}]})),
+         Variant("oracle filter", BUDGET | {"callbacks": [{"class_path": "roxdrive.callbacks.OracleFilter"}]})),
         (Claim("AVFE, eta 0.75", "all rollouts", "paper: the AVFE filter lowers failures"),
          Claim("oracle filter", "all rollouts", "the upper bound: dropping exactly the unfaithful sessions"),
          Claim("oracle filter", "AVFE, eta 0.75", "what the AVFE's own errors cost"))),

@@ -21,7 +21,8 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from datamodules import DrivingDataModule  # noqa: E402
+from roxdrive.datamodules import DrivingDataModule  # noqa: E402
+
 from roxdrive import grpo  # noqa: E402
 from roxdrive.checkpoints import load_planner  # noqa: E402
 from roxdrive.rollout import group_mode, rollout  # noqa: E402
