@@ -598,6 +598,8 @@ def write_report(args: argparse.Namespace) -> None:
              f"reproduced only when the exact sign tests of every seed's paired flips, episodes and scenes alike, "
              f"over at least {MIN_SEEDS} seeds, have p < {ALPHA:g} in its direction, not reproduced when every "
              "seed's are significant against it, inconclusive otherwise.", "",
+             "The rows `filter_budget` and `group_mode` have no runs yet; one-seed probes of the `induced` group mode "
+             "and of the oracle filter in it are in docs/grpo.md, \"Groups at policy-induced states\".", "",
              *compute_line(all_results, l_geo_by_budget, args.jobs), "", *sections]
     if l_geo or L_GEO in args.only:
         lines += ["# The AVFE stage (no held-out set: the validation split of the training data)", "",
