@@ -7,6 +7,7 @@ installed."""
 import logging
 import math
 import sys
+import time
 from dataclasses import asdict, fields
 from pathlib import Path
 
@@ -357,8 +358,14 @@ def test_each_rank_owns_its_own_actors(pool, scenes, monkeypatch):
         b = other.reset(scenes, torch.tensor([10, 12, 14]), 2)  # each rank draws as its in-process model would
         assert_same_fields(a, b)
         ray.kill(other.actors[1], no_restart=True)  # an actor past its restarts is left out of the pool
-        with pytest.raises(ray.exceptions.RayActorError):
-            ray.get(other.actors[1].describe.remote())
+        deadline = time.monotonic() + 60  # the kill is asynchronous: a call sent at once may still be served
+        while True:
+            try:
+                ray.get(other.actors[1].describe.remote(), timeout=10)
+            except ray.exceptions.RayActorError:
+                break
+            assert time.monotonic() < deadline, "the killed actor still answers 60 s after ray.kill"
+            time.sleep(0.2)
         left = other.reset(scenes, torch.tensor([10, 12, 14]), 2)
         assert left.state[ACTOR].tolist() == [0] * 6 and other.retired == {1}
         assert other.step(left, curve(6)).is_valid.all()
