@@ -17,7 +17,13 @@ from PIL import Image
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, IterableDataset, get_worker_info
 
 from roxdrive.batches import ClosedLoopBatch, ImitationBatch, InverseDynamicsBatch
-from roxdrive.geometry import ego_speed_accel, global_to_ego_xyyaw, poses_to_tokens
+from roxdrive.geometry import (
+    ego_speed_accel,
+    global_to_ego_xyyaw,
+    poses_to_tokens,
+    se2_tokens_from_xyyaw,
+    xyyaw_to_tokens,
+)
 from roxdrive.render import CameraConfig, SceneRenderer
 from roxdrive.scenes import IndexEntry, Scene, SceneError, SceneIndex
 
@@ -108,6 +114,14 @@ class SceneStore:
         if missing:
             done.update(zip(missing, self._render(slot, np.asarray(missing)), strict=True))
         return torch.stack([done[int(t)] for t in frames])
+
+    def front_frames_at(self, entry: IndexEntry, xyyaw: torch.Tensor, frames: np.ndarray) -> torch.Tensor:
+        """``[len(frames), 3, H, W]`` rendered front frames of the scene seen from global poses ``xyyaw [N, 3]`` (any
+        path, not only the log's; never cached), the agents of scene frame ``frames [N]``."""
+        slot = self._slot(entry)
+        if "renderer" not in slot:
+            slot["renderer"] = SceneRenderer(slot["scene"], self.camera)
+        return slot["renderer"].front(xyyaw.double(), torch.as_tensor(frames, dtype=torch.long))
 
     def _render(self, slot: dict, frames: np.ndarray) -> torch.Tensor:
         xyyaw = torch.as_tensor(slot["scene"].ego_xyyaw()[frames], dtype=torch.float64)
@@ -230,7 +244,9 @@ class WindowDataset(Dataset):
             scene = self.store.scene(entry)
             return dict(scene=scene, start_frame=t, scene_id=scene.scene_id)
         if self.dm.task == "inverse_dynamics":
-            return inverse_dynamics_item(self.store, entry, t, self.dm)
+            # training windows may be redrawn along perturbed paths, from torch's (per-worker, seeded) stream
+            rng = np.random.default_rng(int(torch.randint(2**62, ()))) if self.split == "train" else None
+            return inverse_dynamics_item(self.store, entry, t, self.dm, rng)
         return imitation_item(self.store, entry, t, self.dm)
 
 
@@ -255,10 +271,61 @@ def imitation_item(store: SceneStore, entry: IndexEntry, t: int, dm: DrivingData
                 agents=agents, agents_valid=torch.as_tensor(valid[keep]), scene_id=scene.scene_id, frame=t)
 
 
-def inverse_dynamics_item(store: SceneStore, entry: IndexEntry, t: int, dm: DrivingDataModule) -> dict:
-    """One ``InverseDynamicsBatch`` row: ``window_frames`` front frames from t and the tokens between them."""
+@dataclass(frozen=True)
+class PathPerturbation:
+    """How ``perturbed_path`` redraws a logged ego path as a policy-like one (ours, docs/avfe.md): per chunk of
+    ``chunk_frames`` frames (a planner's decision step) the log's speed is scaled by a factor drawn from
+    ``speed_scale``, and a lateral speed (m/s) and a yaw-rate offset (rad/s) drawn from centred normals of std
+    ``lateral_std`` and ``yaw_rate_std`` are added; the first chunk starts at a random phase."""
+
+    chunk_frames: int = 12
+    speed_scale: tuple[float, float] = (0.5, 1.5)
+    lateral_std: float = 0.3
+    yaw_rate_std: float = 0.1
+
+
+def perturbed_path(xyyaw: np.ndarray, frame_rate: float, perturbation: PathPerturbation,
+                   rng: np.random.Generator) -> np.ndarray:
+    """A policy-like planar path ``[T, 3]`` (global x, y, yaw) from the logged one ``xyyaw [T, 3]``: the same start
+    pose, each step's log motion (its displacement in the previous pose's frame and its turn) changed chunk by chunk
+    as ``perturbation`` says (the displacement scaled, a sideways slip and a turn added; never backwards) and
+    integrated again."""
+    xyyaw = np.asarray(xyyaw, dtype=np.float64)
+    if xyyaw.ndim != 2 or xyyaw.shape[1] != 3 or len(xyyaw) < 2:
+        raise ValueError(f"xyyaw must have shape [T >= 2, 3], got {xyyaw.shape}")
+    steps = len(xyyaw) - 1
+    local = se2_tokens_from_xyyaw(torch.as_tensor(xyyaw)).numpy()  # (T-1, 3) per step: dx, dy, dyaw
+    dt = 1.0 / frame_rate
+    k = (np.arange(steps) + rng.integers(perturbation.chunk_frames)) // perturbation.chunk_frames  # chunk per step
+    chunks = int(k.max()) + 1
+    scale = rng.uniform(*perturbation.speed_scale, size=chunks)[k]
+    lateral = rng.normal(0.0, perturbation.lateral_std, size=chunks)[k] * dt
+    dyaw = local[:, 2] + rng.normal(0.0, perturbation.yaw_rate_std, size=chunks)[k] * dt
+    scale = np.where(local[:, 0] * scale > 0, scale, 0.0)  # no step backwards
+    forward, lateral = local[:, 0] * scale, local[:, 1] * scale + lateral
+    out = np.empty_like(xyyaw)
+    out[0] = xyyaw[0]
+    for i in range(steps):
+        x, y, yaw = out[i]
+        c, s = np.cos(yaw), np.sin(yaw)
+        out[i + 1] = (x + c * forward[i] - s * lateral[i], y + s * forward[i] + c * lateral[i], yaw + dyaw[i])
+    return out
+
+
+def inverse_dynamics_item(store: SceneStore, entry: IndexEntry, t: int, dm: DrivingDataModule,
+                          rng: np.random.Generator | None = None) -> dict:
+    """One ``InverseDynamicsBatch`` row: ``window_frames`` front frames from t and the tokens between them; with
+    ``rng`` and ``dm.perturb_prob``, that share of the windows is rendered along a ``perturbed_path`` instead of
+    the log's."""
     scene = store.scene(entry)
     idx = np.arange(t, t + dm.window_frames)
+    if rng is not None and dm.perturb_prob and rng.random() < dm.perturb_prob:
+        path = perturbed_path(scene.ego_xyyaw()[idx], scene.frame_rate, dm.perturbation, rng)
+        xyyaw = torch.as_tensor(path)
+        frames = store.front_frames_at(entry, xyyaw, idx)
+        rel = global_to_ego_xyyaw(xyyaw, xyyaw[0]).float()
+        return dict(frames=frames, tokens=xyyaw_to_tokens(xyyaw).float(), poses=rel, scene_id=scene.scene_id,
+                    frame=t)
     frames = store.front_frames(entry, idx, dm.cameras[0])
     poses = torch.as_tensor(scene.ego_pose[idx])
     tokens = poses_to_tokens(poses).float()
@@ -401,6 +468,12 @@ class DrivingDataModule(pl.LightningDataModule):
             generated as they are drawn, instead of the folder's training split; no training scene repeats, and
             validation and test scenes are never drawn (ours, not the paper's: docs/grpo.md).
         stream_windows_per_scene: rollout windows drawn from each streamed scene (>= 1).
+        perturb_prob: ``inverse_dynamics`` training windows only: the share rendered along a policy-like
+            ``perturbed_path`` (its tokens the path's own) instead of the log's path (0 = log only; ours, docs/avfe.md):
+            the AVFE then sees motions like a planner's rollouts, speed jumps at replans included.
+        perturb_chunk_frames, perturb_speed_scale, perturb_lateral_std, perturb_yaw_rate_std: the
+            ``PathPerturbation`` (frames per chunk 12, speed factor range (0.5, 1.5), lateral speed std 0.3 m/s,
+            yaw-rate offset std 0.1 rad/s).
         stream_renderers: ``train_stream`` only: the stream also builds each new scene's ``SceneRenderer`` for the
             data's camera, so that with a loader worker (``num_workers >= 1``) the build (about as long as
             generating the scene) runs on another core; the batches carry them (``ClosedLoopBatch.renderers``) and
@@ -436,6 +509,11 @@ class DrivingDataModule(pl.LightningDataModule):
         train_stream: bool = False,
         stream_windows_per_scene: int = 2,
         stream_renderers: bool = False,
+        perturb_prob: float = 0.0,
+        perturb_chunk_frames: int = 12,
+        perturb_speed_scale: tuple[float, float] = (0.5, 1.5),
+        perturb_lateral_std: float = 0.3,
+        perturb_yaw_rate_std: float = 0.1,
     ):
         super().__init__()
         problems = []
@@ -451,6 +529,15 @@ class DrivingDataModule(pl.LightningDataModule):
                                  ("stream_windows_per_scene", stream_windows_per_scene, 1)):
             if value < low:
                 problems.append(f"{name}={value}: must be >= {low}")
+        if not 0.0 <= perturb_prob <= 1.0:
+            problems.append(f"perturb_prob={perturb_prob}: must be in [0, 1]")
+        if perturb_chunk_frames < 1:
+            problems.append(f"perturb_chunk_frames={perturb_chunk_frames}: must be >= 1")
+        if len(perturb_speed_scale) != 2 or not 0.0 <= perturb_speed_scale[0] <= perturb_speed_scale[1]:
+            problems.append(f"perturb_speed_scale={list(perturb_speed_scale)}: must be [low, high], 0 <= low <= high")
+        if perturb_lateral_std < 0 or perturb_yaw_rate_std < 0:
+            problems.append(f"perturb_lateral_std={perturb_lateral_std}, perturb_yaw_rate_std={perturb_yaw_rate_std}: "
+                            "must be >= 0")
         if train_stream and (source != "synthetic" or task != "closed_loop"):
             problems.append(f"train_stream=True needs source='synthetic' and task='closed_loop' (got {source!r}, "
                             f"{task!r}): only the embedded generator can draw new scenes")
@@ -473,6 +560,9 @@ class DrivingDataModule(pl.LightningDataModule):
         self.synthetic_scenes, self.synthetic_seed = synthetic_scenes, synthetic_seed
         self.synthetic_duration_s = synthetic_duration_s
         self.synthetic_split_fractions = tuple(synthetic_split_fractions)
+        self.perturb_prob = perturb_prob
+        self.perturbation = PathPerturbation(perturb_chunk_frames, tuple(perturb_speed_scale), perturb_lateral_std,
+                                             perturb_yaw_rate_std)
         self.datasets: dict[str, WindowDataset] = {}
 
     def camera_config(self) -> CameraConfig:

@@ -26,7 +26,15 @@ from factories import arc_scene
 from torch import nn
 
 from datamodules import DrivingDataModule
-from roxdrive.avfe import AVFE, InverseDynamicsVelocityField, TokenNormalizer, block_mean
+from roxdrive.avfe import (
+    AVFE,
+    CorrelationMotionEncoder,
+    InverseDynamicsVelocityField,
+    TokenNormalizer,
+    block_mean,
+    correlation_volume,
+    ground_grid,
+)
 from roxdrive.checkpoints import STAGE_KEY, CheckpointError, load_checkpoint_file
 from roxdrive.flow import geo_gate, sample_sigma
 from roxdrive.geometry import compose_tokens, xyyaw_to_tokens
@@ -246,6 +254,106 @@ def test_packed_clips_encode_as_each_clip_alone():
     for fh, fw in ((2, 2), (3, 4), (1, 5)):
         area = torch.nn.functional.interpolate(images, size=(12 // fh, 20 // fw), mode="area")
         torch.testing.assert_close(block_mean(images, fh, fw), area, rtol=0, atol=1e-12)
+
+
+def test_correlation_volume_is_the_brute_force_shifted_mean_and_differentiable():
+    """Channel (2r+1) i + j at pixel (y, x) = mean_c a[c, y, x] b[c, y + i - r, x + j - r], 0 off the map: a loop over
+    every pixel and displacement; the gradient by finite differences (gradcheck)."""
+    torch.manual_seed(0)
+    a, b, r = torch.randn(2, 3, 4, 5, dtype=F64), torch.randn(2, 3, 4, 5, dtype=F64), 2
+    volume = correlation_volume(a, b, r)
+    assert volume.shape == (2, 25, 4, 5)
+    expected = torch.zeros_like(volume)
+    for n in range(2):
+        for i in range(2 * r + 1):
+            for j in range(2 * r + 1):
+                for y in range(4):
+                    for x in range(5):
+                        yy, xx = y + i - r, x + j - r
+                        if 0 <= yy < 4 and 0 <= xx < 5:
+                            expected[n, i * (2 * r + 1) + j, y, x] = (a[n, :, y, x] * b[n, :, yy, xx]).mean()
+    torch.testing.assert_close(volume, expected, rtol=0, atol=1e-12)
+    # a map shifted by one column right: its best match sits at displacement (0, +1)
+    shifted = torch.zeros_like(a)
+    shifted[..., 1:] = a[..., :-1]
+    best = correlation_volume(a, shifted, 1)[:, :, :, :-1].mean((-1, -2)).argmax(1)
+    assert best.tolist() == [5, 5]  # (i, j) = (1, 2): dy = 0, dx = +1
+    assert torch.autograd.gradcheck(lambda u, v: correlation_volume(u, v, 1),
+                                    (a[:1, :, :3, :3].clone().requires_grad_(), b[:1, :, :3, :3].clone().requires_grad_()))
+    with pytest.raises(ValueError, match="one shape"):
+        correlation_volume(a, b[..., :4], 1)
+
+
+def test_correlation_field_shapes_gradients_and_packing():
+    """``motion="correlation"``: [B, T, 3, H, W] -> [B, T-1, 9], every parameter gets a gradient, packed clips encode
+    as each clip alone (each frame's feature map once, its pairs' cost volumes), and bad settings are errors."""
+    torch.manual_seed(0)
+    field = InverseDynamicsVelocityField(d_model=16, num_heads=2, num_layers=1, channels=[4, 8, 8], motion="correlation",
+                                         corr_radius=2)
+    assert isinstance(field.motion_encoder, CorrelationMotionEncoder)
+    frames = torch.rand(2, 5, 3, 16, 32)
+    assert field.motion_encoder.frame_features(frames[0]).shape == (5, 8, 4, 8)
+    out = field(frames, torch.randn(2, 4, 9), torch.rand(2))
+    assert out.shape == (2, 4, 9)
+    out.square().sum().backward()
+    missing = [n for n, p in field.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0]
+    assert not missing, f"parameters without gradient: {missing}"
+    field.eval()
+    clips = [torch.rand(t, 3, 16, 32) for t in (4, 2, 6)]
+    with torch.no_grad():
+        packed = field.encode_packed(torch.cat(clips), torch.tensor([3, 1, 5]))
+        for b, clip in enumerate(clips):
+            f = field.frame_encoder(clip)
+            alone = field.fuse(torch.cat([f[:-1], f[1:], f[1:] - f[:-1], field.motion_encoder(clip)], dim=-1))
+            torch.testing.assert_close(packed[b, : len(clip) - 1], alone, rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="motion must be one of"):
+        InverseDynamicsVelocityField(motion="flow")
+    with pytest.raises(ValueError, match=">= 3 conv widths"):
+        InverseDynamicsVelocityField(channels=[8, 8], motion="correlation")
+
+
+def test_ground_grid_is_the_pinhole_projection_of_ground_points_and_the_ground_field_trains():
+    """``ground_grid``: cell (r, c) samples the pixel where ground point (x_r, y_c, 0) projects, by hand: u = W/2 - f y
+    / (x - mount_x), v = H/2 + f mount_z / (x - mount_x) (level camera), normalised as (u / W, v / H) * 2 - 1; points
+    out of view sample zeros. ``motion="ground"`` gives [B, T-1, 9] with a gradient in every parameter."""
+    from roxdrive.render import CameraConfig
+
+    camera = CameraConfig(height=64, width=128)
+    grid = ground_grid(camera, (4.0, 12.0), 4.0, (8, 4)).double()
+    assert grid.shape == (8, 4, 2)
+    f = 64 / math.tan(math.radians(50))
+    for r, c in ((0, 0), (7, 3), (3, 1)):
+        x, y = 12.0 - (r + 0.5), 4.0 - (c + 0.5) * 2
+        u, v = 64 - f * y / (x - 1.5), 32 + f * 1.6 / (x - 1.5)
+        torch.testing.assert_close(grid[r, c], torch.tensor([u / 128 * 2 - 1, v / 64 * 2 - 1], dtype=F64),
+                                   atol=1e-5, rtol=0)
+    torch.manual_seed(0)
+    field = InverseDynamicsVelocityField(d_model=16, num_heads=2, num_layers=1, channels=[4, 8], motion="ground")
+    frames = torch.rand(2, 4, 3, 32, 64)
+    view = field.motion_encoder.ground_view(frames[0])
+    assert view.shape == (4, 3, 32, 32) and view[:, :, -1, 0].eq(0).all()  # the near corners are out of view
+    out = field(frames, torch.randn(2, 3, 9), torch.rand(2))
+    assert out.shape == (2, 3, 9)
+    out.square().sum().backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in field.parameters())
+
+
+def test_motion_norm_false_keeps_the_frame_difference_amplitude():
+    """Without GroupNorm the motion CNN's output changes when the frame difference is scaled (its amplitude is the
+    speed); with today's one-channel groups, a first layer that sees only the difference is blind to its scale."""
+    torch.manual_seed(0)
+    for norm, changes in ((False, True), (True, False)):
+        field = InverseDynamicsVelocityField(d_model=16, num_heads=2, num_layers=1, channels=[8, 8], motion_norm=norm)
+        assert any(isinstance(m, nn.GroupNorm) for m in field.motion_encoder.modules()) == norm
+        conv = field.motion_encoder.convs[0]
+        with torch.no_grad():
+            conv.weight[:, :3] = 0.0  # the first block reads the difference only
+            conv.bias.zero_()
+            diff = torch.rand(1, 3, 8, 16) - 0.5
+            x1 = torch.cat([torch.zeros(1, 3, 8, 16), diff], 1)
+            x2 = torch.cat([torch.zeros(1, 3, 8, 16), 2 * diff], 1)
+            moved = not torch.allclose(field.motion_encoder(x1), field.motion_encoder(x2), atol=1e-4)
+        assert moved == changes
 
 
 # ------------------------------------------------------------------------------------- stage, end to end

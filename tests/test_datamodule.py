@@ -46,6 +46,59 @@ def test_inverse_dynamics_tokens_match_hand_computation(dataset):
     assert not torch.equal(batch.frames[0, 0], batch.frames[0, -1]), "a moving ego must change the picture"
 
 
+def test_perturbed_path_redraws_the_log_motion_chunk_by_chunk():
+    """``perturbed_path``: no perturbation gives the log path back; a speed factor of 2 doubles every step's forward
+    motion and keeps the turns; lateral slip moves the ego sideways in its own frame; one draw per chunk."""
+    import numpy as np
+
+    from roxdrive.geometry import se2_tokens_from_xyyaw
+
+    log = torch.tensor(arc_scene("p", "train", T=40).ego_xyyaw()[:25], dtype=torch.float64).numpy()
+    rng = np.random.default_rng(0)
+    same = driving.perturbed_path(log, RATE, driving.PathPerturbation(12, (1.0, 1.0), 0.0, 0.0), rng)
+    np.testing.assert_allclose(same, log, atol=1e-9)
+    double = driving.perturbed_path(log, RATE, driving.PathPerturbation(12, (2.0, 2.0), 0.0, 0.0), rng)
+    steps, log_steps = se2_tokens_from_xyyaw(torch.as_tensor(double)), se2_tokens_from_xyyaw(torch.as_tensor(log))
+    # the log's step is a chord (dx, dy); the redrawn one moves (2 dx, 2 dy), turning as the log does
+    torch.testing.assert_close(steps[:, :2], 2 * log_steps[:, :2], atol=1e-9, rtol=0)
+    torch.testing.assert_close(steps[:, 2], log_steps[:, 2], atol=1e-9, rtol=0)
+    slip = driving.perturbed_path(log, RATE, driving.PathPerturbation(6, (1.0, 1.0), 0.5, 0.2), rng)
+    lateral = se2_tokens_from_xyyaw(torch.as_tensor(slip))[:, 1] - log_steps[:, 1]
+    yaw = se2_tokens_from_xyyaw(torch.as_tensor(slip))[:, 2] - log_steps[:, 2]
+    assert lateral.abs().max() > 0 and yaw.abs().max() > 0
+    changes = (lateral[1:] - lateral[:-1]).abs() > 1e-9  # the draws change only at chunk boundaries
+    assert 3 <= int(changes.sum()) <= 4
+    torch.testing.assert_close(torch.as_tensor(slip[0]), torch.as_tensor(log[0]))
+    with pytest.raises(ValueError, match="xyyaw must have shape"):
+        driving.perturbed_path(log[:1], RATE, driving.PathPerturbation(), rng)
+
+
+def test_perturbed_windows_render_their_own_path_and_never_validate(dataset):
+    """``perturb_prob=1``: every training window shows the redrawn path (its frames are the renderer's along it, its
+    tokens the path's own), validation windows stay the log's; ``perturb_prob`` out of [0, 1] is an error."""
+    from roxdrive.geometry import ego_to_global_xyyaw, xyyaw_to_tokens
+
+    dm = make_dm(dataset, task="inverse_dynamics", window_frames=13, perturb_prob=1.0, perturb_chunk_frames=4)
+    dm.setup("fit")
+    log = make_dm(dataset, task="inverse_dynamics", window_frames=13)
+    log.setup("fit")
+    torch.manual_seed(0)
+    item, plain = dm.train_dataset[0], log.train_dataset[0]
+    assert item["frames"].shape == plain["frames"].shape and not torch.allclose(item["tokens"], plain["tokens"])
+    torch.testing.assert_close(item["tokens"], xyyaw_to_tokens(item["poses"].double()).float(), atol=1e-5, rtol=0)
+    entry, t = dm.train_dataset.windows[0]
+    scene = dm.train_dataset.store.scene(entry)
+    start = torch.as_tensor(scene.ego_xyyaw()[t])
+    path = ego_to_global_xyyaw(item["poses"].double(), start)
+    renderer = SceneRenderer(scene, CameraConfig(height=16, width=32))
+    torch.testing.assert_close(item["frames"], renderer.front(path, torch.arange(t, t + 13)), atol=2e-3, rtol=0)
+    val, val_log = dm.val_dataset[0], log.val_dataset[0]
+    torch.testing.assert_close(val["tokens"], val_log["tokens"])
+    torch.testing.assert_close(val["frames"], val_log["frames"])
+    with pytest.raises(ValueError, match="perturb_prob"):
+        make_dm(dataset, task="inverse_dynamics", perturb_prob=1.5)
+
+
 def test_imitation_window(dataset):
     dm = make_dm(dataset, task="imitation", history_frames=3, history_stride=4, future_frames=24)
     dm.setup("fit")

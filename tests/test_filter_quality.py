@@ -4,7 +4,7 @@ import math
 
 import pytest
 import torch
-from closed_loop_scenes import TINY_CAMERA, straight_scene
+from closed_loop_scenes import SPEED, TINY_CAMERA, straight_scene
 
 from roxdrive.faithfulness import FilterResult
 from roxdrive.filter_quality import filter_quality, filter_quality_rows
@@ -52,3 +52,25 @@ def test_policy_driven_table_with_a_stand_in_estimator():
         observed = EmbeddedWorldModel(TINY_CAMERA, chunk_frames=6, unfaithful_prob=0.5, observed_history=(3, 4))
         filter_quality(ConstantVelocityPlanner(horizon=12), standing_estimator, observed, scenes,
                        torch.full((4,), 10), steps=2, group_size=2)
+
+
+def test_reference_steps_row_counts_the_sessions_whose_verdict_agrees():
+    """``reference_steps``: a stand-in that reads the ego as standing with 1 Euler step and as driving the commanded 6
+    m/s (SPEED) straight with more steps keeps every eligible session at 10 steps and rejects every one at 1: agreement 0;
+    judged at 10 steps against 10, agreement 1."""
+
+    def steps_estimator(clips, steps=10, generator=None):
+        t = max(len(c) for c in clips) - 1
+        traj = torch.zeros(len(clips), t, 3)
+        if steps > 1:
+            traj[..., 0] = SPEED / 12 * torch.arange(1, t + 1)
+        return traj
+
+    scenes = [straight_scene(f"s{i}", T=80) for i in range(4)]
+    for steps, agreement in ((1, 0.0), (10, 1.0)):
+        wm = EmbeddedWorldModel(TINY_CAMERA, chunk_frames=6, unfaithful_prob=0.5, seed=1)
+        rows = filter_quality(ConstantVelocityPlanner(horizon=12), steps_estimator, wm, scenes, torch.full((4,), 10),
+                              steps=2, group_size=4, batch_size=2, sampler_steps=steps, reference_steps=10)
+        row = rows["same verdict as 10 steps"]
+        assert row == {"sessions": 16.0, "agreement": agreement}
+        assert rows["faithful"]["kept"] == (1.0 if steps == 10 else 0.0)

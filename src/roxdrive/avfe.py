@@ -7,8 +7,9 @@ numbers (3D translation + 6D rotation between frames ``k-1`` and ``k``, previous
 :class:`AVFE` converts back to metres before anything is composed.
 
 The paper's backbone is Cosmos3-Nano; here the per-frame encoder is pluggable (a small built-in CNN by
-default, or a torchvision / timm image model by name) and a built-in motion CNN always looks at pixel
-differences of adjacent frames, which carry the ego motion.
+default, or a torchvision / timm image model by name) and a built-in motion encoder always looks at each pair of
+adjacent frames, which carries the ego motion: a CNN over their pixel difference (``motion="difference"``) or a
+PWC-Net-style local correlation (cost) volume of their feature maps (``motion="correlation"``).
 """
 
 from __future__ import annotations
@@ -26,8 +27,11 @@ from roxdrive.checkpoints import CheckpointError, load_stage_checkpoint
 from roxdrive.faithfulness import suppress_low_speed
 from roxdrive.flow import euler_sample
 from roxdrive.geometry import compose_tokens
+from roxdrive.render import CameraConfig, project_points
 
 TOKEN_DIM = 9
+#: the pair encoders of ``InverseDynamicsVelocityField(motion=...)``.
+MOTION_ENCODERS = ("difference", "correlation", "ground")
 #: frames per batch of the frame and motion CNNs on a CPU: a chunk's activations stay in cache (1.3-1.6x faster
 #: than one batch of 1,000 frames of 32 x 64 on one core, results identical); on a GPU every frame goes at once.
 ENCODE_CHUNK = 256
@@ -59,6 +63,108 @@ def motion_input(frames: Tensor) -> Tensor:
     out[:, :3] = prev
     torch.sub(nxt, prev, out=out[:, 3:])  # written in place: no intermediate difference image
     return out
+
+
+def correlation_volume(a: Tensor, b: Tensor, radius: int) -> Tensor:
+    """Local correlation (cost volume, PWC-Net style) of feature maps ``a, b [N, C, h, w] -> [N, (2r+1)^2, h, w]``:
+    channel ``(2r+1) i + j`` at pixel ``x`` is ``mean_c a[c, x] b[c, x + (i - r, j - r)]`` (rows, columns), 0 where
+    ``x + d`` leaves the map."""
+    if a.shape != b.shape or a.dim() != 4:
+        raise ValueError(f"a and b must be feature maps of one shape [N, C, h, w], got {tuple(a.shape)}, "
+                         f"{tuple(b.shape)}")
+    if radius < 0:
+        raise ValueError(f"radius must be >= 0, got {radius}")
+    h, w = a.shape[-2:]
+    padded = F.pad(b, (radius, radius, radius, radius))
+    side = 2 * radius + 1
+    return torch.stack([(a * padded[:, :, i : i + h, j : j + w]).mean(1) for i in range(side) for j in range(side)],
+                       dim=1)
+
+
+def ground_grid(camera: CameraConfig, x_range: tuple[float, float], half_width: float, cells: tuple[int, int]) -> Tensor:
+    """``F.grid_sample`` grid ``[rows, cols, 2]`` (align_corners=False) of a metric top-down view of the ground
+    plane z = 0 in front of the ego (inverse perspective mapping through the known camera, ``project_points``): cell
+    (r, c) is the ground point x = x_far - (r + 1/2) dx (forward up), y = half_width - (c + 1/2) dy (left left);
+    a point the camera cannot see gets a coordinate outside [-1, 1] (sampled as zeros)."""
+    rows, cols = cells
+    x_near, x_far = x_range
+    x = x_far - (torch.arange(rows, dtype=torch.float64) + 0.5) * (x_far - x_near) / rows
+    y = half_width - (torch.arange(cols, dtype=torch.float64) + 0.5) * 2 * half_width / cols
+    xx, yy = torch.meshgrid(x, y, indexing="ij")
+    uv, _ = project_points(torch.stack([xx, yy, torch.zeros_like(xx)], -1).view(-1, 3), camera)
+    grid = uv / torch.tensor([camera.width, camera.height], dtype=torch.float64) * 2 - 1
+    return torch.nan_to_num(grid, nan=2.0).view(rows, cols, 2).float()
+
+
+class GroundMotionEncoder(nn.Module):
+    """Pair encoder ``(I_{k-1}, I_k) -> [n, out_dim]`` that uses the known camera (ours): the difference CNN over
+    the image pair, plus the same CNN over the pair's metric top-down ground views (``ground_grid`` of the embedded
+    camera ``CameraConfig`` at the frames' size, ``x_range`` metres ahead of the ego origin, ``half_width`` either
+    side, ``cells`` rows x columns), where an ego translation moves the whole picture by the same number of cells."""
+
+    def __init__(self, channels: Sequence[int], out_dim: int, x_range: tuple[float, float] = (4.5, 12.5),
+                 half_width: float = 4.0, cells: tuple[int, int] = (32, 32)):
+        super().__init__()
+        if not 0 < x_range[0] < x_range[1] or not half_width > 0 or min(cells) < 1:
+            raise ValueError(f"ground view: need 0 < x_near < x_far, half_width > 0 and cells >= 1, got x_range="
+                             f"{list(x_range)}, half_width={half_width}, cells={list(cells)}")
+        self.x_range, self.half_width, self.cells = (float(x_range[0]), float(x_range[1])), float(half_width), tuple(cells)
+        self.image = ConvEncoder(6, channels, out_dim // 2)
+        self.ground = ConvEncoder(6, channels, out_dim - out_dim // 2)
+        self._grids: dict[tuple[int, int], Tensor] = {}
+
+    def ground_view(self, frames: Tensor) -> Tensor:
+        """``[n, 3, H, W] -> [n, 3, rows, cols]`` the top-down ground views of the frames (bilinear)."""
+        size = tuple(frames.shape[-2:])
+        if size not in self._grids:
+            self._grids[size] = ground_grid(CameraConfig(height=size[0], width=size[1]), self.x_range,
+                                            self.half_width, self.cells)
+        grid = self._grids[size].to(frames.device, frames.dtype)
+        return F.grid_sample(frames, grid.expand(len(frames), *grid.shape), align_corners=False)
+
+    def forward(self, frames: Tensor) -> Tensor:
+        """Adjacent pairs of ``frames [n, 3, H, W] -> [n - 1, out_dim]``."""
+        return torch.cat([self.image(motion_input(frames)), self.ground(motion_input(self.ground_view(frames)))], -1)
+
+
+class CorrelationMotionEncoder(nn.Module):
+    """Pair encoder ``(I_{k-1}, I_k) -> [n, out_dim]`` from a correlation (cost) volume (PWC-Net / TartanVO-style
+    pose regression from frame pairs; our lever for the AVFE's precision, not the paper's Cosmos3 backbone).
+
+    Every frame is mapped once to a feature map at a quarter of its resolution (two stride-2 3x3 conv blocks, widths
+    ``channels[0]``, ``channels[1]``, and a 3x3 conv), unit-normalised over channels; each adjacent pair's
+    ``correlation_volume`` of radius ``radius`` (displacements up to ``radius`` quarter-resolution pixels) is stacked
+    with the earlier frame's features and read by stride-2 conv blocks of the remaining widths (a ``ConvEncoder``).
+    """
+
+    def __init__(self, channels: Sequence[int], out_dim: int, radius: int = 3):
+        super().__init__()
+        if len(channels) < 3:
+            raise ValueError(f"the correlation motion encoder needs >= 3 conv widths (2 before, >= 1 after the "
+                             f"correlation), got channels={list(channels)}")
+        if radius < 1:
+            raise ValueError(f"radius must be >= 1, got {radius}")
+        c0, c1 = channels[0], channels[1]
+        self.radius = radius
+        self.features = nn.Sequential(
+            nn.Conv2d(3, c0, 3, stride=2, padding=1), nn.GroupNorm(math.gcd(8, c0), c0), nn.SiLU(inplace=True),
+            nn.Conv2d(c0, c1, 3, stride=2, padding=1), nn.GroupNorm(math.gcd(8, c1), c1), nn.SiLU(inplace=True),
+            nn.Conv2d(c1, c1, 3, padding=1),
+        )
+        self.head = ConvEncoder((2 * radius + 1) ** 2 + c1, channels[2:], out_dim)
+
+    def frame_features(self, frames: Tensor) -> Tensor:
+        """``[n, 3, H, W] -> [n, channels[1], ceil(H / 4), ceil(W / 4)]`` unit-norm feature maps."""
+        return F.normalize(self.features(frames), dim=1)
+
+    def pairs(self, feats: Tensor) -> Tensor:
+        """Adjacent pairs of ``frame_features [n, C, h, w] -> [n - 1, out_dim]``."""
+        volume = correlation_volume(feats[:-1], feats[1:], self.radius) * feats.shape[1]  # cosine similarity
+        return self.head(torch.cat([volume, feats[:-1]], dim=1))
+
+    def forward(self, frames: Tensor) -> Tensor:
+        """Adjacent pairs of ``frames [n, 3, H, W] -> [n - 1, out_dim]``."""
+        return self.pairs(self.frame_features(frames))
 
 
 def sinusoidal_embedding(x: Tensor, dim: int, scale: float = 1000.0, max_period: float = 10000.0) -> Tensor:
@@ -131,16 +237,20 @@ class TokenNormalizer(nn.Module):
 class ConvEncoder(nn.Module):
     """Small CNN ``[N, C, H, W] -> [N, out_dim]``: stride-2 3x3 conv blocks (GroupNorm, SiLU), an adaptive
     average pool to a fixed ``grid`` that keeps coarse spatial layout (where things moved), and a linear map.
-    Works for any ``H, W >= 2 ** len(channels)``."""
+    Works for any ``H, W >= 2 ** len(channels)``. ``norm=False`` drops the GroupNorm, which (with one channel per
+    group at widths <= 8) rescales every map of every sample to unit variance: the amplitude of a frame
+    difference, which carries the speed, is then lost."""
 
-    def __init__(self, in_channels: int, channels: Sequence[int], out_dim: int, grid: tuple[int, int] = (2, 4)):
+    def __init__(self, in_channels: int, channels: Sequence[int], out_dim: int, grid: tuple[int, int] = (2, 4),
+                 norm: bool = True):
         super().__init__()
         if not channels:
             raise ValueError("channels must list at least one conv width")
         layers: list[nn.Module] = []
         width = in_channels
         for c in channels:
-            layers += [nn.Conv2d(width, c, 3, stride=2, padding=1), nn.GroupNorm(math.gcd(8, c), c),
+            layers += [nn.Conv2d(width, c, 3, stride=2, padding=1),
+                       nn.GroupNorm(math.gcd(8, c), c) if norm else nn.Identity(),
                        nn.SiLU(inplace=True)]  # in place: no new activation buffer per block
             width = c
         self.convs = nn.Sequential(*layers)
@@ -203,7 +313,8 @@ class InverseDynamicsVelocityField(nn.Module):
     """RF velocity field ``v_phi(a_sigma, sigma | I)`` of the AVFE (paper Eq. 5), in normalised token space.
 
     Per token ``l`` (frames ``l-1 -> l``) the context is ``fuse([f_{l-1}, f_l, f_l - f_{l-1}, m_l])`` with
-    ``f`` the per-frame encoder features and ``m_l`` a motion CNN over ``[I_{l-1}, I_l - I_{l-1}]``. A
+    ``f`` the per-frame encoder features and ``m_l`` the pair's motion features: a motion CNN over
+    ``[I_{l-1}, I_l - I_{l-1}]`` (``motion="difference"``) or a ``CorrelationMotionEncoder``. A
     bidirectional Transformer encoder mixes the context of all frames with the embedded noisy tokens, a
     sinusoidal sigma embedding and sinusoidal positions; a linear head returns the velocity of every token.
 
@@ -218,6 +329,13 @@ class InverseDynamicsVelocityField(nn.Module):
             or any ``nn.Module`` mapping ``[N, 3, H, W] -> [N, F]``.
         pretrained: load ImageNet weights for a named backbone (ignored otherwise).
         dropout: Transformer dropout (default 0).
+        motion: the pair encoder: ``"difference"`` (a CNN over ``[I_{l-1}, I_l - I_{l-1}]``, the default) or
+            ``"correlation"`` (a local cost volume of feature maps, ``CorrelationMotionEncoder``; needs >= 3
+            ``channels``) or ``"ground"`` (the difference CNN over the image pair and over its metric top-down ground
+            views through the embedded camera, ``GroundMotionEncoder``; frames of the embedded camera, uncropped).
+        corr_radius: ``motion="correlation"`` only: the largest displacement of the cost volume, in
+            pixels at a quarter of the frame's resolution (default 3).
+        motion_norm: GroupNorm in the ``"difference"`` motion CNN (default True); see ``ConvEncoder``.
     """
 
     def __init__(
@@ -230,8 +348,13 @@ class InverseDynamicsVelocityField(nn.Module):
         backbone: nn.Module | str | None = None,
         pretrained: bool = False,
         dropout: float = 0.0,
+        motion: str = "difference",
+        corr_radius: int = 3,
+        motion_norm: bool = True,
     ):
         super().__init__()
+        if motion not in MOTION_ENCODERS:
+            raise ValueError(f"motion must be one of {MOTION_ENCODERS}, got {motion!r}")
         if d_model % num_heads or d_model % 2:
             raise ValueError(f"d_model ({d_model}) must be even and divisible by num_heads ({num_heads})")
         self.config: dict[str, Any] = {
@@ -244,6 +367,9 @@ class InverseDynamicsVelocityField(nn.Module):
             "custom_backbone": isinstance(backbone, nn.Module),
             "pretrained": pretrained,
             "dropout": dropout,
+            "motion": motion,
+            "corr_radius": corr_radius,
+            "motion_norm": motion_norm,
         }
         if backbone is None:
             self.frame_encoder: nn.Module = ConvEncoder(3, channels, d_model)
@@ -251,7 +377,9 @@ class InverseDynamicsVelocityField(nn.Module):
         else:
             self.frame_encoder = _NamedBackbone(backbone, pretrained) if isinstance(backbone, str) else backbone
             frame_dim = _feature_dim(self.frame_encoder)
-        self.motion_encoder = ConvEncoder(6, channels, d_model)
+        self.motion_encoder: nn.Module = (ConvEncoder(6, channels, d_model, norm=motion_norm) if motion == "difference"
+                                          else CorrelationMotionEncoder(channels, d_model, corr_radius)
+                                          if motion == "correlation" else GroundMotionEncoder(channels, d_model))
         self.fuse = nn.Sequential(nn.Linear(3 * frame_dim + d_model, d_model), nn.SiLU(), nn.Linear(d_model, d_model))
         self.token_embed = nn.Linear(TOKEN_DIM, d_model)
         self.sigma_embed = nn.Sequential(nn.Linear(d_model, d_model), nn.SiLU(), nn.Linear(d_model, d_model))
@@ -278,14 +406,23 @@ class InverseDynamicsVelocityField(nn.Module):
                              f"{tuple(frames.shape)}")
         chunk = ENCODE_CHUNK if frames.device.type == "cpu" else len(frames)
         feats = torch.cat([self.frame_encoder(x) for x in frames.split(chunk)])  # (M, F)
-        motion = torch.cat([self.motion_encoder(motion_input(frames[i : i + chunk + 1]))
-                            for i in range(0, len(frames) - 1, chunk)])  # (M - 1, d) every adjacent pair
+        motion = self._pair_motion(frames, chunk)  # (M - 1, d) every adjacent pair
         pair = torch.cat([feats[:-1], feats[1:], feats[1:] - feats[:-1], motion], dim=-1)  # (M - 1, .)
         is_pair = torch.ones(len(pair), dtype=torch.bool, device=frames.device)
         is_pair[torch.cumsum(1 + lengths, 0)[:-1] - 1] = False  # (M - 1,) the pairs (last of b, first of b + 1)
         context = self.fuse(pair[is_pair])  # (sum(lengths), d) the clips' tokens in order
         is_token = torch.arange(int(lengths.max()), device=frames.device) < lengths[:, None]  # (B, L)
         return context.new_zeros(*is_token.shape, context.shape[-1]).masked_scatter(is_token[..., None], context)
+
+    def _pair_motion(self, frames: Tensor, chunk: int) -> Tensor:
+        """Motion features ``[M - 1, d_model]`` of every adjacent pair of ``frames [M, 3, H, W]``, in chunks."""
+        if isinstance(self.motion_encoder, CorrelationMotionEncoder):  # each frame's feature map once
+            maps = torch.cat([self.motion_encoder.frame_features(x) for x in frames.split(chunk)])
+            return torch.cat([self.motion_encoder.pairs(maps[i : i + chunk + 1]) for i in range(0, len(maps) - 1, chunk)])
+        if isinstance(self.motion_encoder, GroundMotionEncoder):
+            return torch.cat([self.motion_encoder(frames[i : i + chunk + 1]) for i in range(0, len(frames) - 1, chunk)])
+        return torch.cat([self.motion_encoder(motion_input(frames[i : i + chunk + 1]))
+                          for i in range(0, len(frames) - 1, chunk)])
 
     def velocity(self, context: Tensor, a_sigma: Tensor, sigma: Tensor, is_padding: Tensor | None = None) -> Tensor:
         """Velocity ``[B, L, 9]`` from ``context [B, L, d_model]``, noisy tokens ``a_sigma [B, L, 9]`` and
@@ -336,6 +473,9 @@ class AVFE(nn.Module):
         image_size: ``(H, W)`` of the training frames; frames of another size are resized to it (area /
             antialiased bilinear) before encoding, so a world model rendering at a larger size can be judged
             by an AVFE trained on smaller frames. ``None`` = use frames as given.
+        crop_top: share of the (resized) frame's rows cut from its top before encoding (default 0; ours, not the
+            paper's): 0.5 keeps the ground below the horizon of the level embedded camera, where the ego motion
+            shows, and drops the sky, which shows none.
     """
 
     def __init__(
@@ -345,8 +485,11 @@ class AVFE(nn.Module):
         frame_rate: float = 12.0,
         min_speed: float = 0.6,
         image_size: tuple[int, int] | None = None,
+        crop_top: float = 0.0,
     ):
         super().__init__()
+        if not 0.0 <= crop_top < 1.0:
+            raise ValueError(f"crop_top must be in [0, 1), got {crop_top}")
         if not frame_rate > 0:
             raise ValueError(f"frame_rate must be > 0, got {frame_rate}")
         if min_speed < 0:
@@ -358,10 +501,16 @@ class AVFE(nn.Module):
         self.frame_rate = float(frame_rate)
         self.min_speed = float(min_speed)
         self.image_size = None if image_size is None else (int(image_size[0]), int(image_size[1]))
+        self.crop_top = float(crop_top)
 
     def fit_frames(self, frames: Tensor) -> Tensor:
-        """``frames [B, T, 3, H, W]`` resized to ``image_size`` (unchanged when it matches or is ``None``)."""
+        """``frames [B, T, 3, H, W]`` resized to ``image_size`` (unchanged when it matches or is ``None``), then the top
+        ``crop_top`` share of the rows cut (``[B, T, 3, H - floor(crop_top H), W]``)."""
         _check_frames(frames)
+        frames = self._resize(frames)
+        return frames[..., int(self.crop_top * frames.shape[-2]):, :] if self.crop_top else frames
+
+    def _resize(self, frames: Tensor) -> Tensor:
         if self.image_size is None or tuple(frames.shape[-2:]) == self.image_size:
             return frames
         b, t = frames.shape[:2]
@@ -457,7 +606,7 @@ class AVFE(nn.Module):
             config["backbone"] = backbone
         model = InverseDynamicsVelocityField(**config)
         avfe = cls(model, TokenNormalizer(), frame_rate=meta["frame_rate"], min_speed=meta["min_speed"],
-                   image_size=meta.get("image_size"))
+                   image_size=meta.get("image_size"), crop_top=meta.get("crop_top", 0.0))
         prefix = "avfe."
         state = {k[len(prefix) :]: v for k, v in ckpt["state_dict"].items() if k.startswith(prefix)}
         avfe.load_state_dict(state)

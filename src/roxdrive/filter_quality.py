@@ -81,20 +81,34 @@ def filter_quality_rows(result: FilterResult, error_kind: Tensor, kinds: Sequenc
 def filter_quality(planner: torch.nn.Module, estimator: Estimator, world_model, scenes: list, start_frames: Tensor,
                    steps: int, group_size: int = 4, eta: float = 0.75, temperature: float = 1.0, batch_size: int = 8,
                    seed: int = 0, history_frames: int = 3, history_stride: int = 4, min_speed: float = 0.6,
-                   sampler_steps: int = 10) -> dict[str, dict[str, float]]:
+                   sampler_steps: int = 10, reference_steps: int | None = None) -> dict[str, dict[str, float]]:
     """``filter_quality_rows`` of ``planner``'s policy-driven rollouts: ``group_size`` sessions per episode sampled at
     ``temperature`` (as the GRPO stage samples them) in ``world_model`` (one that keeps the front video and reports
-    its error draw, e.g. the embedded one with ``unfaithful_prob``), every rollout judged by ``estimator``."""
+    its error draw, e.g. the embedded one with ``unfaithful_prob``), every rollout judged by ``estimator``.
+
+    With ``reference_steps`` every record is judged a second time with that many Euler steps (its own noise stream of
+    the same seed), and a row ``same verdict as <n> steps`` gives the eligible sessions and the share (``agreement``)
+    whose verdict at ``sampler_steps`` is the reference's."""
     generator = torch.Generator().manual_seed(seed)
     noise = torch.Generator().manual_seed(seed)
+    reference_noise = torch.Generator().manual_seed(seed)
     planner.eval()
-    results, kinds = [], []
+    results, kinds, references = [], [], []
     start_frames = torch.as_tensor(start_frames, dtype=torch.long)
     for lo in range(0, len(scenes), batch_size):
         record = rollout(planner, world_model, scenes[lo:lo + batch_size], start_frames[lo:lo + batch_size],
                          group_size, steps, select="sample", temperature=temperature, generator=generator,
                          history_frames=history_frames, history_stride=history_stride)
         results.append(judge_record(estimator, record, eta, min_speed, world_model.frame_rate, sampler_steps, noise))
+        if reference_steps is not None:
+            references.append(judge_record(estimator, record, eta, min_speed, world_model.frame_rate, reference_steps,
+                                           reference_noise))
         kinds.append(record.error_kind)  # a failed session is not eligible: it is in no row
     result = FilterResult(*(torch.cat([getattr(r, f).flatten() for r in results]) for f in FilterResult._fields))
-    return filter_quality_rows(result, torch.cat([k.flatten() for k in kinds]), world_model.error_kinds, eta)
+    rows = filter_quality_rows(result, torch.cat([k.flatten() for k in kinds]), world_model.error_kinds, eta)
+    if reference_steps is not None:
+        reference = torch.cat([r.is_faithful.flatten() for r in references])
+        same = (result.is_faithful == reference)[result.is_eligible]
+        rows[f"same verdict as {reference_steps} steps"] = {"sessions": float(len(same)),
+                                                            "agreement": float(same.double().mean())}
+    return rows

@@ -118,7 +118,7 @@ def _filter_quality_main(args: argparse.Namespace) -> None:
     world_model = embedded_world_model(dm, chunk, args.unfaithful_prob, args.seed, every_frame=True)
     rows = filter_quality(planner, avfe.estimate_trajectory, world_model, scenes, starts, steps, args.group_size,
                           args.eta, args.temperature, args.batch_size, args.seed, dm.history_frames, dm.history_stride,
-                          sampler_steps=args.sampler_steps)
+                          sampler_steps=args.sampler_steps, reference_steps=args.reference_steps)
     print(f"AVFE filter quality ({args.avfe}, eta {args.eta:g}, {args.sampler_steps} Euler steps) on {len(scenes)} "
           f"episodes of {args.config} x {args.group_size} sessions sampled at T = {args.temperature:g} by "
           f"{args.planner}, embedded world model unfaithful_prob {args.unfaithful_prob:g}; eligible sessions only")
@@ -185,6 +185,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     fq.add_argument("--unfaithful-prob", type=float, default=0.5, help="share of unfaithful sessions (every kind)")
     fq.add_argument("--eta", type=float, default=0.75, help="the filter's threshold on S_g (Eq. 22)")
     fq.add_argument("--sampler-steps", type=int, default=10, help="Euler steps of the AVFE sampler")
+    fq.add_argument("--reference-steps", type=int, default=None, help="also judge every session with this many Euler "
+                    "steps and print the share of eligible sessions whose verdict agrees")
     fq.add_argument("--batch-size", type=int, default=8, help="episodes per rollout batch")
     fq.add_argument("--seed", type=int, default=0, help="seed of the sampling, the error draws and the AVFE noise")
     fq.add_argument("--out", default=None, help="folder for the table as .csv / .md")

@@ -128,6 +128,8 @@ class AVFEModule(pl.LightningModule):
         cpu_threads: torch intra-op threads while the module runs on CPU (``None`` = torch's default). Small
             convolutions gain little from a second thread, and on a 2-core machine 1 leaves the other core to
             the DataLoader worker that renders frames; oversubscribed cores spin-wait and run several times slower.
+        crop_top: share of each frame's rows the AVFE cuts from the top before encoding (``AVFE.crop_top``, default 0;
+            0.5 keeps the embedded camera's ground and drops its sky), in training and at inference.
         metric_horizons_s: ADE horizons (s) of the validation metrics, the FDE at the last of them (paper Table 1:
             3 and 6 s); set them to what the validation window covers (the embedded 4 s window: [3, 4]), else the
             uncovered ones are reported only over windows that cover them, with a warning.
@@ -161,6 +163,7 @@ class AVFEModule(pl.LightningModule):
         plot_windows: int = 4,
         cpu_threads: int | None = None,
         metric_horizons_s: Sequence[float] = (3.0, 6.0),
+        crop_top: float = 0.0,
     ):
         super().__init__()
         problems = []
@@ -187,6 +190,8 @@ class AVFEModule(pl.LightningModule):
                 horizon_frames(horizons_s, frame_rate, 1)
             except ValueError as err:
                 problems.append(f"horizons_s={list(horizons_s)}: {err}")
+        if not 0.0 <= crop_top < 1.0:
+            problems.append(f"crop_top={crop_top}: must be in [0, 1)")
         if not metric_horizons_s or any(h <= 0 for h in metric_horizons_s):
             problems.append(f"metric_horizons_s={list(metric_horizons_s)}: must be a non-empty list of positive seconds")
         if not isinstance(velocity_field, InverseDynamicsVelocityField):
@@ -195,7 +200,8 @@ class AVFEModule(pl.LightningModule):
         if problems:
             raise ValueError("AVFEModule: " + "; ".join(problems))
         self.save_hyperparameters(ignore=["velocity_field"])
-        self.avfe = AVFE(velocity_field, TokenNormalizer(std_floor=std_floor), frame_rate=frame_rate, min_speed=min_speed)
+        self.avfe = AVFE(velocity_field, TokenNormalizer(std_floor=std_floor), frame_rate=frame_rate, min_speed=min_speed,
+                         crop_top=crop_top)
         horizons = dict(ade_horizons_s=tuple(metric_horizons_s), fde_horizons_s=(max(metric_horizons_s),))
         self.val_metrics = nn.ModuleDict({
             "se3": DisplacementError(frame_rate, **horizons),
@@ -318,4 +324,5 @@ class AVFEModule(pl.LightningModule):
 
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         stamp(checkpoint, "avfe", avfe={"model": dict(self.avfe.model.config), "frame_rate": self.avfe.frame_rate,
-                                        "min_speed": self.avfe.min_speed, "image_size": self.avfe.image_size})
+                                        "min_speed": self.avfe.min_speed, "image_size": self.avfe.image_size,
+                                        "crop_top": self.avfe.crop_top})
