@@ -39,6 +39,7 @@ VARIANTS: dict[str, dict[str, dict]] = {
     "32x64 ground": {"model": {"crop_top": 0.5}},
     "64x128 ground view": {"field": {"motion": "ground"}, "data": {"image_height": 64, "image_width": 128}},
     "32x64 ground view": {"field": {"motion": "ground"}},
+    "32x64 ground view+perturbed": {"field": {"motion": "ground"}, "data": {"perturb_prob": 0.5}},
 }
 
 

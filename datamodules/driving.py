@@ -316,7 +316,7 @@ def inverse_dynamics_item(store: SceneStore, entry: IndexEntry, t: int, dm: Driv
                           rng: np.random.Generator | None = None) -> dict:
     """One ``InverseDynamicsBatch`` row: ``window_frames`` front frames from t and the tokens between them; with
     ``rng`` and ``dm.perturb_prob``, that share of the windows is rendered along a ``perturbed_path`` instead of
-    the log's."""
+    the log's, and ``dm.flip_prob`` of them mirrored (``mirrored_window``)."""
     scene = store.scene(entry)
     idx = np.arange(t, t + dm.window_frames)
     if rng is not None and dm.perturb_prob and rng.random() < dm.perturb_prob:
@@ -324,8 +324,25 @@ def inverse_dynamics_item(store: SceneStore, entry: IndexEntry, t: int, dm: Driv
         xyyaw = torch.as_tensor(path)
         frames = store.front_frames_at(entry, xyyaw, idx)
         rel = global_to_ego_xyyaw(xyyaw, xyyaw[0]).float()
-        return dict(frames=frames, tokens=xyyaw_to_tokens(xyyaw).float(), poses=rel, scene_id=scene.scene_id,
-                    frame=t)
+        item = dict(frames=frames, tokens=xyyaw_to_tokens(xyyaw).float(), poses=rel, scene_id=scene.scene_id, frame=t)
+    else:
+        item = _log_window(store, entry, scene, idx, dm, t)
+    if rng is not None and dm.flip_prob and rng.random() < dm.flip_prob:
+        item = mirrored_window(item)
+    return item
+
+
+def mirrored_window(item: dict) -> dict:
+    """A planar inverse-dynamics window mirrored left-right: the frames flipped along their width (the render of the
+    mirrored world: the camera sits on the ego's axis, its principal point at the image centre), the poses
+    ``(x, y, yaw) -> (x, -y, -yaw)`` and the tokens those poses' own."""
+    poses = item["poses"].double() * torch.tensor([1.0, -1.0, -1.0], dtype=torch.float64)
+    return dict(item, frames=item["frames"].flip(-1), poses=poses.float(), tokens=xyyaw_to_tokens(poses).float())
+
+
+def _log_window(store: SceneStore, entry: IndexEntry, scene: Scene, idx: np.ndarray, dm: DrivingDataModule,
+                t: int) -> dict:
+    """The window of the log's own path: its frames (cached when ``cache_frames``), tokens and poses."""
     frames = store.front_frames(entry, idx, dm.cameras[0])
     poses = torch.as_tensor(scene.ego_pose[idx])
     tokens = poses_to_tokens(poses).float()
@@ -474,6 +491,8 @@ class DrivingDataModule(pl.LightningDataModule):
         perturb_chunk_frames, perturb_speed_scale, perturb_lateral_std, perturb_yaw_rate_std: the
             ``PathPerturbation`` (frames per chunk 12, speed factor range (0.5, 1.5), lateral speed std 0.3 m/s,
             yaw-rate offset std 0.1 rad/s).
+        flip_prob: ``inverse_dynamics`` training windows only: the share mirrored left-right (``mirrored_window``:
+            frames flipped, lateral motion and turns negated; planar scenes; 0 = none; ours).
         stream_renderers: ``train_stream`` only: the stream also builds each new scene's ``SceneRenderer`` for the
             data's camera, so that with a loader worker (``num_workers >= 1``) the build (about as long as
             generating the scene) runs on another core; the batches carry them (``ClosedLoopBatch.renderers``) and
@@ -514,6 +533,7 @@ class DrivingDataModule(pl.LightningDataModule):
         perturb_speed_scale: tuple[float, float] = (0.5, 1.5),
         perturb_lateral_std: float = 0.3,
         perturb_yaw_rate_std: float = 0.1,
+        flip_prob: float = 0.0,
     ):
         super().__init__()
         problems = []
@@ -529,8 +549,9 @@ class DrivingDataModule(pl.LightningDataModule):
                                  ("stream_windows_per_scene", stream_windows_per_scene, 1)):
             if value < low:
                 problems.append(f"{name}={value}: must be >= {low}")
-        if not 0.0 <= perturb_prob <= 1.0:
-            problems.append(f"perturb_prob={perturb_prob}: must be in [0, 1]")
+        for name, value in (("perturb_prob", perturb_prob), ("flip_prob", flip_prob)):
+            if not 0.0 <= value <= 1.0:
+                problems.append(f"{name}={value}: must be in [0, 1]")
         if perturb_chunk_frames < 1:
             problems.append(f"perturb_chunk_frames={perturb_chunk_frames}: must be >= 1")
         if len(perturb_speed_scale) != 2 or not 0.0 <= perturb_speed_scale[0] <= perturb_speed_scale[1]:
@@ -560,7 +581,7 @@ class DrivingDataModule(pl.LightningDataModule):
         self.synthetic_scenes, self.synthetic_seed = synthetic_scenes, synthetic_seed
         self.synthetic_duration_s = synthetic_duration_s
         self.synthetic_split_fractions = tuple(synthetic_split_fractions)
-        self.perturb_prob = perturb_prob
+        self.perturb_prob, self.flip_prob = perturb_prob, flip_prob
         self.perturbation = PathPerturbation(perturb_chunk_frames, tuple(perturb_speed_scale), perturb_lateral_std,
                                              perturb_yaw_rate_std)
         self.datasets: dict[str, WindowDataset] = {}

@@ -99,6 +99,30 @@ def test_perturbed_windows_render_their_own_path_and_never_validate(dataset):
         make_dm(dataset, task="inverse_dynamics", perturb_prob=1.5)
 
 
+def test_mirrored_windows_flip_the_frames_and_negate_lateral_motion_and_turns(dataset):
+    """``flip_prob=1``: each training window is the log's mirrored: frames flipped along the width, and on the arc
+    (yaw rate w) the tokens of the arc turning at -w (by hand: chord (c cos(d/2), -c sin(d/2)), turn -d); mirroring
+    twice gives the window back."""
+    dpsi = 0.1 / RATE
+    chord = 2 * (6.0 / 0.1) * math.sin(dpsi / 2)
+    expected = torch.tensor([chord * math.cos(dpsi / 2), -chord * math.sin(dpsi / 2), 0.0,
+                             math.cos(dpsi), -math.sin(dpsi), 0.0, math.sin(dpsi), math.cos(dpsi), 0.0])
+    dm = make_dm(dataset, task="inverse_dynamics", window_frames=13, flip_prob=1.0)
+    dm.setup("fit")
+    log = make_dm(dataset, task="inverse_dynamics", window_frames=13)
+    log.setup("fit")
+    item, plain = dm.train_dataset[0], log.train_dataset[0]
+    torch.testing.assert_close(item["frames"], plain["frames"].flip(-1))
+    torch.testing.assert_close(item["tokens"], expected.expand(12, 9), atol=1e-5, rtol=0)
+    torch.testing.assert_close(item["poses"], plain["poses"] * torch.tensor([1.0, -1.0, -1.0]))
+    twice = driving.mirrored_window(item)
+    torch.testing.assert_close(twice["frames"], plain["frames"])
+    torch.testing.assert_close(twice["tokens"], plain["tokens"], atol=1e-5, rtol=0)
+    torch.testing.assert_close(dm.val_dataset[0]["tokens"], log.val_dataset[0]["tokens"])
+    with pytest.raises(ValueError, match="flip_prob"):
+        make_dm(dataset, task="inverse_dynamics", flip_prob=-0.1)
+
+
 def test_imitation_window(dataset):
     dm = make_dm(dataset, task="imitation", history_frames=3, history_stride=4, future_frames=24)
     dm.setup("fit")
