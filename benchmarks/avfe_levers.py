@@ -40,6 +40,9 @@ VARIANTS: dict[str, dict[str, dict]] = {
     "64x128 ground view": {"field": {"motion": "ground"}, "data": {"image_height": 64, "image_width": 128}},
     "32x64 ground view": {"field": {"motion": "ground"}},
     "32x64 ground view+perturbed": {"field": {"motion": "ground"}, "data": {"perturb_prob": 0.5}},
+    "32x64 ground view+perturbed with slip": {"field": {"motion": "ground"},
+                                              "data": {"perturb_prob": 0.5, "perturb_lateral_std": 0.3}},
+    "32x64 ground view+flipped": {"field": {"motion": "ground"}, "data": {"flip_prob": 0.5}},
 }
 
 

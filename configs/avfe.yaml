@@ -2,7 +2,7 @@
 # Algorithm 2): an inverse-dynamics Rectified-Flow velocity field over front-view windows, trained with
 #   L_AVFE = L_RF + lambda_geo * m(sigma) * L_geo   (paper defaults: lambda_geo 1e-3, gate [0.2, 0.7], shift 10)
 # on the embedded synthetic world (generated into data/synthetic on first use; no download).
-#   python train.py fit --config configs/avfe.yaml        # ~8 min on 2 CPU cores (7m52s measured, shared cores)
+#   python train.py fit --config configs/avfe.yaml        # ~8 min on 2 CPU cores (8m06s measured, shared cores)
 #   python train.py validate --config configs/avfe.yaml --ckpt_path runs/avfe/checkpoints/last.ckpt
 # Plain RF fine-tuning (the paper's baseline): add --model.init_args.lambda_geo 0
 # Writes runs/avfe/checkpoints/last.ckpt (read by configs/grpo.yaml's AVFEFilter and the evaluation stage), the
@@ -18,6 +18,7 @@ model:
       init_args:
         d_model: 64            # a small velocity field: ~1,000 steps fit the CPU budget
         channels: [8, 16, 32, 64]
+        motion: ground         # the pair encoder also reads metric top-down ground views (known camera): docs/avfe.md levers
     lr: 2.0e-3
     warmup_steps: 50
     cpu_threads: 1             # one core trains, the other renders in the DataLoader worker
@@ -34,11 +35,12 @@ data:
     num_workers: 1
     scene_cache: 64            # every scene stays cached in the worker ...
     cache_frames: true         # ... with its rendered frames: each frame is rendered once, not once per window
+    perturb_prob: 0.5          # half the training windows are rendered along policy-like perturbed paths (docs/avfe.md)
 trainer:
   accelerator: cpu
   devices: 1
   max_epochs: 8                # 8 x 204 batches: the 1,632 training windows 8 times, 1,632 steps
-  max_time: "00:00:12:00"      # safety stop
+  max_time: "00:00:14:00"      # safety stop inside the 15-minute budget
   log_every_n_steps: 10
   logger:
     class_path: lightning.pytorch.loggers.WandbLogger

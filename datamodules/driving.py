@@ -276,11 +276,13 @@ class PathPerturbation:
     """How ``perturbed_path`` redraws a logged ego path as a policy-like one (ours, docs/avfe.md): per chunk of
     ``chunk_frames`` frames (a planner's decision step) the log's speed is scaled by a factor drawn from
     ``speed_scale``, and a lateral speed (m/s) and a yaw-rate offset (rad/s) drawn from centred normals of std
-    ``lateral_std`` and ``yaw_rate_std`` are added; the first chunk starts at a random phase."""
+    ``lateral_std`` and ``yaw_rate_std`` are added; the first chunk starts at a random phase. ``lateral_std`` is 0 by
+    default: the tokens are normalised by the log's statistics, whose sideways std is ~2 mm per frame, so a slip of
+    0.3 m/s is ~14 stds and swamps the RF loss (measured: val 3 s ADE 3.6 m against 2.3 m at 400 steps)."""
 
     chunk_frames: int = 12
     speed_scale: tuple[float, float] = (0.5, 1.5)
-    lateral_std: float = 0.3
+    lateral_std: float = 0.0
     yaw_rate_std: float = 0.1
 
 
@@ -489,7 +491,7 @@ class DrivingDataModule(pl.LightningDataModule):
             ``perturbed_path`` (its tokens the path's own) instead of the log's path (0 = log only; ours, docs/avfe.md):
             the AVFE then sees motions like a planner's rollouts, speed jumps at replans included.
         perturb_chunk_frames, perturb_speed_scale, perturb_lateral_std, perturb_yaw_rate_std: the
-            ``PathPerturbation`` (frames per chunk 12, speed factor range (0.5, 1.5), lateral speed std 0.3 m/s,
+            ``PathPerturbation`` (frames per chunk 12, speed factor range (0.5, 1.5), lateral speed std 0 m/s,
             yaw-rate offset std 0.1 rad/s).
         flip_prob: ``inverse_dynamics`` training windows only: the share mirrored left-right (``mirrored_window``:
             frames flipped, lateral motion and turns negated; planar scenes; 0 = none; ours).
@@ -531,7 +533,7 @@ class DrivingDataModule(pl.LightningDataModule):
         perturb_prob: float = 0.0,
         perturb_chunk_frames: int = 12,
         perturb_speed_scale: tuple[float, float] = (0.5, 1.5),
-        perturb_lateral_std: float = 0.3,
+        perturb_lateral_std: float = 0.0,
         perturb_yaw_rate_std: float = 0.1,
         flip_prob: float = 0.0,
     ):
