@@ -17,10 +17,12 @@
 #   advantage.scale batch     all-safe groups carry 70 % of |A| under Eq. 9's per-group std, 13 % under the batch std
 #   optimisation.backbone_lr_scale 1.0: the image encoder learns at the heads' lr (paper 0.1): the pretrained features do
 #                             not separate the windows that fail, so RL at 0.1x only moved the logits
-#   no AVFE filter, faithful world model: at eta 0.75 the AVFE keeps 38 % of the faithful sessions
+#   no AVFE filter, faithful world model: the unfaithful sessions of the embedded model leave 98-100 % of the trained
+#                             decisions' advantage signs unchanged, and neither the AVFE (59 % of faithful kept) nor the
+#                             oracle filter lowered failures (docs/grpo.md, "Groups at policy-induced states")
 #   train_stream              no training scene repeats (no overfitting to 51 training scenes)
 #   optimisation.lr 3e-4 constant, regularisation.beta 0.05 (paper 0.4 nuScenes / 0.01 in-house)
-#   no hard-scene queue: it revises stored training scenes, and streamed scenes are not stored
+#   no hard-scene queue: not measured with the stream (a streamed hard scene is now revised from its id)
 # lambda, gamma and the clipping are the paper's.
 model:
   class_path: roxdrive.stages.grpo.GRPOModule

@@ -12,6 +12,7 @@ from closed_loop_scenes import TINY_CAMERA, straight_scene
 from grpo_world import CHUNK, STEPS, N, anchors, datamodule, make_world
 from lightning.pytorch.callbacks import Callback, ModelCheckpoint
 from roxdrive.callbacks import AVFEFilter, HardScene, HardSceneQueue
+from roxdrive.datamodules import DrivingDataModule
 from update_trace import UpdateTrace
 
 from roxdrive.batches import ClosedLoopBatch
@@ -419,12 +420,22 @@ def test_observed_history_must_be_the_planners_window(world, tmp_path):
         trainer(tmp_path, 1).fit(grpo_module(world, world_model=wrong), datamodule(world))
 
 
-def test_hard_scene_queue_with_the_training_stream_is_a_clear_error(world, tmp_path):
-    module = grpo_module(world)
-    dm = datamodule(world)
-    dm.train_stream = True  # as DrivingDataModule(train_stream=True) sets it (synthetic source only)
-    with pytest.raises(ValueError, match="drop the queue callback or the stream"):
-        trainer(tmp_path, 1, [HardSceneQueue()]).fit(module, dm)
+def test_hard_scene_queue_revises_scenes_of_the_training_stream(world, tmp_path):
+    """With ``train_stream`` the training scenes are generated, not stored: the queue admits streamed scenes and a
+    revision re-reads them by id (``DrivingDataModule.streamed_scene``); every scene is hard at
+    ``min_progress_ratio`` 1.0 for this untrained planner, so the revision after update 2 has samples."""
+    dm = DrivingDataModule(source="synthetic", root=str(tmp_path / "synthetic"), synthetic_scenes=8, task="closed_loop",
+                           train_stream=True, batch_size=2, num_workers=0, image_height=TINY_CAMERA.height,
+                           image_width=TINY_CAMERA.width, future_frames=N, rollout_frames=CHUNK * STEPS)
+    queue = HardSceneQueue(every_n_updates=2, max_steps_per_scene=2, min_progress_ratio=1.0)
+    recorder = Recorder()
+    module = grpo_module(world, world_model=EmbeddedWorldModel(TINY_CAMERA, chunk_frames=CHUNK, seed=0))
+    trainer(tmp_path, 2, [queue, recorder]).fit(module, dm)
+    stored = {entry.scene_id for entry, _ in dm.train_dataset.windows}
+    assert module.updates == 2 and queue.admitted >= 1 and queue.revisions == 1
+    assert len(recorder.updates) == 2 and recorder.updates[1]["revision/samples"] > 0
+    revised = list(dm._stream_scenes)  # the scenes the revision generated again from their ids
+    assert revised and not set(revised) & stored
 
 
 # -------------------------------------------------------------------------- training direction and NaN guard

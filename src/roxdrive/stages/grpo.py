@@ -81,7 +81,7 @@ def _python_state() -> list:
 
 
 def setup_problems(dm: Any, policy: Planner, vocabulary_rate: float, world_model: SessionWorldModel,
-                   val_world_model: SessionWorldModel, steps: int, has_queue: bool) -> list[str]:
+                   val_world_model: SessionWorldModel, steps: int) -> list[str]:
     """What does not fit between the DataModule ``dm``, the policy and the world models (each a sentence that
     says which setting to change)."""
     chunk = world_model.chunk_frames
@@ -115,10 +115,6 @@ def setup_problems(dm: Any, policy: Planner, vocabulary_rate: float, world_model
                             f"{dm.history_stride}): set them equal")
     if abs(vocabulary_rate - dm.frame_rate) > 1e-6:
         problems.append(f"the planner's vocabulary is at {vocabulary_rate} Hz but the data runs at {dm.frame_rate} Hz")
-    if has_queue and getattr(dm, "train_stream", False):
-        problems.append("the HardSceneQueue revises logged states of the training split's scenes, but with "
-                        "data.init_args.train_stream the training scenes are generated and not stored; drop the "
-                        "queue callback or the stream")
     if getattr(dm, "stream_renderers", False) and not callable(getattr(world_model, "adopt_renderers", None)):
         problems.append(f"data.init_args.stream_renderers builds SceneRenderers for the embedded world model, but "
                         f"{type(world_model).__name__} draws its frames without them: set it false")
@@ -226,7 +222,7 @@ class GRPOModule(pl.LightningModule):
             if isinstance(model, nn.Module):  # frozen: no gradients, no optimizer group, no DDP reduction
                 model.eval().requires_grad_(False)
         problems = setup_problems(dm, self.policy, self.planner_meta["vocabulary"]["frame_rate"], self.world_model,
-                                  self.val_world_model, g.steps, self.hard_queue is not None)
+                                  self.val_world_model, g.steps)
         problems += g.mode_strategy().problems(self.policy.num_anchors)
         if problems:
             raise ValueError("GRPOModule: " + "; ".join(problems))
