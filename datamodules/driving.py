@@ -71,6 +71,12 @@ SOURCES: dict[str, Callable[..., None]] = {
 
 
 # ------------------------------------------------------------------------------------------ scene store
+def render_logged(renderer: SceneRenderer, frames: np.ndarray) -> torch.Tensor:
+    """``[len(frames), 3, H, W]`` front frames of ``renderer``'s scene at its logged ego poses of ``frames``."""
+    xyyaw = torch.as_tensor(renderer.scene.ego_xyyaw()[frames], dtype=torch.float64)
+    return renderer.front(xyyaw, torch.as_tensor(frames, dtype=torch.long))
+
+
 class SceneStore:
     """Lazy, per-process access to the scenes of one dataset folder with a small LRU cache.
 
@@ -126,8 +132,7 @@ class SceneStore:
         return slot["renderer"].front(xyyaw.double(), torch.as_tensor(frames, dtype=torch.long))
 
     def _render(self, slot: dict, frames: np.ndarray) -> torch.Tensor:
-        xyyaw = torch.as_tensor(slot["scene"].ego_xyyaw()[frames], dtype=torch.float64)
-        return slot["renderer"].front(xyyaw, torch.as_tensor(frames, dtype=torch.long))
+        return render_logged(slot["renderer"], frames)
 
     def _load_image(self, rel: str) -> torch.Tensor:
         path = self.root / str(rel)
@@ -646,10 +651,11 @@ class DrivingDataModule(pl.LightningDataModule):
             scene = self.streamed_scene(sid)
             if scene is None:
                 raise SceneError(f"hard scene {sid} is neither a stored nor a streamed training scene of {self.root}")
-            renderer = self._stream_renderers.setdefault(sid, SceneRenderer(scene, self.camera_config()))
-            items.append(scene_imitation_item(scene, lambda frames, camera, r=renderer, sc=scene: r.front(
-                torch.as_tensor(sc.ego_xyyaw()[frames], dtype=torch.float64),
-                torch.as_tensor(frames, dtype=torch.long)), t, self))
+            if sid not in self._stream_renderers:
+                self._stream_renderers[sid] = SceneRenderer(scene, self.camera_config())
+            renderer = self._stream_renderers[sid]
+            items.append(scene_imitation_item(scene, lambda frames, camera, r=renderer: render_logged(r, frames), t,
+                                              self))
         return collate(items)
 
     def streamed_scene(self, scene_id: str) -> Scene | None:
